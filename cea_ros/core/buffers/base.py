@@ -1,0 +1,179 @@
+"""The uniform replay buffer: a ring of numpy arrays with real/counterfactual flags."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+
+class Batch(NamedTuple):
+    """A sampled batch; ``weights`` are importance weights (ones for uniform sampling)."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    done: np.ndarray
+    is_cf: np.ndarray
+    weights: np.ndarray
+    indices: np.ndarray
+
+
+class ReplayBuffer:
+    """Fixed-capacity ring buffer of transitions; owns its RNG.
+
+    Each slot holds ``(obs, action, reward, next_obs, done)`` plus two flags: ``is_cf`` (the row is
+    a counterfactual transition made by the augmenter) and ``used_for_aug`` (a real row that was
+    already the source of an augmentation round). ``done`` means *terminated* (no bootstrap).
+    """
+
+    def __init__(self, capacity: int, obs_size: int, action_size: int, seed: int = 0) -> None:
+        if capacity < 1 or obs_size < 1 or action_size < 1:
+            raise ValueError(
+                f"capacity, obs_size and action_size must be >= 1 "
+                f"(got {capacity}, {obs_size}, {action_size})"
+            )
+        self.capacity = capacity
+        self.obs_size = obs_size
+        self.action_size = action_size
+        self.obs = np.zeros((capacity, obs_size), dtype=np.float32)
+        self.action = np.zeros((capacity, action_size), dtype=np.float32)
+        self.reward = np.zeros(capacity, dtype=np.float32)
+        self.next_obs = np.zeros((capacity, obs_size), dtype=np.float32)
+        self.done = np.zeros(capacity, dtype=np.float32)
+        self.is_cf = np.zeros(capacity, dtype=bool)
+        self.used_for_aug = np.zeros(capacity, dtype=bool)
+        self.ptr = 0
+        self.size = 0
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def full(self) -> bool:
+        """Every slot holds a transition."""
+        return self.size == self.capacity
+
+    @property
+    def n_real(self) -> int:
+        """Number of stored real transitions."""
+        return int(self.size - self.is_cf[: self.size].sum())
+
+    @property
+    def n_cf(self) -> int:
+        """Number of stored counterfactual transitions."""
+        return int(self.is_cf[: self.size].sum())
+
+    def add(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        done: bool,
+        is_cf: bool = False,
+    ) -> int:
+        """Store one transition; returns its slot index."""
+        idx = self.add_batch(
+            np.asarray(obs, dtype=np.float32)[None],
+            np.asarray(action, dtype=np.float32).reshape(1, self.action_size),
+            np.asarray([reward], dtype=np.float32),
+            np.asarray(next_obs, dtype=np.float32)[None],
+            np.asarray([done], dtype=np.float32),
+            is_cf=is_cf,
+        )
+        return int(idx[0])
+
+    def add_batch(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        done: np.ndarray,
+        is_cf: bool = False,
+    ) -> np.ndarray:
+        """Store ``k`` transitions at once (vectorised); returns their slot indices."""
+        k = len(obs)
+        if not (len(action) == len(reward) == len(next_obs) == len(done) == k):
+            raise ValueError("add_batch: all arrays need the same first dimension")
+        if k > self.capacity:
+            raise ValueError(f"add_batch of {k} rows exceeds capacity {self.capacity}")
+        idx = (self.ptr + np.arange(k)) % self.capacity
+        self.obs[idx] = obs
+        self.action[idx] = np.asarray(action, dtype=np.float32).reshape(k, self.action_size)
+        self.reward[idx] = reward
+        self.next_obs[idx] = next_obs
+        self.done[idx] = done
+        self.is_cf[idx] = is_cf
+        self.used_for_aug[idx] = False
+        self._on_added(idx)
+        self.ptr = int((self.ptr + k) % self.capacity)
+        self.size = int(min(self.size + k, self.capacity))
+        return idx
+
+    def _on_added(self, idx: np.ndarray) -> None:
+        """Hook for subclasses (priorities) called with the slots just written."""
+
+    def real_indices(self) -> np.ndarray:
+        """Slots holding real transitions."""
+        return np.flatnonzero(~self.is_cf[: self.size])
+
+    def unused_real_indices(self) -> np.ndarray:
+        """Slots holding real transitions not yet used as a source of augmentation."""
+        filled = np.arange(self.size)
+        mask = ~self.is_cf[: self.size] & ~self.used_for_aug[: self.size]
+        return filled[mask]
+
+    def gather(self, indices: np.ndarray, weights: np.ndarray | None = None) -> Batch:
+        """Build a :class:`Batch` from slot indices."""
+        w = np.ones(len(indices), dtype=np.float32) if weights is None else weights.astype(np.float32)
+        return Batch(
+            self.obs[indices],
+            self.action[indices],
+            self.reward[indices],
+            self.next_obs[indices],
+            self.done[indices],
+            self.is_cf[indices],
+            w,
+            np.asarray(indices),
+        )
+
+    def sample(self, batch_size: int) -> Batch:
+        """Uniform sample with replacement over the filled slots."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty buffer; add transitions first")
+        return self.gather(self.rng.integers(0, self.size, size=batch_size))
+
+    def state_dict(self) -> dict[str, Any]:
+        """Arrays (filled part only), pointers and RNG state."""
+        n = self.size
+        return {
+            "capacity": self.capacity,
+            "obs": self.obs[:n].copy(),
+            "action": self.action[:n].copy(),
+            "reward": self.reward[:n].copy(),
+            "next_obs": self.next_obs[:n].copy(),
+            "done": self.done[:n].copy(),
+            "is_cf": self.is_cf[:n].copy(),
+            "used_for_aug": self.used_for_aug[:n].copy(),
+            "ptr": self.ptr,
+            "size": self.size,
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from :meth:`state_dict` (the capacity must match)."""
+        if int(state["capacity"]) != self.capacity:
+            raise ValueError(
+                f"buffer state has capacity {state['capacity']}, this buffer {self.capacity}; "
+                "build the buffer with the checkpoint's capacity"
+            )
+        n = int(state["size"])
+        for name in ("obs", "action", "reward", "next_obs", "done", "is_cf", "used_for_aug"):
+            getattr(self, name)[:n] = state[name]
+        self.ptr = int(state["ptr"])
+        self.size = n
+        self.rng.bit_generator.state = state["rng"]

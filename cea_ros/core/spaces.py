@@ -1,0 +1,57 @@
+"""The core's own description of observation and action spaces (no ROS types)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SpaceSpec:
+    """Observation and action spaces an agent is built for."""
+
+    obs_size: int
+    """Number of observation components."""
+    action_kind: str
+    """``discrete`` or ``box``."""
+    action_n: int = 0
+    """Number of discrete actions (``discrete`` only)."""
+    action_low: tuple[float, ...] = ()
+    """Lower bounds of a box action."""
+    action_high: tuple[float, ...] = ()
+    """Upper bounds of a box action."""
+    action_determined: tuple[int, ...] = ()
+    """Observation indices that follow from the action by construction (e.g. SUMO's phase one-hot)."""
+
+    def __post_init__(self) -> None:
+        if self.obs_size < 1:
+            raise ValueError(f"obs_size must be >= 1, got {self.obs_size}")
+        if self.action_kind == "discrete":
+            if self.action_n < 1:
+                raise ValueError(f"discrete action_n must be >= 1, got {self.action_n}")
+        elif self.action_kind == "box":
+            if not self.action_low or len(self.action_low) != len(self.action_high):
+                raise ValueError("box action_low and action_high must be non-empty and of equal length")
+            if any(lo >= hi for lo, hi in zip(self.action_low, self.action_high)):
+                raise ValueError("box bounds need low < high in every dimension")
+        else:
+            raise ValueError(f"action_kind must be 'discrete' or 'box', got {self.action_kind!r}")
+
+    @property
+    def discrete(self) -> bool:
+        """True for a discrete action space."""
+        return self.action_kind == "discrete"
+
+    @property
+    def action_size(self) -> int:
+        """Floats per stored action: 1 for discrete (the index), the box dimension otherwise."""
+        return 1 if self.discrete else len(self.action_low)
+
+    def low_array(self) -> np.ndarray:
+        """Box lower bounds as float32 (discrete: empty)."""
+        return np.asarray(self.action_low, dtype=np.float32)
+
+    def high_array(self) -> np.ndarray:
+        """Box upper bounds as float32 (discrete: empty)."""
+        return np.asarray(self.action_high, dtype=np.float32)

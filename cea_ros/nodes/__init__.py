@@ -1,0 +1,1 @@
+"""ROS 2 node shells around the core: agent and trainer."""

@@ -1,0 +1,1 @@
+"""Simulator bridge: backends behind a protocol, and the node that owns one."""

@@ -1,0 +1,65 @@
+"""The seam between the bridge node and a simulator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from msgs_py.spec import EnvSpec
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one decision step of a simulator produced."""
+
+    observation: np.ndarray
+    """The next observation, float64, of the spec's observation size."""
+    reward: float
+    """Reward for the step just taken."""
+    terminated: bool
+    """The episode reached a terminal state (the MDP ended)."""
+    truncated: bool
+    """The episode was cut (time limit, simulator fault); the state is not terminal."""
+    metrics: dict[str, float] = field(default_factory=dict)
+    """Per-step metrics, keyed by the spec's ``metric_names`` (missing ones are sent as 0)."""
+    info: str = ""
+    """Why the episode was truncated, when it was for a reason other than the time limit."""
+
+
+class BackendError(RuntimeError):
+    """The simulator failed (crashed, refused a step). The bridge ends the episode as truncated."""
+
+
+@runtime_checkable
+class SimBackend(Protocol):
+    """A simulator the bridge can own. Only the bridge calls these methods."""
+
+    @property
+    def spec(self) -> EnvSpec:
+        """The entity's spec; constant for the backend's lifetime."""
+        ...
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Start a new episode, deterministically from ``seed``; return the first observation."""
+        ...
+
+    def step(self, action: np.ndarray) -> StepResult:
+        """Apply ``action`` (validated against the spec) for one decision period.
+
+        Raises :class:`BackendError` when the simulator fails.
+        """
+        ...
+
+    def fallback_action(self) -> np.ndarray:
+        """The action applied when the agent does not answer in time (hold / own program)."""
+        ...
+
+    def sim_time(self) -> float:
+        """Simulated seconds since the start of the current episode's simulation."""
+        ...
+
+    def close(self) -> None:
+        """Free the simulator. Safe to call twice."""
+        ...
