@@ -23,10 +23,14 @@ class SpaceSpec:
     """Upper bounds of a box action."""
     action_determined: tuple[int, ...] = ()
     """Observation indices that follow from the action by construction (e.g. SUMO's phase one-hot)."""
+    obs_labels: tuple[str, ...] = ()
+    """Optional label per observation component (empty, or exactly ``obs_size`` labels)."""
 
     def __post_init__(self) -> None:
         if self.obs_size < 1:
             raise ValueError(f"obs_size must be >= 1, got {self.obs_size}")
+        if self.obs_labels and len(self.obs_labels) != self.obs_size:
+            raise ValueError(f"{len(self.obs_labels)} obs_labels for obs_size {self.obs_size}")
         if self.action_kind == "discrete":
             if self.action_n < 1:
                 raise ValueError(f"discrete action_n must be >= 1, got {self.action_n}")
