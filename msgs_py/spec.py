@@ -41,6 +41,9 @@ class EnvSpec:
     """What the reward measures (``diff-waiting-time``, ``env``, ...)."""
     metric_names: tuple[str, ...] = ()
     """Names of the optional per-step metrics carried, in this order, by every reward message."""
+    episode_metrics: tuple[str, ...] = ()
+    """Metrics (a subset of ``metric_names``) whose episode value is the value on the episode's
+    last step (e.g. average trip delay); the others are averaged over the episode's steps."""
     decision_period_s: float = 1.0
     """Simulated seconds between two decisions."""
     contract_version: int = CONTRACT_VERSION
@@ -84,6 +87,13 @@ class EnvSpec:
                 raise ContractError(
                     "malformed", f"action_determined index {i} is outside the observation (size {n})"
                 )
+        unknown = set(self.episode_metrics) - set(self.metric_names)
+        if unknown:
+            raise ContractError(
+                "malformed", f"episode_metrics {sorted(unknown)} are not in metric_names {self.metric_names}"
+            )
+        if len(set(self.metric_names)) != len(self.metric_names):
+            raise ContractError("malformed", f"metric_names has duplicates: {self.metric_names}")
         if not (math.isfinite(self.decision_period_s) and self.decision_period_s > 0):
             raise ContractError(
                 "malformed", f"decision_period_s must be > 0, got {self.decision_period_s}"
@@ -117,6 +127,7 @@ class EnvSpec:
                 ),
                 "reward_name": self.reward_name,
                 "metric_names": list(self.metric_names),
+                "episode_metrics": list(self.episode_metrics),
                 "decision_period_s": self.decision_period_s,
                 "extra": self.extra,
             },
@@ -158,6 +169,7 @@ class EnvSpec:
                 action_determined=tuple(int(i) for i in obs.get("action_determined", ())),
                 reward_name=str(d.get("reward_name", "reward")),
                 metric_names=tuple(str(x) for x in d.get("metric_names", ())),
+                episode_metrics=tuple(str(x) for x in d.get("episode_metrics", ())),
                 decision_period_s=float(d.get("decision_period_s", 1.0)),
                 contract_version=version,
                 extra=dict(d.get("extra", {})),
