@@ -47,6 +47,9 @@ BACKENDS: dict[str, Callable[[BackendOptions], SimBackend]] = {
 
 ENV_NAMES: tuple[str, ...] = tuple(BACKENDS)
 
+DEFAULT_NS: dict[str, str] = {"fake": "fake", "cartpole": "cartpole", "pendulum": "pendulum", "lunar": "lunar"}
+"""Env name -> the namespace its entity gets when none is given (``/<ns>/observation`` ...)."""
+
 
 def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:
     """Create the backend for ``env``; raises ValueError listing the valid names."""
@@ -55,4 +58,4 @@ def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:
     return BACKENDS[env](options or BackendOptions())
 
 
-__all__ = ["BACKENDS", "ENV_NAMES", "BackendError", "BackendOptions", "SimBackend", "StepResult", "make_backend"]
+__all__ = ["BACKENDS", "DEFAULT_NS", "ENV_NAMES", "BackendError", "BackendOptions", "SimBackend", "StepResult", "make_backend"]

@@ -1,0 +1,303 @@
+"""The agent node: decode -> core -> encode -> publish.
+
+It builds its agent from the bridge's latched spec (no hard-coded sizes), answers each
+observation with an action for the same (episode, step), pairs observation, reward and next
+observation by id into transitions for the core, and reports stats. No filesystem access.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from cea_ros.core.agent import Agent, Transition
+from cea_ros.core.spaces import SpaceSpec
+from msgs_py import codecs
+from msgs_py.codecs import Action, Observation, Reward, StepId
+from msgs_py.errors import REJECT_KINDS, ContractError
+from msgs_py.params import declare_config
+from msgs_py.topics import HOT_QOS, SPEC_QOS, STATS_QOS, Topics
+from msgs_py.spec import EnvSpec
+
+AgentFactory = Callable[[SpaceSpec, int], Agent]
+"""(space, seed) -> agent. The node calls it once, when the spec arrives."""
+
+STAND_IN_ALGOS = ("random",)
+"""Agents available without the learning core: the random stand-in (tests, foundation)."""
+
+PAIRING_WINDOW = 64
+"""How many recent steps the node keeps while it waits for the other half of a transition."""
+
+
+@dataclass(frozen=True)
+class AgentNodeConfig:
+    """Parameters of the agent node (each is a ROS parameter of the same name)."""
+
+    ns: str = ""
+    """Namespace of the entity's topics (the bridge's namespace); required."""
+    algo: str = "random"
+    """Which agent to build from the spec (``random`` is the stand-in)."""
+    seed: int = 0
+    """Seed of the agent's RNGs."""
+    explore: bool = True
+    """Act with exploration (training); False for evaluation / deployment."""
+    learn: bool = True
+    """Record transitions and run the agent's updates."""
+    learn_from_fallback: bool = True
+    """Learn from steps where the bridge applied its fallback (the executed action is used)."""
+    stats_period_s: float = 1.0
+    """Period of the stats topic (wall clock)."""
+
+    def __post_init__(self) -> None:
+        if not self.ns:
+            raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
+        if not self.stats_period_s > 0:
+            raise ValueError(f"stats_period_s must be > 0, got {self.stats_period_s}")
+
+
+def space_from_spec(spec: EnvSpec) -> SpaceSpec:
+    """The core's space description of a contract spec."""
+    return SpaceSpec(
+        obs_size=spec.obs_size,
+        action_kind=spec.action_kind,
+        action_n=spec.action_n,
+        action_low=spec.action_low,
+        action_high=spec.action_high,
+        action_determined=spec.action_determined,
+        obs_labels=spec.obs_labels,
+    )
+
+
+def default_agent_factory(algo: str) -> AgentFactory:
+    """Factory for ``algo``: the random stand-in, or an algorithm of the learning core."""
+    if algo == "random":
+        from cea_ros.core.random_agent import RandomAgent
+
+        return lambda space, seed: RandomAgent(space, seed)
+    try:
+        from cea_ros.core.factory import ALGOS, build_agent
+    except ImportError:
+        raise ValueError(f"algo {algo!r} is not available; valid: {', '.join(STAND_IN_ALGOS)}") from None
+    if algo not in ALGOS:
+        raise ValueError(f"algo {algo!r} is not valid; choose one of: {', '.join(STAND_IN_ALGOS + tuple(ALGOS))}")
+    return lambda space, seed: build_agent(algo, space, seed)
+
+
+class AgentNode(Node):
+    """Holds the policy; subscribes to spec, observation and reward; publishes actions."""
+
+    def __init__(
+        self,
+        agent_factory: AgentFactory | None = None,
+        config: dict[str, Any] | None = None,
+        **node_kwargs: Any,
+    ) -> None:
+        super().__init__("agent", **node_kwargs)
+        self.cfg = declare_config(self, AgentNodeConfig, config)
+        self._factory = agent_factory or default_agent_factory(self.cfg.algo)
+        self.topics = Topics.of(self.cfg.ns)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.spec: EnvSpec | None = None
+        self.agent: Agent | None = None
+
+        self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
+        self.create_subscription(Float64MultiArray, self.topics.observation, self._on_observation, HOT_QOS)
+        self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, HOT_QOS)
+        self._act_pub = self.create_publisher(Float64MultiArray, self.topics.action, HOT_QOS)
+        self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
+        self.create_timer(self.cfg.stats_period_s, self.publish_stats, clock=self._steady)
+
+        self.actions_sent = 0
+        self.answers_resent = 0
+        self.transitions = 0
+        self.skipped_fallback = 0
+        self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
+        self.drops_no_spec = 0
+        self.spec_mismatch = 0
+        self.last_losses: dict[str, float] = {}
+        self._latest: StepId | None = None  # newest observation seen
+        self._answer: tuple[StepId, Float64MultiArray] | None = None
+        self._obs: dict[StepId, np.ndarray] = {}
+        self._rewards: dict[StepId, Reward] = {}
+        self._latency_ms: deque[float] = deque(maxlen=1000)
+        self._created_at = time.monotonic()
+        self.get_logger().info(f"agent ({self.cfg.algo}) waiting for {self.topics.spec}")
+
+    # ------------------------------------------------------------ callbacks
+
+    def _on_spec(self, msg: String) -> None:
+        try:
+            spec = codecs.decode_spec(msg)
+        except ContractError as exc:
+            self._drop(exc.kind, f"spec: {exc.reason}")
+            return
+        if self.spec is not None:
+            if spec != self.spec:
+                self.spec_mismatch += 1
+                self.get_logger().error(
+                    f"a different spec arrived on {self.topics.spec} ({spec.env}, obs {spec.obs_size}) "
+                    f"while the agent is built for ({self.spec.env}, obs {self.spec.obs_size}); ignored"
+                )
+            return
+        self.spec = spec
+        self.agent = self._factory(space_from_spec(spec), self.cfg.seed)
+        self.get_logger().info(
+            f"spec received: env {spec.env}, obs {spec.obs_size}, action {spec.action_kind}; agent ready"
+        )
+
+    def _on_observation(self, msg: Float64MultiArray) -> None:
+        t0 = time.perf_counter()
+        if self.spec is None or self.agent is None:
+            self.drops_no_spec += 1
+            self.get_logger().warning(f"observation before the spec: waiting for {self.topics.spec}",
+                                      throttle_duration_sec=2.0)
+            return
+        try:
+            obs = codecs.decode_observation(msg, self.spec)
+        except ContractError as exc:
+            self._drop(exc.kind, f"observation: {exc.reason}")
+            return
+        if self._answer is not None and obs.id == self._answer[0]:
+            self.answers_resent += 1  # the bridge re-sent: our action may have been lost
+            self._act_pub.publish(self._answer[1])
+            return
+        if self._latest is not None and obs.id <= self._latest:
+            self._drop("stale" if obs.id < self._latest else "duplicate",
+                       f"observation {obs.id} is not newer than {self._latest}")
+            return
+        self._latest = obs.id
+        if self.cfg.learn:
+            self._obs[obs.id] = obs.values
+        if not obs.final:
+            values = self.agent.act(obs.values, explore=self.cfg.explore)
+            out = codecs.encode_action(Action(obs.episode, obs.step, np.asarray(values, dtype=np.float64)))
+            self._act_pub.publish(out)
+            self._answer = (obs.id, out)
+            self.actions_sent += 1
+            self._latency_ms.append((time.perf_counter() - t0) * 1e3)
+        if self.cfg.learn:
+            self._pair(StepId(obs.episode, obs.step - 1))
+
+    def _on_reward(self, msg: Float64MultiArray) -> None:
+        if self.spec is None:
+            self.drops_no_spec += 1
+            return
+        try:
+            rew = codecs.decode_reward(msg, self.spec)
+        except ContractError as exc:
+            self._drop(exc.kind, f"reward: {exc.reason}")
+            return
+        if not self.cfg.learn:
+            return
+        if rew.id in self._rewards or (self._latest is not None and rew.id.episode < self._latest.episode - 1):
+            self._drop("duplicate" if rew.id in self._rewards else "stale", f"reward {rew.id} already handled")
+            return
+        self._rewards[rew.id] = rew
+        self._pair(rew.id)
+
+    # ------------------------------------------------------------ learning
+
+    def _pair(self, sid: StepId) -> None:
+        """Complete the transition of step ``sid`` when its three parts are here."""
+        nxt = StepId(sid.episode, sid.step + 1)
+        if sid.step < 0 or sid not in self._obs or sid not in self._rewards or nxt not in self._obs:
+            return
+        rew = self._rewards[sid]
+        obs = self._obs.pop(sid)
+        self._rewards[sid] = rew  # kept (a marker) so that a re-sent copy is recognised
+        if rew.fallback and not self.cfg.learn_from_fallback:
+            self.skipped_fallback += 1
+        else:
+            assert self.agent is not None
+            self.agent.observe(Transition(obs, rew.action, rew.reward, self._obs[nxt], rew.terminated, rew.truncated))
+            self.transitions += 1
+            losses = self.agent.update()
+            if losses:
+                self.last_losses = losses
+        if rew.done:
+            self._obs.pop(nxt, None)
+        self._forget_before(sid)
+
+    def _forget_before(self, sid: StepId) -> None:
+        def old(i: StepId) -> bool:
+            return i.episode < sid.episode or i.step < sid.step - PAIRING_WINDOW
+        for d in (self._obs, self._rewards):
+            for k in [k for k in d if old(k)]:
+                del d[k]
+
+    # ------------------------------------------------------------ stats
+
+    def _drop(self, kind: str, reason: str) -> None:
+        self.drops[kind] += 1
+        self.get_logger().warning(f"dropped ({kind}): {reason}", throttle_duration_sec=1.0)
+
+    def latency_ms(self, q: float) -> float:
+        """Quantile ``q`` of the recent observation -> action latencies (ms); NaN if none."""
+        return float(np.quantile(np.asarray(self._latency_ms), q)) if self._latency_ms else float("nan")
+
+    def stats(self) -> dict[str, float | int | str]:
+        """Current counters (the content of the stats topic)."""
+        if self.spec is None:
+            state = f"waiting for {self.topics.spec} ({time.monotonic() - self._created_at:.0f} s)"
+        else:
+            state = "running"
+        d: dict[str, float | int | str] = {
+            "state": state,
+            "algo": self.cfg.algo,
+            "actions": self.actions_sent,
+            "answers_resent": self.answers_resent,
+            "transitions": self.transitions,
+            "skipped_fallback": self.skipped_fallback,
+            "dropped_no_spec": self.drops_no_spec,
+            "spec_mismatch": self.spec_mismatch,
+            "act_latency_ms_p50": round(self.latency_ms(0.5), 4),
+            "act_latency_ms_p99": round(self.latency_ms(0.99), 4),
+        }
+        d.update({f"dropped_{k}": v for k, v in self.drops.items()})
+        d.update({f"loss_{k}": v for k, v in self.last_losses.items()})
+        return d
+
+    def publish_stats(self) -> None:
+        """Publish the stats topic now."""
+        msg = codecs.encode_stats("agent", self.stats(), self.get_clock().now().to_msg(),
+                                  level=0 if self.spec is not None else 1)
+        self._stats_pub.publish(msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run an agent node alone: ``cea-agent --ros-args -p ns:=fake``."""
+    import sys
+
+    rclpy.init(args=sys.argv if args is None else args)  # Jazzy: not a context manager
+    try:
+        try:
+            node = AgentNode()
+        except ValueError as exc:
+            print(f"cea-agent: {exc}", file=sys.stderr)
+            return 2
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+        try:
+            ex.spin()
+        finally:
+            ex.shutdown()
+            node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

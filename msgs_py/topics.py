@@ -1,0 +1,98 @@
+"""Topic names per namespace and the QoS of each topic: the one place they are defined."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+HOT_DEPTH = 100
+"""History depth of the lockstep topics: deep enough that nothing in flight is dropped."""
+
+SPEC_QOS = QoSProfile(
+    depth=1,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+"""Latched: a late joiner receives the current spec."""
+
+HOT_QOS = QoSProfile(
+    depth=HOT_DEPTH,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""observation / reward / action."""
+
+STATS_QOS = QoSProfile(
+    depth=10,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""Diagnostics at about 1 Hz."""
+
+CLOCK_QOS = QoSProfile(
+    depth=10,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""/clock; compatible with rclpy's BEST_EFFORT /clock subscription (use_sim_time)."""
+
+CLOCK_TOPIC = "/clock"
+
+
+def normalize_ns(ns: str) -> str:
+    """``"tl1"``, ``"/tl1"``, ``"/tl1/"`` -> ``"/tl1"``; rejects empty and malformed names."""
+    name = ns.strip().strip("/")
+    if not name or not all(part and (part[0].isalpha() or part[0] == "_") and
+                           all(c.isalnum() or c == "_" for c in part) for part in name.split("/")):
+        raise ValueError(
+            f"namespace {ns!r} is not a valid ROS name: use letters, digits and '_' "
+            "(each part starting with a letter or '_'), parts separated by '/'"
+        )
+    return "/" + name
+
+
+@dataclass(frozen=True)
+class Topics:
+    """The topics of one controlled entity ``/<ns>``."""
+
+    ns: str
+
+    @staticmethod
+    def of(ns: str) -> "Topics":
+        """Topics for a namespace (normalised)."""
+        return Topics(normalize_ns(ns))
+
+    @property
+    def spec(self) -> str:
+        """std_msgs/String (JSON env spec), latched."""
+        return f"{self.ns}/spec"
+
+    @property
+    def observation(self) -> str:
+        """std_msgs/Float64MultiArray, bridge -> agent."""
+        return f"{self.ns}/observation"
+
+    @property
+    def reward(self) -> str:
+        """std_msgs/Float64MultiArray, bridge -> agent, trainer."""
+        return f"{self.ns}/reward"
+
+    @property
+    def action(self) -> str:
+        """std_msgs/Float64MultiArray, agent -> bridge."""
+        return f"{self.ns}/action"
+
+    @property
+    def stats(self) -> str:
+        """diagnostic_msgs/DiagnosticArray, every node, about 1 Hz."""
+        return f"{self.ns}/stats"
+
+    @property
+    def agent_state(self) -> str:
+        """std_msgs/UInt8MultiArray, agent -> trainer (serialised agent state)."""
+        return f"{self.ns}/agent/state"

@@ -1,0 +1,356 @@
+"""Start the bridge, agent and trainer nodes and run them for N decisions.
+
+    python scripts/run_stack.py --env fake --steps 500 --run-dir runs/demo [--processes]
+
+Default: one process, one executor. ``--processes``: each node in its own OS process, talking
+over DDS. Writes ``RUN_DIR/metrics.csv`` and ``RUN_DIR/summary.json``; Ctrl-C / SIGTERM stop
+cleanly and still write them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+if __package__ in (None, ""):  # run as a file: make the project importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions  # noqa: E402
+
+DEFAULT_STEPS = 2000
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """What one stack run does."""
+
+    env: str = "fake"
+    """Simulator (one of ENV_NAMES)."""
+    steps: int = DEFAULT_STEPS
+    """Decisions to run (0 = until --episodes or interrupted)."""
+    episodes: int = 0
+    """Stop after this many episodes (0 = no limit)."""
+    seed: int = 0
+    """Seed of the bridge (episode k: seed + k) and of the agent."""
+    run_dir: str = ""
+    """Where metrics.csv and summary.json go; empty = runs/<env>-<time>."""
+    ns: str = ""
+    """Namespace of the entity; empty = the env's default."""
+    algo: str = "random"
+    """Agent algorithm (``random`` is the stand-in)."""
+    mode: str = "lockstep"
+    """Bridge mode: lockstep or live."""
+    processes: bool = False
+    """Each node in its own OS process."""
+    backend: dict[str, Any] = field(default_factory=dict)
+    """BackendOptions overrides (episode_steps, ...)."""
+
+    def __post_init__(self) -> None:
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"env {self.env!r} is not valid; choose one of: {', '.join(ENV_NAMES)}")
+        if self.steps < 0 or self.episodes < 0:
+            raise ValueError("steps and episodes must be >= 0 (0 = no limit)")
+        if self.steps == 0 and self.episodes == 0:
+            raise ValueError("give --steps N or --episodes N (both 0 would never stop)")
+        BackendOptions(**self.backend)  # validates the names and values
+
+    @property
+    def namespace(self) -> str:
+        """Effective namespace."""
+        return self.ns or DEFAULT_NS.get(self.env, self.env)
+
+    def resolved_run_dir(self) -> Path:
+        """The run directory (a timestamped default when none was given)."""
+        return Path(self.run_dir) if self.run_dir else Path("runs") / f"{self.env}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+class Progress:
+    """A one-line progress bar on stderr (a line per 10 % when stderr is not a terminal)."""
+
+    def __init__(self, total: int, enabled: bool = True) -> None:
+        self.total = total
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+        self._last = 0.0
+        self._decile = -1
+
+    def update(self, steps: int, episodes: int, last_return: float | None, extra: str = "") -> None:
+        """Redraw at most 5 times a second."""
+        if not self.enabled:
+            return
+        frac = min(steps / self.total, 1.0) if self.total else 0.0
+        ret = "-" if last_return is None else f"{last_return:.2f}"
+        text = f"{steps}/{self.total or '?'} steps  {episodes} episodes  last return {ret}{extra}"
+        if self.tty:
+            now = time.monotonic()
+            if now - self._last < 0.2 and steps < self.total:
+                return
+            self._last = now
+            bar = "#" * int(frac * 30)
+            sys.stderr.write(f"\r[{bar:<30}] {text}   ")
+            sys.stderr.flush()
+        elif int(frac * 10) > self._decile:
+            self._decile = int(frac * 10)
+            print(text, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        """End the bar's line."""
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
+
+
+def _bridge_config(cfg: StackConfig) -> dict[str, Any]:
+    return {"env": cfg.env, "ns": cfg.namespace, "seed": cfg.seed, "mode": cfg.mode,
+            "max_steps": cfg.steps, "max_episodes": cfg.episodes}
+
+
+def run_in_process(
+    cfg: StackConfig,
+    agent_factory: Callable[..., Any] | None = None,
+    progress: bool = True,
+    ros_args: Sequence[str] = (),
+) -> dict[str, Any]:
+    """Run the three nodes in one process and executor; returns the summary (also in summary.json).
+
+    ``agent_factory(space, seed) -> Agent`` replaces the algorithm named by ``cfg.algo``
+    (baselines and tests use it). The summary's ``episodes_rows`` lists every finished episode.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from cea_ros.nodes.agent_node import AgentNode
+    from cea_ros.nodes.trainer_node import TrainerNode
+    from sim_bridge.node import BridgeNode
+
+    run_dir = cfg.resolved_run_dir()
+    sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, True)]
+    interrupted = ""
+    bar = Progress(cfg.steps, progress)
+    rclpy.init(args=["run_stack", "--ros-args", *ros_args] if ros_args else None)  # Jazzy: no `with`
+    try:
+        trainer = TrainerNode({"ns": cfg.namespace, "run_dir": str(run_dir)}, parameter_overrides=sim_time)
+        agent = AgentNode(agent_factory, {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed},
+                          parameter_overrides=sim_time)
+        bridge = BridgeNode(config=_bridge_config(cfg), backend_options=cfg.backend)
+        ex = SingleThreadedExecutor()
+        for n in (trainer, agent, bridge):
+            ex.add_node(n)
+        try:
+            while not bridge.finished:
+                ex.spin_once(timeout_sec=0.05)
+                bar.update(bridge.total_steps, bridge.episodes,
+                           trainer.returns[-1] if trainer.returns else None)
+            deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
+            while trainer.steps < bridge.total_steps and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.02)
+        except KeyboardInterrupt:
+            interrupted = "SIGINT"
+        except ExternalShutdownException:
+            interrupted = "SIGTERM"
+        finally:
+            bar.close()
+            summary = trainer.finalize({
+                "interrupted": interrupted,
+                "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                "bridge": bridge.stats(), "agent": agent.stats(), "episodes_rows": trainer.rows,
+            })
+            ex.shutdown()
+            for n in (bridge, agent, trainer):
+                n.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    return summary
+
+
+def _ros_params(d: dict[str, Any]) -> list[str]:
+    out: list[str] = []
+    for k, v in d.items():
+        val = str(v).lower() if isinstance(v, bool) else (json.dumps(v) if isinstance(v, str) else str(v))
+        out += ["-p", f"{k}:={val}"]
+    return out
+
+
+def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[str] = ()) -> dict[str, Any]:
+    """Run each node in its own OS process (DDS between them); returns the summary."""
+    run_dir = cfg.resolved_run_dir()
+    py = [sys.executable, "-m"]
+    common = ["-p", "use_sim_time:=true"]
+    cmds = {
+        "trainer": py + ["cea_ros.nodes.trainer_node", "--ros-args", *common,
+                         *_ros_params({"ns": cfg.namespace, "run_dir": str(run_dir)}), *ros_args],
+        "agent": py + ["cea_ros.nodes.agent_node", "--ros-args", *common,
+                       *_ros_params({"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed}), *ros_args],
+        "bridge": py + ["sim_bridge.node", "--ros-args",
+                        *_ros_params({**_bridge_config(cfg), **cfg.backend}), *ros_args],
+    }
+    root = str(Path(__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    interrupted = ""
+
+    def forward(signum: int, _frame: Any) -> None:
+        nonlocal interrupted
+        interrupted = signal.Signals(signum).name
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    bar = Progress(cfg.steps, progress)
+    try:
+        for name in ("trainer", "agent", "bridge"):
+            procs[name] = subprocess.Popen(cmds[name], env=env, start_new_session=True)
+        monitor = _Monitor(cfg.namespace)
+        while procs["bridge"].poll() is None and not interrupted:
+            monitor.poll(0.2)
+            bar.update(monitor.steps, monitor.episodes, monitor.last_return)
+            for name in ("agent", "trainer"):
+                if procs[name].poll() is not None and not interrupted:
+                    raise RuntimeError(f"the {name} process exited with code {procs[name].returncode}")
+        bar.update(monitor.steps, monitor.episodes, monitor.last_return)
+        monitor.close()
+    finally:
+        bar.close()
+        for name in ("agent", "trainer", "bridge"):
+            p = procs.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for s, h in old.items():
+            signal.signal(s, h)
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {"run_dir": str(run_dir)}
+    summary["interrupted"] = interrupted
+    summary["exit_codes"] = {n: p.returncode for n, p in procs.items()}
+    return summary
+
+
+class _Monitor:
+    """Follows the reward topic from run_stack's own process to draw the progress bar."""
+
+    def __init__(self, ns: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import Float64MultiArray
+
+        from msgs_py.topics import HOT_QOS, Topics
+
+        self._ctx = Context()
+        rclpy.init(context=self._ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self._node = rclpy.create_node("run_stack_monitor", context=self._ctx)
+        self._node.create_subscription(Float64MultiArray, Topics.of(ns).reward, self._on_reward, HOT_QOS)
+        self._ex = SingleThreadedExecutor(context=self._ctx)
+        self._ex.add_node(self._node)
+        self.steps = 0
+        self.episodes = 0
+        self.last_return: float | None = None
+        self._ret = 0.0
+
+    def _on_reward(self, msg: Any) -> None:
+        # Header only (see msgs_py.codecs): reward at 2, terminated/truncated at 3/4.
+        d = msg.data
+        if len(d) < 5:
+            return
+        self.steps += 1
+        self._ret += d[2]
+        if d[3] or d[4]:
+            self.episodes += 1
+            self.last_return, self._ret = self._ret, 0.0
+
+    def poll(self, seconds: float) -> None:
+        """Spin for about ``seconds``."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self._ex.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        """Leave the graph."""
+        self._ex.shutdown()
+        self._node.destroy_node()
+        self._ctx.try_shutdown()
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit code 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of run_stack."""
+    p = _OneLineParser(prog="run_stack.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--env", default="fake", choices=ENV_NAMES, help="simulator (default: fake)")
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help=f"decisions to run (default {DEFAULT_STEPS})")
+    p.add_argument("--episodes", type=int, default=0, help="stop after N episodes (0 = no limit)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--run-dir", default="", help="output folder (default runs/<env>-<time>)")
+    p.add_argument("--ns", default="", help="entity namespace (default: the env's own)")
+    p.add_argument("--algo", default="random", help="agent algorithm (random: the stand-in)")
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "live"))
+    p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
+    p.add_argument("--processes", action="store_true", help="each node in its own OS process")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; exit code 0 on success, 2 on bad arguments, 130/143 when interrupted."""
+    from rclpy.utilities import remove_ros_args
+
+    raw = list(sys.argv[1:] if argv is None else argv)
+    ros_args: list[str] = []
+    if "--ros-args" in raw:
+        i = raw.index("--ros-args")
+        ros_args = raw[i + 1:]
+        raw = remove_ros_args(["run_stack", *raw])[1:]
+    args = build_parser().parse_args(raw)
+    try:
+        cfg = StackConfig(
+            env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.run_dir,
+            ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes,
+            backend={"episode_steps": args.episode_steps} if args.episode_steps else {},
+        )
+        if not cfg.processes:
+            from cea_ros.nodes.agent_node import default_agent_factory
+
+            default_agent_factory(cfg.algo)  # a bad --algo fails here, before any node starts
+    except ValueError as exc:
+        print(f"run_stack.py: error: {exc}", file=sys.stderr)
+        return 2
+    if cfg.run_dir == "":
+        cfg = dataclasses.replace(cfg, run_dir=str(cfg.resolved_run_dir()))
+    runner = run_processes if cfg.processes else run_in_process
+    summary = runner(cfg, progress=not args.no_progress, ros_args=ros_args)
+    mean = summary.get("mean_return")
+    mean_s = "-" if mean is None else f"{mean:.3f}"
+    state = f" (interrupted by {summary['interrupted']})" if summary.get("interrupted") else ""
+    print(f"run_stack: {summary.get('steps', 0)} steps, {summary.get('episodes', 0)} episodes, "
+          f"mean return {mean_s}{state}; run directory: {cfg.run_dir}")
+    if summary.get("interrupted"):
+        return 130 if summary["interrupted"] == "SIGINT" else 143
+    bad = {n: c for n, c in summary.get("exit_codes", {}).items() if c not in (0, None)}
+    if bad:
+        print(f"run_stack: node processes failed: {bad}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

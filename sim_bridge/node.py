@@ -1,0 +1,350 @@
+"""The bridge node: owns one simulator and speaks the topic contract for its entity.
+
+Lockstep (training): publish reward + observation for step t, wait for the action answering
+step t, then step. Re-send after ``resend_after_s``; after ``fallback_after_s`` apply the
+backend's fallback action and mark the step as fallback. Live: decisions happen on a deadline
+whether or not the agent answered (``realtime``: at the decision period in wall-clock time).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.utilities import remove_ros_args
+from std_msgs.msg import Float64MultiArray, String
+from diagnostic_msgs.msg import DiagnosticArray
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from msgs_py import codecs
+from msgs_py.codecs import Observation, Reward, StepId
+from msgs_py.errors import REJECT_KINDS, ContractError
+from msgs_py.params import declare_config
+from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, SPEC_QOS, STATS_QOS, Topics
+from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, SimBackend, make_backend
+from sim_bridge.backends.base import BackendError, StepResult
+
+MODES = ("lockstep", "live")
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """Parameters of the bridge node (each is a ROS parameter of the same name)."""
+
+    env: str = "fake"
+    """Simulator to own; one of sim_bridge.backends.ENV_NAMES."""
+    ns: str = ""
+    """Namespace of the entity's topics; empty = the env's default (DEFAULT_NS)."""
+    seed: int = 0
+    """Episode k is reset with seed + k."""
+    mode: str = "lockstep"
+    """``lockstep`` (wait for each action) or ``live`` (decide on a deadline)."""
+    max_steps: int = 0
+    """Stop after this many decisions (0 = run until shut down)."""
+    max_episodes: int = 0
+    """Stop after this many finished episodes (0 = no limit)."""
+    resend_after_s: float = 0.5
+    """Lockstep: re-send reward + observation when no action came for this long (wall clock)."""
+    fallback_after_s: float = 2.0
+    """Lockstep: apply the fallback action when no action came for this long (wall clock)."""
+    live_deadline_s: float = 0.05
+    """Live without realtime: wall seconds to wait for the action of a decision."""
+    realtime: bool = False
+    """Live: one decision per decision period of wall-clock time."""
+    wait_for_agent_s: float = 10.0
+    """Wait this long for an agent to subscribe before the first episode starts."""
+    clip_actions: bool = False
+    """Clip out-of-bounds box actions (counted) instead of rejecting them."""
+    stats_period_s: float = 1.0
+    """Period of the stats topic (wall clock)."""
+
+    def __post_init__(self) -> None:
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"env {self.env!r} is not valid; choose one of: {', '.join(ENV_NAMES)}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode {self.mode!r} is not valid; choose one of: {', '.join(MODES)}")
+        for name in ("max_steps", "max_episodes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0 = no limit), got {getattr(self, name)}")
+        for name in ("resend_after_s", "fallback_after_s", "live_deadline_s", "stats_period_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
+        if self.wait_for_agent_s < 0:
+            raise ValueError(f"wait_for_agent_s must be >= 0, got {self.wait_for_agent_s}")
+        if self.fallback_after_s < self.resend_after_s:
+            raise ValueError(
+                f"fallback_after_s ({self.fallback_after_s}) must be >= resend_after_s ({self.resend_after_s})"
+            )
+
+    @property
+    def namespace(self) -> str:
+        """The effective namespace."""
+        return self.ns or DEFAULT_NS.get(self.env, self.env)
+
+
+class BridgeNode(Node):
+    """Owns the simulator; nothing else steps it."""
+
+    def __init__(
+        self,
+        backend: SimBackend | None = None,
+        config: dict[str, Any] | None = None,
+        backend_options: dict[str, Any] | None = None,
+        **node_kwargs: Any,
+    ) -> None:
+        super().__init__("bridge", **node_kwargs)
+        self.cfg = declare_config(self, BridgeConfig, config)
+        opts = declare_config(self, BackendOptions, backend_options)
+        self.backend = backend if backend is not None else make_backend(self.cfg.env, opts)
+        self.spec = self.backend.spec
+        self.topics = Topics.of(self.cfg.namespace)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+
+        self._spec_pub = self.create_publisher(String, self.topics.spec, SPEC_QOS)
+        self._obs_pub = self.create_publisher(Float64MultiArray, self.topics.observation, HOT_QOS)
+        self._rew_pub = self.create_publisher(Float64MultiArray, self.topics.reward, HOT_QOS)
+        self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
+        self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
+        self.create_subscription(Float64MultiArray, self.topics.action, self._on_action, HOT_QOS)
+
+        # Counters (public, read by scripts and tests).
+        self.total_steps = 0
+        self.episodes = 0
+        self.resends = 0
+        self.timeouts = 0
+        self.fallbacks = 0
+        self.clipped = 0
+        self.sim_faults = 0
+        self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
+        self.finished = False
+        self.started = False
+
+        self._episode = -1
+        self._expected: StepId | None = None  # the step whose action we wait for
+        self._previous: StepId | None = None  # the last step applied
+        self._obs_msg: Float64MultiArray | None = None
+        self._rew_msg: Float64MultiArray | None = None
+        self._last_obs = np.zeros(self.spec.obs_size)
+        self._asked_at = 0.0
+        self._sent_at = 0.0
+        self._pending_live: codecs.Action | None = None
+        self._clock_s = 0.0
+        self._created_at = time.monotonic()
+
+        self._spec_pub.publish(codecs.encode_spec(self.spec))
+        self._publish_clock()
+        tick = min(self.cfg.resend_after_s, self.cfg.live_deadline_s, 0.05) / 2
+        if self.cfg.mode == "live" and self.cfg.realtime:
+            tick = self.spec.decision_period_s
+        self._watchdog = self.create_timer(tick, self._on_tick, clock=self._steady)
+        self.create_timer(self.cfg.stats_period_s, self.publish_stats, clock=self._steady)
+        self.get_logger().info(
+            f"bridge for env {self.cfg.env!r} on {self.topics.ns} ({self.cfg.mode}); "
+            f"obs {self.spec.obs_size}, action {self.spec.action_kind} "
+            f"{self.spec.action_n or list(zip(self.spec.action_low, self.spec.action_high))}"
+        )
+
+    # ------------------------------------------------------------ episode flow
+
+    def _now(self) -> float:
+        return time.monotonic()
+
+    def _agent_present(self) -> bool:
+        return self._obs_pub.get_subscription_count() > 0 and self.count_publishers(self.topics.action) > 0
+
+    def _begin_episode(self) -> None:
+        for attempt in range(3):
+            try:
+                first = self.backend.reset(self.cfg.seed + self.episodes)
+                break
+            except BackendError as exc:
+                self.sim_faults += 1
+                self.get_logger().error(f"simulator reset failed (attempt {attempt + 1}/3): {exc}")
+        else:
+            self.get_logger().error("simulator could not be reset three times; the bridge stops")
+            self.finished = True
+            return
+        self._episode += 1
+        self._last_obs = np.asarray(first, dtype=np.float64)
+        self._ask(Observation(self._episode, 0, self.backend.sim_time(), False, self._last_obs))
+
+    def _ask(self, obs: Observation) -> None:
+        self._obs_msg = codecs.encode_observation(obs)
+        self._expected = obs.id
+        self._pending_live = None
+        self._asked_at = self._sent_at = self._now()
+        self._obs_pub.publish(self._obs_msg)
+
+    def _apply(self, action: np.ndarray, fallback: bool) -> None:
+        assert self._expected is not None
+        sid = self._expected
+        self._expected = None
+        info = ""
+        try:
+            res = self.backend.step(action)
+        except BackendError as exc:
+            self.sim_faults += 1
+            info = str(exc)
+            self.get_logger().error(f"simulator fault at {sid}: {exc}; episode ends as truncated, restarting")
+            res = StepResult(self._last_obs, 0.0, False, True, {}, info=info)
+        self.total_steps += 1
+        self.fallbacks += int(fallback)
+        self._previous = sid
+        self._clock_s += self.spec.decision_period_s
+        self._last_obs = np.asarray(res.observation, dtype=np.float64)
+        if res.info and not info:
+            self.get_logger().warning(f"episode {sid.episode} truncated: {res.info}")
+        done = res.terminated or res.truncated
+        rew = Reward(
+            sid.episode, sid.step, float(res.reward), bool(res.terminated), bool(res.truncated),
+            fallback, self.backend.sim_time(), np.asarray(action, dtype=np.float64), dict(res.metrics),
+        )
+        self._rew_msg = codecs.encode_reward(rew, self.spec)
+        self._rew_pub.publish(self._rew_msg)
+        self._publish_clock()
+        nxt = Observation(sid.episode, sid.step + 1, self.backend.sim_time(), done, self._last_obs)
+        if done:
+            self.episodes += 1
+            self._obs_pub.publish(codecs.encode_observation(nxt))
+        limit = (self.cfg.max_steps and self.total_steps >= self.cfg.max_steps) or (
+            self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes
+        )
+        if limit:
+            self.finished = True
+            self.publish_stats()
+            self.get_logger().info(f"done: {self.total_steps} steps, {self.episodes} episodes")
+            return
+        if done:
+            self._begin_episode()
+        else:
+            self._ask(nxt)
+
+    def _publish_clock(self) -> None:
+        self._clock_pub.publish(codecs.encode_clock(self._clock_s))
+
+    # ------------------------------------------------------------ callbacks
+
+    def _on_action(self, msg: Float64MultiArray) -> None:
+        if self.finished or self._expected is None:
+            self._drop("stale" if self._previous is not None else "ahead", "no action is awaited now")
+            return
+        try:
+            act = codecs.decode_action(msg, self.spec, self._expected, self._previous, clip=self.cfg.clip_actions)
+        except ContractError as exc:
+            self._drop(exc.kind, exc.reason)
+            return
+        self.clipped += int(act.clipped)
+        if self.cfg.mode == "live" and self.cfg.realtime:
+            self._pending_live = act  # applied at the decision tick; the newest wins
+            return
+        self._apply(act.values, fallback=False)
+
+    def _on_tick(self) -> None:
+        if self.finished:
+            return
+        if not self.started:
+            waited = self._now() - self._created_at
+            if self._agent_present() or waited >= self.cfg.wait_for_agent_s:
+                if not self._agent_present():
+                    self.get_logger().warning(
+                        f"no agent on {self.topics.action} after {waited:.1f} s; starting anyway"
+                    )
+                self.started = True
+                self._begin_episode()
+            return
+        if self._expected is None:
+            return
+        now = self._now()
+        if self.cfg.mode == "live":
+            if self.cfg.realtime:
+                act = self._pending_live
+                self._apply(act.values if act else self.backend.fallback_action(), fallback=act is None)
+            elif now - self._asked_at >= self.cfg.live_deadline_s:
+                self.timeouts += 1
+                self._apply(self.backend.fallback_action(), fallback=True)
+            return
+        if now - self._asked_at >= self.cfg.fallback_after_s:
+            self.get_logger().warning(
+                f"no action for {self._expected} after {self.cfg.fallback_after_s} s; applying the fallback"
+            )
+            self._apply(self.backend.fallback_action(), fallback=True)
+        elif now - self._sent_at >= self.cfg.resend_after_s:
+            self.timeouts += 1
+            self.resends += 1
+            self._sent_at = now
+            if self._rew_msg is not None:  # receivers drop the copy if the first one arrived
+                self._rew_pub.publish(self._rew_msg)
+            assert self._obs_msg is not None
+            self._obs_pub.publish(self._obs_msg)
+
+    def _drop(self, kind: str, reason: str) -> None:
+        self.drops[kind] += 1
+        self.get_logger().warning(f"dropped action ({kind}): {reason}", throttle_duration_sec=1.0)
+
+    def stats(self) -> dict[str, float | int | str]:
+        """Current counters (the content of the stats topic)."""
+        d: dict[str, float | int | str] = {
+            "state": "finished" if self.finished else ("running" if self.started else "waiting_for_agent"),
+            "steps": self.total_steps,
+            "episodes": self.episodes,
+            "resends": self.resends,
+            "timeouts": self.timeouts,
+            "fallbacks": self.fallbacks,
+            "clipped": self.clipped,
+            "sim_faults": self.sim_faults,
+        }
+        d.update({f"dropped_{k}": v for k, v in self.drops.items()})
+        return d
+
+    def publish_stats(self) -> None:
+        """Publish the stats topic now."""
+        self._stats_pub.publish(codecs.encode_stats("bridge", self.stats(), self.get_clock().now().to_msg()))
+
+    def destroy_node(self) -> None:
+        """Close the simulator, then the node."""
+        try:
+            self.backend.close()
+        finally:
+            super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``. Exits when finished."""
+    import sys
+
+    argv = sys.argv if args is None else args
+    remove_ros_args(argv)  # no non-ROS flags of our own; parameters come as -p
+    rclpy.init(args=argv)  # Jazzy's init() is not a context manager (Kilted's is)
+    try:
+        try:
+            node = BridgeNode()
+        except ValueError as exc:
+            print(f"cea-bridge: {exc}", file=sys.stderr)
+            return 2
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+        try:
+            while rclpy.ok() and not node.finished:
+                ex.spin_once(timeout_sec=0.1)
+            # Let the last reliable messages reach their readers before leaving the graph.
+            deadline = time.monotonic() + 1.0
+            while rclpy.ok() and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
+        finally:
+            ex.shutdown()
+            node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
