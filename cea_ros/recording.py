@@ -27,6 +27,8 @@ class EpisodeAccumulator:
     ret: float = 0.0
     fallbacks: int = 0
     metric_sums: dict[str, float] = field(default_factory=dict)
+    partial: bool = False
+    """The first steps of the episode were not seen (the recorder joined late)."""
 
     def add(self, reward: float, fallback: bool, metrics: dict[str, float]) -> None:
         """Account one step."""

@@ -7,7 +7,12 @@ from dataclasses import dataclass
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 HOT_DEPTH = 100
-"""History depth of the lockstep topics: deep enough that nothing in flight is dropped."""
+"""History depth of observation / action: lockstep keeps at most a few in flight."""
+
+REWARD_DEPTH = 10_000
+"""History depth of the reward topic. The trainer may fall behind the bridge for a moment (a CPU
+spike); with RELIABLE + KEEP_LAST a sample overwritten in the writer's or reader's history is lost
+for good (measured: 157 of 4000 rewards lost with depth 100 under load). 10k samples ~ 1 MB."""
 
 SPEC_QOS = QoSProfile(
     depth=1,
@@ -23,7 +28,15 @@ HOT_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
-"""observation / reward / action."""
+"""observation / action."""
+
+REWARD_QOS = QoSProfile(
+    depth=REWARD_DEPTH,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""reward: deep, so that no episode is lost when a reader lags."""
 
 STATS_QOS = QoSProfile(
     depth=10,

@@ -110,7 +110,7 @@ class Progress:
 
 def _bridge_config(cfg: StackConfig) -> dict[str, Any]:
     return {"env": cfg.env, "ns": cfg.namespace, "seed": cfg.seed, "mode": cfg.mode,
-            "max_steps": cfg.steps, "max_episodes": cfg.episodes}
+            "max_steps": cfg.steps, "max_episodes": cfg.episodes, "min_reward_readers": 2}
 
 
 def run_in_process(
@@ -125,8 +125,9 @@ def run_in_process(
     (baselines and tests use it). The summary's ``episodes_rows`` lists every finished episode.
     """
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
 
     from cea_ros.nodes.agent_node import AgentNode
     from cea_ros.nodes.trainer_node import TrainerNode
@@ -136,7 +137,12 @@ def run_in_process(
     sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, True)]
     interrupted = ""
     bar = Progress(cfg.steps, progress)
-    rclpy.init(args=["run_stack", "--ros-args", *ros_args] if ros_args else None)  # Jazzy: no `with`
+    # Our own signal handling: the loop stops between two callbacks (rclpy's handler would shut
+    # the context down under a running callback, whose next publish then raises).
+    stop: list[str] = []
+    old = {s: signal.signal(s, lambda n, _f: stop.append(signal.Signals(n).name)) for s in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=["run_stack", "--ros-args", *ros_args] if ros_args else None,
+               signal_handler_options=SignalHandlerOptions.NO)  # Jazzy: init() is no context manager
     try:
         trainer = TrainerNode({"ns": cfg.namespace, "run_dir": str(run_dir)}, parameter_overrides=sim_time)
         agent = AgentNode(agent_factory, {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed},
@@ -146,18 +152,15 @@ def run_in_process(
         for n in (trainer, agent, bridge):
             ex.add_node(n)
         try:
-            while not bridge.finished:
+            while not bridge.finished and not stop:
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(bridge.total_steps, bridge.episodes,
                            trainer.returns[-1] if trainer.returns else None)
             deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
             while trainer.steps < bridge.total_steps and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
-        except KeyboardInterrupt:
-            interrupted = "SIGINT"
-        except ExternalShutdownException:
-            interrupted = "SIGTERM"
         finally:
+            interrupted = stop[0] if stop else ""
             bar.close()
             summary = trainer.finalize({
                 "interrupted": interrupted,
@@ -169,6 +172,8 @@ def run_in_process(
                 n.destroy_node()
     finally:
         rclpy.try_shutdown()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     return summary
 
 
@@ -237,41 +242,47 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {"run_dir": str(run_dir)}
     summary["interrupted"] = interrupted
     summary["exit_codes"] = {n: p.returncode for n, p in procs.items()}
+    summary["config"] = {**dataclasses.asdict(cfg), "run_dir": str(run_dir)}
+    if summary_path.exists():
+        from cea_ros.recording import write_json_atomic
+
+        write_json_atomic(summary_path, summary)
     return summary
 
 
 class _Monitor:
-    """Follows the reward topic from run_stack's own process to draw the progress bar."""
+    """Follows the bridge's stats topic from run_stack's own process to draw the progress bar.
+
+    It does not read the reward topic, so that it never counts as one of the readers the bridge
+    waits for before it starts.
+    """
 
     def __init__(self, ns: str) -> None:
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
-        from std_msgs.msg import Float64MultiArray
 
-        from msgs_py.topics import HOT_QOS, Topics
+        from msgs_py.topics import STATS_QOS, Topics
 
         self._ctx = Context()
         rclpy.init(context=self._ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         self._node = rclpy.create_node("run_stack_monitor", context=self._ctx)
-        self._node.create_subscription(Float64MultiArray, Topics.of(ns).reward, self._on_reward, HOT_QOS)
+        self._node.create_subscription(DiagnosticArray, Topics.of(ns).stats, self._on_stats, STATS_QOS)
         self._ex = SingleThreadedExecutor(context=self._ctx)
         self._ex.add_node(self._node)
         self.steps = 0
         self.episodes = 0
         self.last_return: float | None = None
-        self._ret = 0.0
 
-    def _on_reward(self, msg: Any) -> None:
-        # Header only (see msgs_py.codecs): reward at 2, terminated/truncated at 3/4.
-        d = msg.data
-        if len(d) < 5:
-            return
-        self.steps += 1
-        self._ret += d[2]
-        if d[3] or d[4]:
-            self.episodes += 1
-            self.last_return, self._ret = self._ret, 0.0
+    def _on_stats(self, msg: Any) -> None:
+        from msgs_py.codecs import decode_stats
+
+        bridge = decode_stats(msg).get("bridge")
+        if bridge:
+            self.steps = int(bridge["steps"])
+            self.episodes = int(bridge["episodes"])
+            self.last_return = float(bridge["last_return"]) if bridge.get("last_return") else None
 
     def poll(self, seconds: float) -> None:
         """Spin for about ``seconds``."""

@@ -26,7 +26,7 @@ from msgs_py import codecs
 from msgs_py.codecs import Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
-from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, SPEC_QOS, STATS_QOS, Topics
+from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, SimBackend, make_backend
 from sim_bridge.backends.base import BackendError, StepResult
 
@@ -58,7 +58,9 @@ class BridgeConfig:
     realtime: bool = False
     """Live: one decision per decision period of wall-clock time."""
     wait_for_agent_s: float = 10.0
-    """Wait this long for an agent to subscribe before the first episode starts."""
+    """Wait this long for an agent (and the reward readers) before the first episode starts."""
+    min_reward_readers: int = 1
+    """Readers of the reward topic to wait for (the agent; 2 with a trainer) before starting."""
     clip_actions: bool = False
     """Clip out-of-bounds box actions (counted) instead of rejecting them."""
     stats_period_s: float = 1.0
@@ -75,6 +77,8 @@ class BridgeConfig:
         for name in ("resend_after_s", "fallback_after_s", "live_deadline_s", "stats_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
+        if self.min_reward_readers < 0:
+            raise ValueError(f"min_reward_readers must be >= 0, got {self.min_reward_readers}")
         if self.wait_for_agent_s < 0:
             raise ValueError(f"wait_for_agent_s must be >= 0, got {self.wait_for_agent_s}")
         if self.fallback_after_s < self.resend_after_s:
@@ -108,7 +112,7 @@ class BridgeNode(Node):
 
         self._spec_pub = self.create_publisher(String, self.topics.spec, SPEC_QOS)
         self._obs_pub = self.create_publisher(Float64MultiArray, self.topics.observation, HOT_QOS)
-        self._rew_pub = self.create_publisher(Float64MultiArray, self.topics.reward, HOT_QOS)
+        self._rew_pub = self.create_publisher(Float64MultiArray, self.topics.reward, REWARD_QOS)
         self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
         self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
         self.create_subscription(Float64MultiArray, self.topics.action, self._on_action, HOT_QOS)
@@ -124,6 +128,8 @@ class BridgeNode(Node):
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.finished = False
         self.started = False
+        self.last_return: float | None = None
+        self._return = 0.0
 
         self._episode = -1
         self._expected: StepId | None = None  # the step whose action we wait for
@@ -156,7 +162,11 @@ class BridgeNode(Node):
         return time.monotonic()
 
     def _agent_present(self) -> bool:
-        return self._obs_pub.get_subscription_count() > 0 and self.count_publishers(self.topics.action) > 0
+        return (
+            self._obs_pub.get_subscription_count() > 0
+            and self.count_publishers(self.topics.action) > 0
+            and self._rew_pub.get_subscription_count() >= self.cfg.min_reward_readers
+        )
 
     def _begin_episode(self) -> None:
         for attempt in range(3):
@@ -209,8 +219,10 @@ class BridgeNode(Node):
         self._rew_pub.publish(self._rew_msg)
         self._publish_clock()
         nxt = Observation(sid.episode, sid.step + 1, self.backend.sim_time(), done, self._last_obs)
+        self._return += rew.reward
         if done:
             self.episodes += 1
+            self.last_return, self._return = self._return, 0.0
             self._obs_pub.publish(codecs.encode_observation(nxt))
         limit = (self.cfg.max_steps and self.total_steps >= self.cfg.max_steps) or (
             self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes
@@ -253,7 +265,8 @@ class BridgeNode(Node):
             if self._agent_present() or waited >= self.cfg.wait_for_agent_s:
                 if not self._agent_present():
                     self.get_logger().warning(
-                        f"no agent on {self.topics.action} after {waited:.1f} s; starting anyway"
+                        f"no agent on {self.topics.action} (or fewer than {self.cfg.min_reward_readers} "
+                        f"readers of {self.topics.reward}) after {waited:.1f} s; starting anyway"
                     )
                 self.started = True
                 self._begin_episode()
@@ -293,6 +306,7 @@ class BridgeNode(Node):
             "state": "finished" if self.finished else ("running" if self.started else "waiting_for_agent"),
             "steps": self.total_steps,
             "episodes": self.episodes,
+            "last_return": "" if self.last_return is None else round(self.last_return, 6),
             "resends": self.resends,
             "timeouts": self.timeouts,
             "fallbacks": self.fallbacks,

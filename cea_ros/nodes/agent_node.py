@@ -26,7 +26,7 @@ from msgs_py import codecs
 from msgs_py.codecs import Action, Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
-from msgs_py.topics import HOT_QOS, SPEC_QOS, STATS_QOS, Topics
+from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 from msgs_py.spec import EnvSpec
 
 AgentFactory = Callable[[SpaceSpec, int], Agent]
@@ -112,7 +112,7 @@ class AgentNode(Node):
 
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.observation, self._on_observation, HOT_QOS)
-        self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, HOT_QOS)
+        self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
         self._act_pub = self.create_publisher(Float64MultiArray, self.topics.action, HOT_QOS)
         self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
         self.create_timer(self.cfg.stats_period_s, self.publish_stats, clock=self._steady)

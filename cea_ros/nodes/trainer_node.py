@@ -24,7 +24,10 @@ from msgs_py.codecs import StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
 from msgs_py.spec import EnvSpec
-from msgs_py.topics import HOT_QOS, SPEC_QOS, STATS_QOS, Topics
+from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
+
+EARLY_LIMIT = 10_000
+"""Rewards kept while the spec has not arrived yet (beyond that they are dropped and counted)."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +57,7 @@ class TrainerNode(Node):
         self.spec: EnvSpec | None = None
         self.csv: MetricsCsv | None = None
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
-        self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, HOT_QOS)
+        self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
         self.create_subscription(DiagnosticArray, self.topics.stats, self._on_stats, STATS_QOS)
 
         self.steps = 0
@@ -64,12 +67,14 @@ class TrainerNode(Node):
         self.last_row: dict[str, Any] = {}
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.drops_no_spec = 0
+        self.partial_episodes = 0
         self.node_stats: dict[str, dict[str, str]] = {}
         self._acc: EpisodeAccumulator | None = None
         self._last: StepId | None = None
         self._started = time.monotonic()
         self._episode_started = self._started
         self._finalized = False
+        self._early: list[Float64MultiArray] = []  # rewards that came before the spec
 
     def _on_spec(self, msg: String) -> None:
         try:
@@ -82,13 +87,19 @@ class TrainerNode(Node):
             self.spec = spec
             self.csv = MetricsCsv(self.run_dir, spec.metric_names)
             self.get_logger().info(f"recording {spec.env} on {self.topics.ns} into {self.run_dir}")
+            early, self._early = self._early, []
+            for m in early:
+                self._on_reward(m)
 
     def _on_stats(self, msg: DiagnosticArray) -> None:
         self.node_stats.update(codecs.decode_stats(msg))
 
     def _on_reward(self, msg: Float64MultiArray) -> None:
         if self.spec is None or self.csv is None:
-            self.drops_no_spec += 1
+            if len(self._early) < EARLY_LIMIT:
+                self._early.append(msg)  # decoded once the (latched) spec arrives
+            else:
+                self.drops_no_spec += 1
             return
         try:
             rew = codecs.decode_reward(msg, self.spec)
@@ -100,13 +111,27 @@ class TrainerNode(Node):
             self.drops["duplicate" if rew.id == self._last else "stale"] += 1
             return
         if self._acc is None or self._acc.episode != rew.episode:
+            if self._acc is not None:
+                self._skip_partial(f"episode {self._acc.episode} ended without its final step")
             self._acc = EpisodeAccumulator(episode=rew.episode)
             self._episode_started = time.monotonic()
+            if rew.step != 0:
+                self._acc.partial = True
+                self.get_logger().warning(
+                    f"joined episode {rew.episode} at step {rew.step}: it is not recorded in metrics.csv")
         self._last = rew.id
         self.steps += 1
         self._acc.add(rew.reward, rew.fallback, rew.metrics)
         if rew.done:
-            self._write_episode(rew.metrics)
+            if self._acc.partial:
+                self._skip_partial(f"episode {rew.episode} was joined late")
+            else:
+                self._write_episode(rew.metrics)
+
+    def _skip_partial(self, why: str) -> None:
+        self.partial_episodes += 1
+        self.get_logger().warning(f"{why}; not recorded")
+        self._acc = None
 
     def _write_episode(self, last_metrics: dict[str, float]) -> None:
         assert self._acc is not None and self.csv is not None and self.spec is not None
@@ -136,6 +161,7 @@ class TrainerNode(Node):
             "steps": self.steps,
             "episodes": self.episodes,
             "partial_episode_steps": self._acc.length if self._acc else 0,
+            "partial_episodes_skipped": self.partial_episodes,
             "mean_return": sum(self.returns) / n if n else None,
             "last_return": self.returns[-1] if n else None,
             "last_episode": self.last_row,

@@ -1,0 +1,48 @@
+"""Test isolation and ROS helpers.
+
+Every test session gets its own ROS_DOMAIN_ID and loopback-only discovery, so parallel runs do
+not hear each other and no traffic leaves the machine. Node tests make their own Context.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import time
+from typing import Callable, Iterator
+
+import pytest
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+if os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] != "LOCALHOST":
+    raise RuntimeError("tests must run with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
+
+
+@pytest.fixture
+def ros_context() -> Iterator[object]:
+    """A fresh, initialised rclpy Context, shut down after the test."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        ctx.try_shutdown()
+
+
+def spin_until(executor: object, cond: Callable[[], bool], timeout: float = 10.0) -> bool:
+    """Spin ``executor`` until ``cond()`` is true or ``timeout`` seconds passed; returns cond()."""
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)  # type: ignore[attr-defined]
+    return cond()
+
+
+def spin_for(executor: object, seconds: float) -> None:
+    """Spin ``executor`` for about ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)  # type: ignore[attr-defined]

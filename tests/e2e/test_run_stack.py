@@ -1,0 +1,134 @@
+"""End-to-end runs of scripts/run_stack.py as a user starts it (separate OS processes)."""
+
+from __future__ import annotations
+
+import array
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = [sys.executable, str(ROOT / "scripts" / "run_stack.py")]
+
+
+def run(args: list[str], timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(SCRIPT + args, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+
+
+def read_rows(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_processes_mode_runs_and_matches_one_process(tmp_path: Path) -> None:
+    one, many = tmp_path / "one", tmp_path / "many"
+    r1 = run(["--env", "fake", "--steps", "200", "--seed", "4", "--run-dir", str(one), "--no-progress"])
+    assert r1.returncode == 0, r1.stderr[-2000:]
+    r2 = run(["--env", "fake", "--steps", "200", "--seed", "4", "--run-dir", str(many), "--processes",
+              "--no-progress"])
+    assert r2.returncode == 0, r2.stderr[-2000:]
+    assert f"run directory: {many}" in r2.stdout
+    rows1, rows2 = read_rows(one), read_rows(many)
+    assert len(rows1) == len(rows2) == 10
+    # Same seed, same episodes: the random stand-in and the fake env are seeded.
+    assert [r["return"] for r in rows1] == [r["return"] for r in rows2]
+    s = json.loads((many / "summary.json").read_text())
+    assert s["steps"] == 200 and s["episodes"] == 10 and s["exit_codes"] == {"trainer": 0, "agent": 0, "bridge": 0}
+
+
+def test_unknown_env_and_bad_flags_exit_2_with_one_line(tmp_path: Path) -> None:
+    r = run(["--env", "nosuch"])
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "'fake'" in r.stderr and "'pendulum'" in r.stderr
+    r = run(["--steps", "many"])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    r = run(["--env", "fake", "--algo", "nosuch", "--run-dir", str(tmp_path)])
+    assert r.returncode == 2 and "random" in r.stderr
+
+
+def _publish_garbage(ns: str, seconds: float) -> None:
+    """Act as a separate, hostile participant: a NaN observation and an action for a wrong step."""
+    import rclpy
+    from rclpy.context import Context
+    from std_msgs.msg import Float64MultiArray
+
+    from msgs_py.topics import HOT_QOS, Topics
+
+    t = Topics.of(ns)
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("intruder", context=ctx)
+    obs_pub = node.create_publisher(Float64MultiArray, t.observation, HOT_QOS)
+    act_pub = node.create_publisher(Float64MultiArray, t.action, HOT_QOS)
+    try:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            nan = Float64MultiArray()
+            nan.data = array.array("d", [0, 0, 0, 0, float("nan"), 0, 0, 0])
+            wrong = Float64MultiArray()
+            wrong.data = array.array("d", [999, 0, 1])
+            obs_pub.publish(nan)
+            act_pub.publish(wrong)
+            time.sleep(0.05)
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()
+
+
+def test_hostile_messages_move_drop_counters_and_the_run_finishes(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        SCRIPT + ["--env", "fake", "--steps", "4000", "--run-dir", str(run_dir), "--processes", "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+    )
+    try:
+        time.sleep(2.0)
+        _publish_garbage("fake", 3.0)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["steps"] == 4000
+    bridge, agent = s["node_stats"]["bridge"], s["node_stats"]["agent"]
+    assert int(bridge["dropped_ahead"]) > 0, bridge
+    assert int(agent["dropped_malformed"]) > 0, agent
+
+
+def test_sigterm_stops_cleanly_and_writes_metrics(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        SCRIPT + ["--env", "fake", "--steps", "10000000", "--run-dir", str(run_dir), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (run_dir / "metrics.csv").exists():
+            time.sleep(0.2)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err[-2000:]
+    assert "interrupted by SIGTERM" in out
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["interrupted"] == "SIGTERM" and s["episodes"] >= 1
+    assert len(read_rows(run_dir)) == s["episodes"]
+
+
+@pytest.mark.parametrize("env", ["cartpole", "pendulum"])
+def test_gym_envs_run_through_the_stack(tmp_path: Path, env: str) -> None:
+    r = run(["--env", env, "--steps", "300", "--run-dir", str(tmp_path), "--no-progress"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["steps"] == 300 and s["env"] == env and s["bridge"]["fallbacks"] == 0

@@ -1,0 +1,287 @@
+"""Real rclpy nodes in one executor, each test with its own Context: the lockstep protocol."""
+
+from __future__ import annotations
+
+import array
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
+
+from cea_ros.core.agent import Transition
+from cea_ros.core.spaces import SpaceSpec
+from cea_ros.nodes.agent_node import AgentNode
+from cea_ros.nodes.trainer_node import TrainerNode
+from msgs_py import codecs
+from msgs_py.codecs import Action
+from msgs_py.topics import HOT_QOS, REWARD_QOS, STATS_QOS, Topics
+from sim_bridge.backends.fake import FakeBackend
+from sim_bridge.node import BridgeNode
+from tests.conftest import spin_for, spin_until
+
+NS = "fake"
+T = Topics.of(NS)
+
+
+class GreedyL1Agent:
+    """Deterministic test agent: the action is argmin of the first 3 components; records everything."""
+
+    def __init__(self, space: SpaceSpec, seed: int) -> None:
+        self.space = space
+        self.seen: list[np.ndarray] = []
+        self.transitions: list[Transition] = []
+
+    @staticmethod
+    def policy(obs: np.ndarray) -> int:
+        return int(np.argmin(obs[:3]))
+
+    def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
+        self.seen.append(obs.copy())
+        return np.array([float(self.policy(obs))])
+
+    def observe(self, transition: Transition) -> None:
+        self.transitions.append(transition)
+
+    def update(self) -> dict[str, float]:
+        return {"calls": float(len(self.transitions))}
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+
+class Probe:
+    """A plain node standing in for any other ROS 2 participant: records and publishes raw messages."""
+
+    def __init__(self, ctx) -> None:
+        import rclpy
+
+        self.node = rclpy.create_node("probe", context=ctx)
+        self.obs: list[list[float]] = []
+        self.rewards: list[list[float]] = []
+        self.stats: dict[str, dict[str, str]] = {}
+        self.node.create_subscription(Float64MultiArray, T.observation, lambda m: self.obs.append(list(m.data)), HOT_QOS)
+        self.node.create_subscription(Float64MultiArray, T.reward, lambda m: self.rewards.append(list(m.data)), REWARD_QOS)
+        self.node.create_subscription(DiagnosticArray, T.stats, self._on_stats, STATS_QOS)
+        self.act_pub = self.node.create_publisher(Float64MultiArray, T.action, HOT_QOS)
+        self.obs_pub = self.node.create_publisher(Float64MultiArray, T.observation, HOT_QOS)
+
+    def _on_stats(self, msg: DiagnosticArray) -> None:
+        self.stats.update(codecs.decode_stats(msg))
+
+    def send_action(self, values: list[float]) -> None:
+        m = Float64MultiArray()
+        m.data = array.array("d", values)
+        self.act_pub.publish(m)
+
+
+def make_executor(ctx, *nodes) -> SingleThreadedExecutor:
+    ex = SingleThreadedExecutor(context=ctx)
+    for n in nodes:
+        ex.add_node(n)
+    return ex
+
+
+def teardown(ex, *nodes) -> None:
+    ex.shutdown()
+    for n in nodes:
+        n.destroy_node()
+
+
+def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path) -> None:
+    agents: list[GreedyL1Agent] = []
+
+    def factory(space: SpaceSpec, seed: int) -> GreedyL1Agent:
+        agents.append(GreedyL1Agent(space, seed))
+        return agents[-1]
+
+    bridge = BridgeNode(FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 60, "seed": 3, "min_reward_readers": 3},
+                        context=ros_context)
+    agent = AgentNode(factory, {"ns": NS}, context=ros_context)
+    trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
+    probe = Probe(ros_context)
+    ex = make_executor(ros_context, bridge, agent, trainer, probe.node)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 20)
+        assert spin_until(ex, lambda: trainer.episodes == 6, 5)
+        spin_for(ex, 0.2)
+    finally:
+        teardown(ex, bridge, agent, trainer, probe.node)
+    assert bridge.total_steps == 60 and bridge.episodes == 6
+    assert bridge.fallbacks == 0 and sum(bridge.drops.values()) == 0
+    # Pairing: the executed action of step (e, t) is the policy of observation (e, t).
+    obs_by_id = {(int(o[0]), int(o[1])): np.array(o[4:]) for o in probe.obs}
+    assert len(probe.rewards) == 60
+    for r in probe.rewards:
+        e, t, executed = int(r[0]), int(r[1]), r[7]
+        assert executed == GreedyL1Agent.policy(obs_by_id[(e, t)]), (e, t)
+    # Transitions reach the core with s, a, r, s' of the same step (the last may still be in flight).
+    tr = agents[0].transitions
+    assert len(tr) >= 59
+    for i, x in enumerate(tr[:10]):
+        np.testing.assert_array_equal(x.obs, obs_by_id[(0, i)])
+        np.testing.assert_array_equal(x.next_obs, obs_by_id[(0, i + 1)])
+        assert x.action[0] == GreedyL1Agent.policy(x.obs)
+    assert tr[9].truncated and not tr[8].truncated
+    # Every episode is recorded, with the deterministic returns of the fake env.
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert lines[0] == "episode,step,return,length,wall_s,fallbacks,l1" and len(lines) == 7
+    assert [r["length"] for r in trainer.rows] == [10] * 6
+    rewards_ep0 = [r[2] for r in probe.rewards if r[0] == 0]
+    assert trainer.rows[0]["return"] == pytest.approx(sum(rewards_ep0))
+
+
+def test_timeout_resends_then_falls_back(ros_context) -> None:
+    bridge = BridgeNode(
+        FakeBackend(episode_steps=5),
+        {"ns": NS, "wait_for_agent_s": 0.0, "resend_after_s": 0.1, "fallback_after_s": 0.45, "max_steps": 2},
+        context=ros_context,
+    )
+    probe = Probe(ros_context)
+    ex = make_executor(ros_context, bridge, probe.node)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 10)
+        spin_for(ex, 0.2)
+    finally:
+        teardown(ex, bridge, probe.node)
+    assert bridge.fallbacks == 2 and bridge.resends >= 4
+    first_step = [o for o in probe.obs if (o[0], o[1]) == (0, 0)]
+    assert len(first_step) >= 2  # the original and at least one re-send (late joiner may miss the first)
+    fallback_rewards = {(r[0], r[1]) for r in probe.rewards if r[5] == 1.0}
+    assert fallback_rewards == {(0, 0), (0, 1)}
+    assert all(r[7] == 0.0 for r in probe.rewards)  # the fake's fallback action, reported as executed
+
+
+def test_bad_actions_are_dropped_and_counted_and_the_run_goes_on(ros_context) -> None:
+    bridge = BridgeNode(FakeBackend(episode_steps=5),
+                        {"ns": NS, "wait_for_agent_s": 0.0, "resend_after_s": 5.0, "fallback_after_s": 30.0},
+                        context=ros_context)
+    probe = Probe(ros_context)
+    ex = make_executor(ros_context, bridge, probe.node)
+    try:
+        assert spin_until(ex, lambda: bridge.started and probe.act_pub.get_subscription_count() > 0, 10)
+        for bad in ([0, 0], [0, 0, float("nan")], [0, 0, 7], [0, 0, 1.5], [0, 3, 1], [1, 0, 1]):
+            probe.send_action(bad)
+        assert spin_until(ex, lambda: sum(bridge.drops.values()) == 6, 5)
+        assert bridge.total_steps == 0
+        probe.send_action([0, 0, 2])  # the valid answer for (0, 0)
+        assert spin_until(ex, lambda: bridge.total_steps == 1, 5)
+        probe.send_action([0, 0, 1])  # the same step again
+        probe.send_action([0, 2, 1])  # ahead of (0, 1)
+        assert spin_until(ex, lambda: bridge.drops["duplicate"] == 1 and bridge.drops["ahead"] == 3, 5)
+        probe.send_action([0, 1, 1])
+        assert spin_until(ex, lambda: bridge.total_steps == 2, 5)
+        bridge.publish_stats()
+        assert spin_until(ex, lambda: probe.stats.get("bridge", {}).get("steps") == "2", 5)
+    finally:
+        teardown(ex, bridge, probe.node)
+    assert bridge.drops["malformed"] == 4 and bridge.drops["duplicate"] == 1 and bridge.drops["ahead"] == 3
+    assert probe.stats["bridge"]["dropped_malformed"] == "4"
+    assert [r[7] for r in probe.rewards] == [2.0, 1.0]  # only the valid actions were executed
+
+
+def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(ros_context) -> None:
+    bridge = BridgeNode(FakeBackend(), {"ns": NS, "wait_for_agent_s": 60.0}, context=ros_context)  # spec only
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
+    probe = Probe(ros_context)
+    actions: list[list[float]] = []
+    probe.node.create_subscription(Float64MultiArray, T.action, lambda m: actions.append(list(m.data)), HOT_QOS)
+    ex = make_executor(ros_context, bridge, agent, probe.node)
+
+    def obs(values: list[float]) -> Float64MultiArray:
+        m = Float64MultiArray()
+        m.data = array.array("d", values)
+        return m
+
+    try:
+        assert spin_until(ex, lambda: agent.spec is not None and probe.obs_pub.get_subscription_count() > 0, 10)
+        probe.obs_pub.publish(obs([0, 0, 0, 0, float("nan"), 0, 0, 0]))   # NaN
+        probe.obs_pub.publish(obs([0, 0, 0, 0, 1, 2]))                     # wrong size
+        assert spin_until(ex, lambda: agent.drops["malformed"] == 2, 5)
+        probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4]))
+        assert spin_until(ex, lambda: len(actions) == 1, 5)
+        probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4]))               # a re-send of the same step
+        assert spin_until(ex, lambda: len(actions) == 2, 5)
+        probe.obs_pub.publish(obs([5, 2, 0, 0, 1, 2, 3, 4]))               # older than the newest
+        assert spin_until(ex, lambda: agent.drops["stale"] == 1, 5)
+    finally:
+        teardown(ex, bridge, agent, probe.node)
+    assert actions[0] == actions[1] and actions[0][:2] == [5, 3]
+    assert agent.answers_resent == 1 and agent.actions_sent == 1
+    assert agent.stats()["dropped_malformed"] == 2
+
+
+def test_simulator_fault_truncates_the_episode_and_the_run_continues(ros_context, tmp_path) -> None:
+    bridge = BridgeNode(FakeBackend(episode_steps=10, fail_at_step=4), {"ns": NS, "max_steps": 25, "min_reward_readers": 2},
+                        context=ros_context)
+    agent = AgentNode(None, {"ns": NS}, context=ros_context)
+    trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
+    ex = make_executor(ros_context, bridge, agent, trainer)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 20)
+        spin_until(ex, lambda: trainer.steps == 25, 3)
+    finally:
+        teardown(ex, bridge, agent, trainer)
+    assert bridge.sim_faults == 1 and bridge.total_steps == 25
+    assert [r["length"] for r in trainer.rows] == [4, 10, 10]  # the faulty episode ended at its 4th step
+
+
+def test_use_sim_time_follows_the_bridge_clock(ros_context) -> None:
+    bridge = BridgeNode(FakeBackend(episode_steps=50), {"ns": NS, "max_steps": 30}, context=ros_context)
+    agent = AgentNode(None, {"ns": NS}, context=ros_context,
+                      parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+    ex = make_executor(ros_context, bridge, agent)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 20)
+        assert spin_until(ex, lambda: agent.get_clock().now().nanoseconds == 30 * 10**9, 5)
+    finally:
+        teardown(ex, bridge, agent)
+
+
+def test_live_mode_without_agent_runs_on_fallbacks(ros_context) -> None:
+    bridge = BridgeNode(FakeBackend(), {"ns": NS, "mode": "live", "live_deadline_s": 0.01,
+                                        "wait_for_agent_s": 0.0, "max_steps": 15}, context=ros_context)
+    ex = make_executor(ros_context, bridge)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 10)
+    finally:
+        teardown(ex, bridge)
+    assert bridge.total_steps == 15 and bridge.fallbacks == 15 and bridge.timeouts == 15
+
+
+def test_clean_shutdown_closes_the_backend(ros_context) -> None:
+    closed: list[bool] = []
+
+    class Closing(FakeBackend):
+        def close(self) -> None:
+            closed.append(True)
+
+    bridge = BridgeNode(Closing(), {"ns": NS}, context=ros_context)
+    agent = AgentNode(None, {"ns": NS}, context=ros_context)
+    ex = make_executor(ros_context, bridge, agent)
+    spin_until(ex, lambda: bridge.total_steps > 5, 10)
+    teardown(ex, bridge, agent)
+    ros_context.try_shutdown()
+    assert closed == [True] and bridge.total_steps > 5
+
+
+@pytest.mark.parametrize("config, match", [
+    ({"env": "nosuch"}, "choose one of: fake"),
+    ({"mode": "turbo"}, "lockstep, live"),
+    ({"resend_after_s": 2.0, "fallback_after_s": 1.0}, "fallback_after_s"),
+])
+def test_bad_bridge_parameters_say_what_is_valid(ros_context, config, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        BridgeNode(FakeBackend(), config, context=ros_context)
+
+
+def test_agent_and_trainer_need_a_namespace(ros_context) -> None:
+    with pytest.raises(ValueError, match="ns is empty"):
+        AgentNode(None, {}, context=ros_context)
+    with pytest.raises(ValueError, match="ns is empty"):
+        TrainerNode({}, context=ros_context)
