@@ -5,6 +5,17 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 ENV ?= sumo
 ARGS ?=
+# ROS=wheels (default): rclpy + Fast DDS from PyPI wheels.
+# ROS=system: an apt-installed ROS 2 Jazzy (`source /opt/ros/jazzy/setup.bash` first); the venv
+# sees its rclpy through --system-site-packages and the ROS wheels are not installed.
+ROS ?= wheels
+ifeq ($(ROS),system)
+EXTRAS := test
+VENV_FLAGS := --system-site-packages
+else
+EXTRAS := ros,test
+VENV_FLAGS :=
+endif
 
 # Isolation: never let DDS traffic leave the machine; a random domain per invocation.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
@@ -13,15 +24,20 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c "import random; print(random.randin
 .PHONY: install run test bench clean
 
 $(VENV)/.installed: pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[ros,test]'
+	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
 	touch $@
 
 install: $(VENV)/.installed
 
 run: install
-	$(PY) scripts/run_stack.py --env $(ENV) $(ARGS)
+	@if $(PY) -c "import sys; from sim_bridge.backends import ENV_NAMES; sys.exit('$(ENV)' not in ENV_NAMES)"; then \
+		$(PY) scripts/run_stack.py --env $(ENV) $(ARGS); \
+	else \
+		echo "make run: env '$(ENV)' is not available in this build yet; running the fake env instead"; \
+		$(PY) scripts/run_stack.py --env fake $(ARGS); \
+	fi
 
 test: install
 	$(PY) -m pytest -q $(ARGS)
