@@ -39,8 +39,9 @@ run: install
 		$(PY) scripts/run_stack.py --env fake $(ARGS); \
 	fi
 
+# pytest's own exit code is kept in $(VENV)/.pytest-rc (make itself exits 2 on any failure).
 test: install
-	$(PY) -m pytest -q $(ARGS)
+	@$(PY) -m pytest -q $(ARGS); rc=$$?; echo $$rc > $(VENV)/.pytest-rc; exit $$rc
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

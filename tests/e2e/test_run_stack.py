@@ -53,54 +53,70 @@ def test_unknown_env_and_bad_flags_exit_2_with_one_line(tmp_path: Path) -> None:
     assert r.returncode == 2 and "random" in r.stderr
 
 
-def _publish_garbage(ns: str, seconds: float) -> None:
-    """Act as a separate, hostile participant: a NaN observation and an action for a wrong step."""
+def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[str, str]]:
+    """Act as a separate, hostile participant: publish a NaN observation and an action for a wrong
+    step until the stack's stats show both were dropped (or ``timeout``); returns the last stats."""
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64MultiArray
 
-    from msgs_py.topics import HOT_QOS, Topics
+    from msgs_py.codecs import decode_stats
+    from msgs_py.topics import HOT_QOS, STATS_QOS, Topics
 
     t = Topics.of(ns)
     ctx = Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("intruder", context=ctx)
+    stats: dict[str, dict[str, str]] = {}
+    node.create_subscription(DiagnosticArray, t.stats, lambda m: stats.update(decode_stats(m)), STATS_QOS)
     obs_pub = node.create_publisher(Float64MultiArray, t.observation, HOT_QOS)
     act_pub = node.create_publisher(Float64MultiArray, t.action, HOT_QOS)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+
+    def moved() -> bool:
+        return (int(stats.get("bridge", {}).get("dropped_ahead", 0)) > 0
+                and int(stats.get("agent", {}).get("dropped_malformed", 0)) > 0)
+
     try:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not moved():
             nan = Float64MultiArray()
             nan.data = array.array("d", [0, 0, 0, 0, float("nan"), 0, 0, 0])
             wrong = Float64MultiArray()
             wrong.data = array.array("d", [999, 0, 1])
             obs_pub.publish(nan)
             act_pub.publish(wrong)
-            time.sleep(0.05)
+            ex.spin_once(timeout_sec=0.05)
     finally:
+        ex.shutdown()
         node.destroy_node()
         ctx.try_shutdown()
+    return stats
 
 
 def test_hostile_messages_move_drop_counters_and_the_run_finishes(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
-        SCRIPT + ["--env", "fake", "--steps", "4000", "--run-dir", str(run_dir), "--processes", "--no-progress"],
+        SCRIPT + ["--env", "fake", "--steps", "10000", "--run-dir", str(run_dir), "--processes", "--no-progress"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
     )
     try:
-        time.sleep(2.0)
-        _publish_garbage("fake", 3.0)
-        out, err = proc.communicate(timeout=120)
+        seen = _publish_garbage_until_dropped("fake", timeout=30.0)
+        assert proc.poll() is None, "the run ended before the hostile messages were seen"
+        out, err = proc.communicate(timeout=180)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err[-2000:]
+    assert int(seen["bridge"]["dropped_ahead"]) > 0 and int(seen["agent"]["dropped_malformed"]) > 0, seen
     s = json.loads((run_dir / "summary.json").read_text())
-    assert s["steps"] == 4000
+    assert s["steps"] == 10000 and s["partial_episodes_skipped"] == 0
     bridge, agent = s["node_stats"]["bridge"], s["node_stats"]["agent"]
-    assert int(bridge["dropped_ahead"]) > 0, bridge
-    assert int(agent["dropped_malformed"]) > 0, agent
+    assert int(bridge["dropped_ahead"]) > 0 and int(agent["dropped_malformed"]) > 0
+    assert int(bridge["fallbacks"]) == 0  # the hostile traffic did not stall the real pairing
 
 
 def test_sigterm_stops_cleanly_and_writes_metrics(tmp_path: Path) -> None:
