@@ -338,17 +338,20 @@ def main(argv: list[str] | None = None) -> int:
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes,
             backend={"episode_steps": args.episode_steps} if args.episode_steps else {},
         )
-        if not cfg.processes:
-            from cea_ros.nodes.agent_node import default_agent_factory
+        from cea_ros.nodes.agent_node import default_agent_factory
 
-            default_agent_factory(cfg.algo)  # a bad --algo fails here, before any node starts
+        default_agent_factory(cfg.algo)  # a bad --algo fails here, before any node starts
     except ValueError as exc:
         print(f"run_stack.py: error: {exc}", file=sys.stderr)
         return 2
     if cfg.run_dir == "":
         cfg = dataclasses.replace(cfg, run_dir=str(cfg.resolved_run_dir()))
     runner = run_processes if cfg.processes else run_in_process
-    summary = runner(cfg, progress=not args.no_progress, ros_args=ros_args)
+    try:
+        summary = runner(cfg, progress=not args.no_progress, ros_args=ros_args)
+    except RuntimeError as exc:
+        print(f"run_stack.py: error: {exc}", file=sys.stderr)
+        return 1
     mean = summary.get("mean_return")
     mean_s = "-" if mean is None else f"{mean:.3f}"
     state = f" (interrupted by {summary['interrupted']})" if summary.get("interrupted") else ""

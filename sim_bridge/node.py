@@ -13,11 +13,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray, String
 from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -26,6 +23,7 @@ from msgs_py import codecs
 from msgs_py.codecs import Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
+from msgs_py.runtime import run_node_main
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, SimBackend, make_backend
 from sim_bridge.backends.base import BackendError, StepResult
@@ -329,35 +327,8 @@ class BridgeNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``. Exits when finished."""
-    import sys
-
-    argv = sys.argv if args is None else args
-    remove_ros_args(argv)  # no non-ROS flags of our own; parameters come as -p
-    rclpy.init(args=argv)  # Jazzy's init() is not a context manager (Kilted's is)
-    try:
-        try:
-            node = BridgeNode()
-        except ValueError as exc:
-            print(f"cea-bridge: {exc}", file=sys.stderr)
-            return 2
-        ex = SingleThreadedExecutor()
-        ex.add_node(node)
-        try:
-            while rclpy.ok() and not node.finished:
-                ex.spin_once(timeout_sec=0.1)
-            # Let the last reliable messages reach their readers before leaving the graph.
-            deadline = time.monotonic() + 1.0
-            while rclpy.ok() and time.monotonic() < deadline:
-                ex.spin_once(timeout_sec=0.05)
-        finally:
-            ex.shutdown()
-            node.destroy_node()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        rclpy.try_shutdown()
-    return 0
+    """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished."""
+    return run_node_main("cea-bridge", BridgeNode, args, finished=lambda n: n.finished)
 
 
 if __name__ == "__main__":

@@ -13,10 +13,8 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
@@ -26,6 +24,7 @@ from msgs_py import codecs
 from msgs_py.codecs import Action, Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
+from msgs_py.runtime import run_node_main
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 from msgs_py.spec import EnvSpec
 
@@ -276,27 +275,7 @@ class AgentNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run an agent node alone: ``cea-agent --ros-args -p ns:=fake``."""
-    import sys
-
-    rclpy.init(args=sys.argv if args is None else args)  # Jazzy: not a context manager
-    try:
-        try:
-            node = AgentNode()
-        except ValueError as exc:
-            print(f"cea-agent: {exc}", file=sys.stderr)
-            return 2
-        ex = SingleThreadedExecutor()
-        ex.add_node(node)
-        try:
-            ex.spin()
-        finally:
-            ex.shutdown()
-            node.destroy_node()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        rclpy.try_shutdown()
-    return 0
+    return run_node_main("cea-agent", AgentNode, args)
 
 
 if __name__ == "__main__":

@@ -12,9 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
@@ -23,6 +21,7 @@ from msgs_py import codecs
 from msgs_py.codecs import StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
+from msgs_py.runtime import run_node_main
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 
@@ -186,29 +185,7 @@ def main(args: list[str] | None = None) -> int:
 
     On SIGINT / SIGTERM it writes summary.json before exiting.
     """
-    import sys
-
-    node: TrainerNode | None = None
-    ex: SingleThreadedExecutor | None = None
-    rclpy.init(args=sys.argv if args is None else args)  # Jazzy: not a context manager
-    try:
-        try:
-            node = TrainerNode()
-        except ValueError as exc:
-            print(f"cea-trainer: {exc}", file=sys.stderr)
-            return 2
-        ex = SingleThreadedExecutor()
-        ex.add_node(node)
-        ex.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if ex is not None:
-            ex.shutdown()
-        if node is not None:
-            node.finalize()
-        rclpy.try_shutdown()
-    return 0
+    return run_node_main("cea-trainer", TrainerNode, args, on_exit=lambda n: n.finalize())
 
 
 if __name__ == "__main__":

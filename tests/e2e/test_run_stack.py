@@ -148,3 +148,15 @@ def test_gym_envs_run_through_the_stack(tmp_path: Path, env: str) -> None:
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["steps"] == 300 and s["env"] == env and s["bridge"]["fallbacks"] == 0
+
+
+@pytest.mark.parametrize("entry, args, needle", [
+    ("sim_bridge.node", ["-p", "env:=nosuch"], "choose one of: fake"),
+    ("cea_ros.nodes.agent_node", ["-p", "seed:=abc", "-p", "ns:=x"], "expecting type 'INTEGER'"),
+    ("cea_ros.nodes.trainer_node", [], "ns is empty"),
+    ("cea_ros.nodes.agent_node", ["-p", "ns:="], "bad ROS arguments"),
+])
+def test_node_entry_points_reject_bad_parameters_with_exit_2(entry: str, args: list[str], needle: str) -> None:
+    r = subprocess.run([sys.executable, "-m", entry, "--ros-args", *args], capture_output=True, text=True,
+                       timeout=60, env=os.environ.copy())
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
