@@ -186,7 +186,9 @@ def test_bad_actions_are_dropped_and_counted_and_the_run_goes_on(ros_context) ->
 
 
 def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(ros_context) -> None:
-    bridge = BridgeNode(FakeBackend(), {"ns": NS, "wait_for_agent_s": 60.0}, context=ros_context)  # spec only
+    # A bridge that never starts (it waits for 99 reward readers): it only publishes the spec.
+    bridge = BridgeNode(FakeBackend(), {"ns": NS, "wait_for_agent_s": 600.0, "min_reward_readers": 99},
+                        context=ros_context)
     agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     probe = Probe(ros_context)
     actions: list[list[float]] = []
