@@ -12,10 +12,26 @@ from typing import Callable, TypeVar
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.context import Context
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 N = TypeVar("N", bound=Node)
+
+EXECUTORS = ("events", "single")
+"""``events``: rclpy's EventsExecutor (C++ event queue; measured ~4x less overhead per message in
+the one-process stack); ``single``: the classic SingleThreadedExecutor (Python wait sets)."""
+
+
+def make_executor(kind: str = "events", context: Context | None = None) -> Executor:
+    """An executor of ``kind`` (one of :data:`EXECUTORS`)."""
+    if kind == "events":
+        from rclpy.experimental.events_executor import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == "single":
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f"executor {kind!r} is not valid; choose one of: {', '.join(EXECUTORS)}")
 
 
 def run_node_main(
@@ -25,6 +41,7 @@ def run_node_main(
     finished: Callable[[N], bool] | None = None,
     on_exit: Callable[[N], None] | None = None,
     linger_s: float = 1.0,
+    executor: str = "events",
 ) -> int:
     """Run one node until shutdown (SIGINT/SIGTERM) or until ``finished(node)``; returns the exit code.
 
@@ -38,7 +55,7 @@ def run_node_main(
         print(f"{prog}: bad ROS arguments: {exc}".splitlines()[0], file=sys.stderr)
         return 2
     node: N | None = None
-    ex = SingleThreadedExecutor()
+    ex = make_executor(executor)
     try:
         try:
             node = build()

@@ -140,6 +140,8 @@ class BridgeNode(Node):
         self._pending_live: codecs.Action | None = None
         self._clock_s = 0.0
         self._created_at = time.monotonic()
+        self._t_first = 0.0  # first episode started
+        self._t_last = 0.0  # last step applied
 
         self._spec_pub.publish(codecs.encode_spec(self.spec))
         self._publish_clock()
@@ -202,6 +204,7 @@ class BridgeNode(Node):
             self.get_logger().error(f"simulator fault at {sid}: {exc}; episode ends as truncated, restarting")
             res = StepResult(self._last_obs, 0.0, False, True, {}, info=info)
         self.total_steps += 1
+        self._t_last = self._now()
         self.fallbacks += int(fallback)
         self._previous = sid
         self._clock_s += self.spec.decision_period_s
@@ -267,6 +270,7 @@ class BridgeNode(Node):
                         f"readers of {self.topics.reward}) after {waited:.1f} s; starting anyway"
                     )
                 self.started = True
+                self._t_first = self._now()
                 self._begin_episode()
             return
         if self._expected is None:
@@ -310,6 +314,7 @@ class BridgeNode(Node):
             "fallbacks": self.fallbacks,
             "clipped": self.clipped,
             "sim_faults": self.sim_faults,
+            "run_s": round(max(self._t_last - self._t_first, 0.0), 6),
         }
         d.update({f"dropped_{k}": v for k, v in self.drops.items()})
         return d

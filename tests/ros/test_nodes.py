@@ -15,7 +15,7 @@ from cea_ros.core.agent import Transition
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.agent_node import AgentNode
 from cea_ros.nodes.trainer_node import TrainerNode
-from msgs_py import codecs
+from msgs_py import codecs, runtime
 from msgs_py.codecs import Action
 from msgs_py.topics import HOT_QOS, REWARD_QOS, STATS_QOS, Topics
 from sim_bridge.backends.fake import FakeBackend
@@ -80,8 +80,8 @@ class Probe:
         self.act_pub.publish(m)
 
 
-def make_executor(ctx, *nodes) -> SingleThreadedExecutor:
-    ex = SingleThreadedExecutor(context=ctx)
+def make_executor(ctx, *nodes, kind: str = "single"):
+    ex = SingleThreadedExecutor(context=ctx) if kind == "single" else runtime.make_executor(kind, context=ctx)
     for n in nodes:
         ex.add_node(n)
     return ex
@@ -93,7 +93,8 @@ def teardown(ex, *nodes) -> None:
         n.destroy_node()
 
 
-def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path) -> None:
+@pytest.mark.parametrize("executor", runtime.EXECUTORS)
+def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path, executor: str) -> None:
     agents: list[GreedyL1Agent] = []
 
     def factory(space: SpaceSpec, seed: int) -> GreedyL1Agent:
@@ -105,7 +106,7 @@ def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path)
     agent = AgentNode(factory, {"ns": NS}, context=ros_context)
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
     probe = Probe(ros_context)
-    ex = make_executor(ros_context, bridge, agent, trainer, probe.node)
+    ex = make_executor(ros_context, bridge, agent, trainer, probe.node, kind=executor)
     try:
         assert spin_until(ex, lambda: bridge.finished, 20)
         assert spin_until(ex, lambda: trainer.episodes == 6, 5)

@@ -1,0 +1,81 @@
+"""Benchmark: decisions per second of a backend in a plain loop vs through the ROS 2 bridge.
+
+    python scripts/bench_bridge.py --env sumo --steps 2000 --json
+
+Direct: the backend in a loop with the random stand-in choosing actions. Bridge: the same backend,
+seed and random agent through the lockstep stack in one process (bridge + agent + trainer nodes,
+one executor). Prints one JSON object per env: env, steps, direct_steps_per_s,
+bridge_steps_per_s, ratio (bridge / direct; 1.0 = no overhead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cea_ros.core.random_agent import RandomAgent  # noqa: E402
+from cea_ros.nodes.agent_node import space_from_spec  # noqa: E402
+from scripts.run_stack import StackConfig, run_in_process  # noqa: E402
+from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend  # noqa: E402
+
+
+def direct_steps_per_s(env: str, steps: int, seed: int, backend: dict[str, object]) -> float:
+    """Decisions per second of the backend in a loop (random actions), resets included."""
+    b = make_backend(env, BackendOptions(**backend))  # type: ignore[arg-type]
+    agent = RandomAgent(space_from_spec(b.spec), seed)
+    try:
+        obs = b.reset(seed)
+        episode = 0
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            res = b.step(agent.act(obs))
+            obs = res.observation
+            if res.terminated or res.truncated:
+                episode += 1
+                obs = b.reset(seed + episode)
+        return steps / (time.perf_counter() - t0)
+    finally:
+        b.close()
+
+
+def bridge_steps_per_s(env: str, steps: int, seed: int, backend: dict[str, object]) -> float:
+    """Decisions per second through the lockstep stack in one process (from the first to the last step)."""
+    with tempfile.TemporaryDirectory() as d:
+        cfg = StackConfig(env=env, steps=steps, seed=seed, run_dir=d, backend=backend)
+        summary = run_in_process(cfg, progress=False)
+    run_s = float(summary["bridge"]["run_s"])
+    return (steps - 1) / run_s  # run_s spans the first to the last applied step
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    p = argparse.ArgumentParser(prog="bench_bridge.py", description=__doc__.splitlines()[0] if __doc__ else "")
+    p.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: sumo, highway, pendulum")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=1, help="best of R runs of each (default 1)")
+    p.add_argument("--json", action="store_true", help="print JSON objects only")
+    args = p.parse_args(argv)
+    if args.steps < 10:
+        p.error("--steps must be >= 10")
+    for env in args.env or ["sumo", "highway", "pendulum"]:
+        if env not in ENV_NAMES:
+            print(f"bench_bridge.py: env {env!r} is not in this build", file=sys.stderr)
+            return 2
+        direct = max(direct_steps_per_s(env, args.steps, args.seed, {}) for _ in range(args.repeats))
+        bridge = max(bridge_steps_per_s(env, args.steps, args.seed, {}) for _ in range(args.repeats))
+        row = {"env": env, "steps": args.steps, "direct_steps_per_s": round(direct, 2),
+               "bridge_steps_per_s": round(bridge, 2), "ratio": round(bridge / direct, 4)}
+        print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
