@@ -12,7 +12,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 BASE_COLUMNS = ("episode", "step", "return", "length", "wall_s", "fallbacks")
 """The fixed first columns of metrics.csv; per-episode traffic/env metrics follow, by name."""
@@ -102,3 +102,100 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write bytes atomically: temporary file in the same folder, fsync, rename, fsync the folder.
+
+    A crash at any point leaves either the old file or the new one, never a torn one.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """One checkpoint on disk."""
+
+    path: Path
+    step: int
+
+
+class CheckpointStore:
+    """``run_dir/checkpoints/``: ``step-<N>.ckpt`` files (the last ``keep_last``), ``best.ckpt``,
+    and ``manifest.json`` (what each file is: step, episode, metric, config, versions).
+
+    Files are written atomically. :meth:`load_latest` returns the newest checkpoint that passes
+    the format's checks and names every newer one it had to skip, so a corrupt or truncated file
+    costs the work since the previous checkpoint, never the run.
+    """
+
+    def __init__(self, run_dir: Path, keep_last: int = 3) -> None:
+        if keep_last < 1:
+            raise ValueError(f"keep_last must be >= 1, got {keep_last}")
+        self.dir = Path(run_dir) / "checkpoints"
+        self.keep_last = keep_last
+        self.manifest_path = self.dir / "manifest.json"
+
+    def _manifest(self) -> dict[str, Any]:
+        try:
+            return json.loads(self.manifest_path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return {"checkpoints": {}, "best": None}
+
+    def list(self) -> list[CheckpointInfo]:
+        """Step checkpoints on disk, oldest first."""
+        out = []
+        for p in self.dir.glob("step-*.ckpt"):
+            try:
+                out.append(CheckpointInfo(p, int(p.stem.split("-", 1)[1])))
+            except ValueError:
+                continue
+        return sorted(out, key=lambda c: c.step)
+
+    def save(self, step: int, data: bytes, meta: dict[str, Any], metric: float | None = None,
+             higher_is_better: bool = True) -> Path:
+        """Write ``step-<step>.ckpt``; update best.ckpt when ``metric`` beats the best so far."""
+        path = self.dir / f"step-{step:09d}.ckpt"
+        write_bytes_atomic(path, data)
+        man = self._manifest()
+        man["checkpoints"][path.name] = {**meta, "step": step, "metric": metric}
+        best = man.get("best")
+        better = metric is not None and (
+            best is None or best.get("metric") is None
+            or (metric > best["metric"] if higher_is_better else metric < best["metric"])
+        )
+        if better:
+            write_bytes_atomic(self.dir / "best.ckpt", data)
+            man["best"] = {**meta, "step": step, "metric": metric, "from": path.name}
+        for old in self.list()[: -self.keep_last]:
+            old.path.unlink(missing_ok=True)
+            man["checkpoints"].pop(old.path.name, None)
+        write_json_atomic(self.manifest_path, man)
+        return path
+
+    def load_latest(self, check: Callable[[bytes], Any]) -> tuple[CheckpointInfo | None, Any, list[str]]:
+        """Newest checkpoint whose bytes ``check`` accepts: (info, check's result, skipped reasons)."""
+        skipped: list[str] = []
+        for info in reversed(self.list()):
+            try:
+                return info, check(info.path.read_bytes()), skipped
+            except (OSError, ValueError) as exc:
+                skipped.append(f"{info.path.name}: {exc}")
+        return None, None, skipped

@@ -1,0 +1,75 @@
+"""Checkpoint format (core) and the checkpoint store (files): atomic, keep last K, best, corruption."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cea_ros.core.checkpoint import MAGIC, CheckpointError, pack_state, unpack_state
+from cea_ros.recording import CheckpointStore, write_bytes_atomic
+
+
+def test_round_trip_keeps_tensors_arrays_and_rng_state() -> None:
+    rng = np.random.default_rng(5)
+    state = {"w": torch.arange(6.0).reshape(2, 3), "a": np.array([True, False]), "n": 3, "s": "x",
+             "rng": rng.bit_generator.state, "nested": [{"k": 1.5}, None]}
+    back = unpack_state(pack_state(state))
+    assert torch.equal(back["w"], state["w"]) and back["a"].tolist() == [True, False]
+    assert back["rng"] == state["rng"] and back["nested"] == [{"k": 1.5}, None] and back["n"] == 3
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda b: b[:-1], "truncated or corrupted"),
+    (lambda b: b[:20], "no b'CEACKPT1' header|truncated"),
+    (lambda b: b[:50] + bytes([b[50] ^ 1]) + b[51:], "truncated or corrupted"),
+    (lambda b: b"PK" + b[2:], "not a cea-ros checkpoint"),
+])
+def test_damaged_bytes_are_refused_with_the_reason(damage, match) -> None:
+    with pytest.raises(CheckpointError, match=match):
+        unpack_state(damage(pack_state({"w": torch.ones(100)})))
+
+
+def test_pickled_objects_are_not_loaded() -> None:
+    import hashlib
+    import pickle
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("true",))
+
+    payload = pickle.dumps({"x": Evil()})
+    data = MAGIC + hashlib.sha256(payload).digest() + payload
+    with pytest.raises(CheckpointError, match="could not be read safely"):
+        unpack_state(data)
+    with pytest.raises(TypeError, match="has type"):
+        pack_state({"obj": object()})
+
+
+def test_store_keeps_last_k_and_best_and_skips_a_corrupt_newest(tmp_path: Path) -> None:
+    store = CheckpointStore(tmp_path, keep_last=2)
+    for step, metric in [(100, 1.0), (200, 5.0), (300, 2.0)]:
+        store.save(step, pack_state({"step": step}), {"episode": step // 100}, metric=metric)
+    assert [c.step for c in store.list()] == [200, 300]
+    assert unpack_state((store.dir / "best.ckpt").read_bytes())["step"] == 200
+    newest = store.list()[-1].path
+    newest.write_bytes(newest.read_bytes()[:-10])  # a torn write the atomic rename would prevent
+    info, state, skipped = store.load_latest(unpack_state)
+    assert info is not None and info.step == 200 and state["step"] == 200
+    assert len(skipped) == 1 and "step-000000300.ckpt" in skipped[0] and "truncated" in skipped[0]
+
+
+def test_failed_write_leaves_the_previous_file(tmp_path: Path, monkeypatch) -> None:
+    target = tmp_path / "x.ckpt"
+    write_bytes_atomic(target, b"old")
+
+    def boom(fd: int) -> None:
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(os, "fsync", boom)
+    with pytest.raises(OSError, match="disk gone"):
+        write_bytes_atomic(target, b"new")
+    assert target.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["x.ckpt"]
