@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -54,6 +55,10 @@ class AgentNodeConfig:
     """Record transitions and run the agent's updates."""
     learn_from_fallback: bool = True
     """Learn from steps where the bridge applied its fallback (the executed action is used)."""
+    learn_in_background: bool = True
+    """Run observe + update on the node's learner thread (its own "callback group"), so the
+    bridge steps the simulator while the agent learns. Acting waits for the learning submitted
+    before it, so the order is fixed: act(t), then learn from transition t-1, then act(t+1)."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
 
@@ -130,6 +135,9 @@ class AgentNode(Node):
         self._rewards: dict[StepId, Reward] = {}
         self._latency_ms: deque[float] = deque(maxlen=1000)
         self._created_at = time.monotonic()
+        self._learner = ThreadPoolExecutor(1, thread_name_prefix="learner") if self.cfg.learn_in_background else None
+        self._learning: Future[None] | None = None
+        self.learn_errors = 0
         self.get_logger().info(f"agent ({self.cfg.algo}) waiting for {self.topics.spec}")
 
     # ------------------------------------------------------------ callbacks
@@ -178,6 +186,7 @@ class AgentNode(Node):
         if self.cfg.learn:
             self._obs[obs.id] = obs.values
         if not obs.final:
+            self.wait_for_learning()
             values = self.agent.act(obs.values, explore=self.cfg.explore)
             out = codecs.encode_action(Action(obs.episode, obs.step, np.asarray(values, dtype=np.float64)))
             self._act_pub.publish(out)
@@ -217,15 +226,42 @@ class AgentNode(Node):
         if rew.fallback and not self.cfg.learn_from_fallback:
             self.skipped_fallback += 1
         else:
-            assert self.agent is not None
-            self.agent.observe(Transition(obs, rew.action, rew.reward, self._obs[nxt], rew.terminated, rew.truncated))
+            tr = Transition(obs, rew.action, rew.reward, self._obs[nxt], rew.terminated, rew.truncated)
             self.transitions += 1
-            losses = self.agent.update()
-            if losses:
-                self.last_losses = losses
+            if self._learner is None:
+                self._learn(tr)
+            else:
+                self.wait_for_learning()
+                self._learning = self._learner.submit(self._learn, tr)
         if rew.done:
             self._obs.pop(nxt, None)
         self._forget_before(sid)
+
+    def _learn(self, tr: Transition) -> None:
+        """observe + update: on the learner thread, or inline without one."""
+        assert self.agent is not None
+        self.agent.observe(tr)
+        losses = self.agent.update()
+        if losses:
+            self.last_losses = losses
+
+    def wait_for_learning(self) -> None:
+        """Block until the learning submitted so far is done (errors are logged and counted)."""
+        fut, self._learning = self._learning, None
+        if fut is None:
+            return
+        try:
+            fut.result()
+        except Exception as exc:  # a learning failure must not take the acting path down
+            self.learn_errors += 1
+            self.get_logger().error(f"learning step failed: {exc!r}", throttle_duration_sec=5.0)
+
+    def destroy_node(self) -> None:
+        """Finish the learning in flight and stop the learner thread, then the node."""
+        self.wait_for_learning()
+        if self._learner is not None:
+            self._learner.shutdown(wait=True)
+        super().destroy_node()
 
     def _forget_before(self, sid: StepId) -> None:
         def old(i: StepId) -> bool:
@@ -257,6 +293,7 @@ class AgentNode(Node):
             "answers_resent": self.answers_resent,
             "transitions": self.transitions,
             "skipped_fallback": self.skipped_fallback,
+            "learn_errors": self.learn_errors,
             "dropped_no_spec": self.drops_no_spec,
             "spec_mismatch": self.spec_mismatch,
             "act_latency_ms_p50": round(self.latency_ms(0.5), 4),
