@@ -6,6 +6,7 @@ errors with exit code 2.
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from typing import Callable, TypeVar
@@ -15,6 +16,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 N = TypeVar("N", bound=Node)
 
@@ -34,28 +36,43 @@ def make_executor(kind: str = "events", context: Context | None = None) -> Execu
     raise ValueError(f"executor {kind!r} is not valid; choose one of: {', '.join(EXECUTORS)}")
 
 
+SpinUntil = Callable[[Callable[[], bool], float], bool]
+"""``spin_until(condition, timeout_s) -> condition()``: keeps the node working during shutdown."""
+
+
 def run_node_main(
     prog: str,
     build: Callable[[], N],
     args: list[str] | None = None,
     finished: Callable[[N], bool] | None = None,
-    on_exit: Callable[[N], None] | None = None,
+    on_exit: Callable[[N, SpinUntil], None] | None = None,
     linger_s: float = 1.0,
     executor: str = "events",
 ) -> int:
-    """Run one node until shutdown (SIGINT/SIGTERM) or until ``finished(node)``; returns the exit code.
+    """Run one node until SIGINT / SIGTERM or until ``finished(node)``; returns the exit code.
 
-    ``on_exit(node)`` runs whatever way the spin ended (the trainer writes its summary there).
-    After ``finished``, the node spins ``linger_s`` more so its last reliable messages get out.
+    Signals only set a flag (rclpy's own handlers would shut the context down under a running
+    callback), so ``on_exit(node, spin_until)`` still runs with a live context: the trainer asks
+    for a final checkpoint there, the bridge says it stopped. After ``finished``, the node spins
+    ``linger_s`` more so its last reliable messages get out.
     """
     argv = sys.argv if args is None else args
+    stop: list[int] = []
+    old = {sig: signal.signal(sig, lambda n, _f: stop.append(n)) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        rclpy.init(args=argv)  # Jazzy's init() is not a context manager (Kilted's is)
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)  # Jazzy: no `with`
     except Exception as exc:  # rcl's RCLError: malformed --ros-args
         print(f"{prog}: bad ROS arguments: {exc}".splitlines()[0], file=sys.stderr)
         return 2
     node: N | None = None
     ex = make_executor(executor)
+
+    def spin_until(cond: Callable[[], bool], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while rclpy.ok() and not cond() and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        return cond()
+
     try:
         try:
             node = build()
@@ -63,18 +80,19 @@ def run_node_main(
             print(f"{prog}: {exc}", file=sys.stderr)
             return 2
         ex.add_node(node)
-        while rclpy.ok() and not (finished and finished(node)):
+        while rclpy.ok() and not stop and not (finished and finished(node)):
             ex.spin_once(timeout_sec=0.1)
-        deadline = time.monotonic() + linger_s
-        while finished and rclpy.ok() and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
+        if finished and not stop:
+            spin_until(lambda: False, linger_s)
+        if on_exit is not None:
+            on_exit(node, spin_until)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         ex.shutdown()
         if node is not None:
-            if on_exit is not None:
-                on_exit(node)
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     return 0

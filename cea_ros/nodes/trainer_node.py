@@ -185,7 +185,7 @@ def main(args: list[str] | None = None) -> int:
 
     On SIGINT / SIGTERM it writes summary.json before exiting.
     """
-    return run_node_main("cea-trainer", TrainerNode, args, on_exit=lambda n: n.finalize())
+    return run_node_main("cea-trainer", TrainerNode, args, on_exit=lambda n, _spin: n.finalize())
 
 
 if __name__ == "__main__":
