@@ -16,10 +16,40 @@ class BackendOptions:
     """Decisions per episode; 0 keeps the env's own limit (fake: 20)."""
     fake_fail_at_step: int = 0
     """fake only: raise a simulator fault once at this step (tests)."""
+    net: str = ""
+    """sumo: network file (.net.xml, one traffic light); empty = the project's 4-arm intersection."""
+    route: str = ""
+    """sumo: route file(s) (.rou.xml, comma-separated); required with ``net``."""
+    begin: int = -1
+    """sumo: simulated second each episode starts at; -1 = default (1000 for the project's
+    intersection, 0 for a net given by path)."""
+    seconds: int = 0
+    """sumo: simulated seconds per episode, a multiple of 5; 0 = 2000 (or episode_steps x 5)."""
+    reward: str = "diff-waiting-time"
+    """sumo: reward, one of diff-waiting-time, queue, pressure, average-speed."""
+    use_libsumo: bool = True
+    """sumo: libsumo in the worker process (fast); False: a sumo subprocess over TraCI."""
+    controller_obs: bool = False
+    """sumo: append the classical controllers' features (ctl:*) to the observation; keep False
+    for learning agents."""
+    scenario_dir: str = ""
+    """sumo: cache folder of generated scenarios; empty = ~/.cache/cea-ros/scenarios
+    ($XDG_CACHE_HOME/cea-ros/scenarios)."""
+    scenario_seed: int = 0
+    """sumo: seed of the generated intersection's demand (the episode seed drives SUMO itself)."""
 
     def __post_init__(self) -> None:
         if self.episode_steps < 0:
             raise ValueError(f"episode_steps must be >= 0 (0 = the env's default), got {self.episode_steps}")
+        if bool(self.net) != bool(self.route):
+            raise ValueError("a SUMO scenario by path needs both net and route (--net F --route F)")
+        if self.begin < -1:
+            raise ValueError(f"begin must be >= 0 s (-1 = the scenario's default), got {self.begin}")
+        if self.seconds < 0 or self.seconds % 5:
+            raise ValueError(f"seconds must be a multiple of 5 s (0 = default 2000), got {self.seconds}")
+        rewards = ("diff-waiting-time", "queue", "pressure", "average-speed")
+        if self.reward not in rewards:
+            raise ValueError(f"reward {self.reward!r} is not one of {', '.join(rewards)}")
 
 
 def _fake(o: BackendOptions) -> SimBackend:
@@ -37,17 +67,39 @@ def _gym(name: str) -> Callable[[BackendOptions], SimBackend]:
     return make
 
 
+def _sumo(o: BackendOptions) -> SimBackend:
+    from sim_bridge.backends.sumo import SumoBackend, scenario_config
+
+    return SumoBackend(scenario_config(
+        net=o.net, route=o.route, begin=o.begin, seconds=o.seconds, episode_steps=o.episode_steps,
+        scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed,
+        reward=o.reward, use_libsumo=o.use_libsumo, controller_obs=o.controller_obs,
+    ))
+
+
+def _highway(o: BackendOptions) -> SimBackend:
+    from sim_bridge.backends.highway import HighwayBackend
+
+    return HighwayBackend(episode_steps=o.episode_steps)
+
+
 BACKENDS: dict[str, Callable[[BackendOptions], SimBackend]] = {
     "fake": _fake,
     "cartpole": _gym("cartpole"),
     "pendulum": _gym("pendulum"),
     "lunar": _gym("lunar"),
+    "sumo": _sumo,
+    "highway": _highway,
 }
 """Env name -> factory. The names are the valid values of ``--env``."""
 
 ENV_NAMES: tuple[str, ...] = tuple(BACKENDS)
 
-DEFAULT_NS: dict[str, str] = {"fake": "fake", "cartpole": "cartpole", "pendulum": "pendulum", "lunar": "lunar"}
+DEFAULT_NS: dict[str, str] = {
+    "fake": "fake", "cartpole": "cartpole", "pendulum": "pendulum", "lunar": "lunar",
+    "sumo": "center",  # the project's intersection; a net by path: its light's id, spec.extra["ts_id"]
+    "highway": "ego",
+}
 """Env name -> the namespace its entity gets when none is given (``/<ns>/observation`` ...)."""
 
 
