@@ -113,6 +113,7 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o644)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -199,3 +200,55 @@ class CheckpointStore:
             except (OSError, ValueError) as exc:
                 skipped.append(f"{info.path.name}: {exc}")
         return None, None, skipped
+
+
+def keep_rows_before(csv_path: Path, episode: int) -> int:
+    """Drop the rows of ``csv_path`` whose episode is >= ``episode`` (resume); returns rows dropped."""
+    path = Path(csv_path)
+    if not path.exists():
+        return 0
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return 0
+    header, body = rows[0], rows[1:]
+    keep = [r for r in body if r and int(r[0]) < episode]
+    if len(keep) == len(body):
+        return 0
+    import io
+
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(header)
+    w.writerows(keep)
+    write_bytes_atomic(path, out.getvalue().encode())
+    return len(body) - len(keep)
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages a checkpoint depends on (for its manifest)."""
+    from importlib import metadata
+
+    out = {}
+    for name in ("cea-ros", "torch", "numpy", "gymnasium", "sumo-rl", "highway-env", "ros-jazzy-rclpy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def resume_point(run_dir: Path, check: Callable[[bytes], dict[str, Any]]) -> tuple[CheckpointInfo, dict[str, Any], bytes, list[str]]:
+    """The newest usable checkpoint of a run: (info, its state, its bytes, skipped reasons).
+
+    ``check`` turns bytes into the state (the checkpoint format's ``unpack_state``). Raises
+    ValueError naming the folder (and what was skipped) when there is none.
+    """
+    store = CheckpointStore(run_dir)
+    info, result, skipped = store.load_latest(lambda b: (check(b), b))
+    if info is None:
+        raise ValueError(
+            f"no usable checkpoint in {store.dir}" + (f" (skipped: {'; '.join(skipped)})" if skipped else "")
+        )
+    state, data = result
+    return info, state, data, skipped

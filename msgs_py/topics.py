@@ -46,6 +46,14 @@ STATS_QOS = QoSProfile(
 )
 """Diagnostics at about 1 Hz."""
 
+STATE_QOS = QoSProfile(
+    depth=1,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+"""agent/state and agent/restore: the latest serialised agent, served to late joiners."""
+
 CLOCK_QOS = QoSProfile(
     depth=10,
     history=HistoryPolicy.KEEP_LAST,
@@ -107,5 +115,15 @@ class Topics:
 
     @property
     def agent_state(self) -> str:
-        """std_msgs/UInt8MultiArray, agent -> trainer (serialised agent state)."""
+        """std_msgs/UInt8MultiArray, agent -> trainer (serialised agent state, on request)."""
         return f"{self.ns}/agent/state"
+
+    @property
+    def agent_save(self) -> str:
+        """std_srvs/Trigger service of the agent: publish the state on agent/state now."""
+        return f"{self.ns}/agent/save"
+
+    @property
+    def agent_restore(self) -> str:
+        """std_msgs/UInt8MultiArray, trainer -> agent (a checkpoint to resume from), latched."""
+        return f"{self.ns}/agent/restore"

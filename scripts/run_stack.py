@@ -52,6 +52,10 @@ class StackConfig:
     """Bridge mode: lockstep or live."""
     processes: bool = False
     """Each node in its own OS process."""
+    resume: bool = False
+    """Continue the run in run_dir from its newest usable checkpoint."""
+    checkpoint_every: int = 0
+    """Checkpoint every N steps (0: only the final one)."""
     executor: str = "events"
     """rclpy executor: ``events`` (rclpy's EventsExecutor, C++: ~4x less overhead per message
     than ``single``, measured) or ``single`` (SingleThreadedExecutor)."""
@@ -66,6 +70,10 @@ class StackConfig:
         if self.steps == 0 and self.episodes == 0:
             raise ValueError("give --steps N or --episodes N (both 0 would never stop)")
         BackendOptions(**self.backend)  # validates the names and values
+        if self.resume and not self.run_dir:
+            raise ValueError("--resume needs the run directory to continue")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
         if self.executor not in EXECUTORS:
             raise ValueError(f"executor {self.executor!r} is not valid; choose one of: {', '.join(EXECUTORS)}")
 
@@ -114,9 +122,30 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def _bridge_config(cfg: StackConfig) -> dict[str, Any]:
+def _bridge_config(cfg: StackConfig, start_episode: int = 0) -> dict[str, Any]:
     return {"env": cfg.env, "ns": cfg.namespace, "seed": cfg.seed, "mode": cfg.mode,
-            "max_steps": cfg.steps, "max_episodes": cfg.episodes, "min_reward_readers": 2}
+            "max_steps": cfg.steps, "max_episodes": cfg.episodes, "min_reward_readers": 2,
+            "start_episode": start_episode}
+
+
+def _trainer_config(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
+    return {"ns": cfg.namespace, "run_dir": str(run_dir), "resume": cfg.resume,
+            "checkpoint_every": cfg.checkpoint_every}
+
+
+def _agent_config(cfg: StackConfig) -> dict[str, Any]:
+    return {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed, "wait_for_restore": cfg.resume}
+
+
+def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
+    """Where a resumed run's bridge starts (0 for a new run)."""
+    if not cfg.resume:
+        return 0
+    from cea_ros.core.checkpoint import unpack_state
+    from cea_ros.recording import resume_point
+
+    _, state, _, _ = resume_point(run_dir, unpack_state)
+    return int(state.get("trainer", {}).get("next_episode", 0))
 
 
 def run_in_process(
@@ -149,10 +178,9 @@ def run_in_process(
     rclpy.init(args=["run_stack", "--ros-args", *ros_args] if ros_args else None,
                signal_handler_options=SignalHandlerOptions.NO)  # Jazzy: init() is no context manager
     try:
-        trainer = TrainerNode({"ns": cfg.namespace, "run_dir": str(run_dir)}, parameter_overrides=sim_time)
-        agent = AgentNode(agent_factory, {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed},
-                          parameter_overrides=sim_time)
-        bridge = BridgeNode(config=_bridge_config(cfg), backend_options=cfg.backend)
+        trainer = TrainerNode(_trainer_config(cfg, run_dir), parameter_overrides=sim_time)
+        agent = AgentNode(agent_factory, _agent_config(cfg), parameter_overrides=sim_time)
+        bridge = BridgeNode(config=_bridge_config(cfg, trainer.next_episode), backend_options=cfg.backend)
         ex = make_executor(cfg.executor)
         for n in (trainer, agent, bridge):
             ex.add_node(n)
@@ -164,9 +192,17 @@ def run_in_process(
             deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
             while trainer.steps < bridge.total_steps and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
+            if not bridge.finished:
+                bridge.stopped = True
+            bridge.publish_stats()  # "finished" / "stopped": the trainer asks for its final checkpoint
+            deadline = time.monotonic() + 60.0
+            while not trainer.done and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.02)
         finally:
             interrupted = stop[0] if stop else ""
             bar.close()
+            # The latest counters, in the same shape as the stats topic gives them.
+            trainer.node_stats.update({n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, agent)})
             summary = trainer.finalize({
                 "interrupted": interrupted,
                 "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
@@ -197,11 +233,12 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
     common = ["-p", "use_sim_time:=true"]
     cmds = {
         "trainer": py + ["cea_ros.nodes.trainer_node", "--ros-args", *common,
-                         *_ros_params({"ns": cfg.namespace, "run_dir": str(run_dir)}), *ros_args],
+                         *_ros_params(_trainer_config(cfg, run_dir)), *ros_args],
         "agent": py + ["cea_ros.nodes.agent_node", "--ros-args", *common,
-                       *_ros_params({"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed}), *ros_args],
+                       *_ros_params(_agent_config(cfg)), *ros_args],
         "bridge": py + ["sim_bridge.node", "--ros-args",
-                        *_ros_params({**_bridge_config(cfg), **cfg.backend}), *ros_args],
+                        *_ros_params({**_bridge_config(cfg, _start_episode(cfg, run_dir)), **cfg.backend}),
+                        *ros_args],
     }
     root = str(Path(__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)}
@@ -209,11 +246,13 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
     interrupted = ""
 
     def forward(signum: int, _frame: Any) -> None:
+        # Stop the bridge first: it says "stopped", the trainer takes the final checkpoint from
+        # the still running agent and exits; the agent is stopped last (below).
         nonlocal interrupted
         interrupted = signal.Signals(signum).name
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
+        bridge = procs.get("bridge")
+        if bridge is not None and bridge.poll() is None:
+            bridge.send_signal(signal.SIGINT)
 
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     bar = Progress(cfg.steps, progress)
@@ -221,20 +260,32 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
         for name in ("trainer", "agent", "bridge"):
             procs[name] = subprocess.Popen(cmds[name], env=env, start_new_session=True)
         monitor = _Monitor(cfg.namespace)
-        while procs["bridge"].poll() is None and not interrupted:
+        reported: set[str] = set()
+        while procs["bridge"].poll() is None:
             monitor.poll(0.2)
             bar.update(monitor.steps, monitor.episodes, monitor.last_return)
             for name in ("agent", "trainer"):
-                if procs[name].poll() is not None and not interrupted:
-                    raise RuntimeError(f"the {name} process exited with code {procs[name].returncode}")
+                if procs[name].poll() is not None and name not in reported and not interrupted:
+                    # The bridge carries on (fallback actions without an agent); say so once.
+                    reported.add(name)
+                    print(f"run_stack: the {name} process exited with code {procs[name].returncode}; "
+                          "the bridge goes on", file=sys.stderr, flush=True)
         bar.update(monitor.steps, monitor.episodes, monitor.last_return)
         monitor.close()
+        try:  # the trainer exits by itself once the final checkpoint is written
+            procs["trainer"].wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            pass
     finally:
         bar.close()
-        for name in ("agent", "trainer", "bridge"):
+        for name in ("bridge", "trainer", "agent"):
             p = procs.get(name)
             if p is not None and p.poll() is None:
                 p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    pass
         for p in procs.values():
             try:
                 p.wait(timeout=15)
@@ -321,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", default="random", help="agent algorithm (random: the stand-in)")
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "live"))
     p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
+    p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
+    p.add_argument("--checkpoint-every", type=int, default=0, help="checkpoint every N steps (0: final only)")
     p.add_argument("--processes", action="store_true", help="each node in its own OS process")
     p.add_argument("--executor", default="events", choices=EXECUTORS, help="rclpy executor (default: events)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -339,14 +392,19 @@ def main(argv: list[str] | None = None) -> int:
         raw = remove_ros_args(["run_stack", *raw])[1:]
     args = build_parser().parse_args(raw)
     try:
+        if args.resume and args.run_dir and args.run_dir != args.resume:
+            raise ValueError("--resume DIR continues DIR: leave --run-dir out")
         cfg = StackConfig(
-            env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.run_dir,
+            env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
+            resume=bool(args.resume), checkpoint_every=args.checkpoint_every,
             backend={"episode_steps": args.episode_steps} if args.episode_steps else {},
         )
         from cea_ros.nodes.agent_node import default_agent_factory
 
         default_agent_factory(cfg.algo)  # a bad --algo fails here, before any node starts
+        if cfg.resume:
+            _start_episode(cfg, Path(cfg.run_dir))  # no usable checkpoint: say so now
     except ValueError as exc:
         print(f"run_stack.py: error: {exc}", file=sys.stderr)
         return 2

@@ -41,6 +41,8 @@ class BridgeConfig:
     """Namespace of the entity's topics; empty = the env's default (DEFAULT_NS)."""
     seed: int = 0
     """Episode k is reset with seed + k."""
+    start_episode: int = 0
+    """Id of the first episode (a resumed run continues the ids and the seeds)."""
     mode: str = "lockstep"
     """``lockstep`` (wait for each action) or ``live`` (decide on a deadline)."""
     max_steps: int = 0
@@ -69,7 +71,7 @@ class BridgeConfig:
             raise ValueError(f"env {self.env!r} is not valid; choose one of: {', '.join(ENV_NAMES)}")
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r} is not valid; choose one of: {', '.join(MODES)}")
-        for name in ("max_steps", "max_episodes"):
+        for name in ("max_steps", "max_episodes", "start_episode"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 = no limit), got {getattr(self, name)}")
         for name in ("resend_after_s", "fallback_after_s", "live_deadline_s", "stats_period_s"):
@@ -129,7 +131,8 @@ class BridgeNode(Node):
         self.last_return: float | None = None
         self._return = 0.0
 
-        self._episode = -1
+        self._episode = self.cfg.start_episode - 1
+        self.stopped = False  # shut down before its limits (the stats say so)
         self._expected: StepId | None = None  # the step whose action we wait for
         self._previous: StepId | None = None  # the last step applied
         self._obs_msg: Float64MultiArray | None = None
@@ -171,7 +174,7 @@ class BridgeNode(Node):
     def _begin_episode(self) -> None:
         for attempt in range(3):
             try:
-                first = self.backend.reset(self.cfg.seed + self.episodes)
+                first = self.backend.reset(self.cfg.seed + self._episode + 1)
                 break
             except BackendError as exc:
                 self.sim_faults += 1
@@ -305,7 +308,8 @@ class BridgeNode(Node):
     def stats(self) -> dict[str, float | int | str]:
         """Current counters (the content of the stats topic)."""
         d: dict[str, float | int | str] = {
-            "state": "finished" if self.finished else ("running" if self.started else "waiting_for_agent"),
+            "state": "finished" if self.finished else "stopped" if self.stopped else (
+                "running" if self.started else "waiting_for_agent"),
             "steps": self.total_steps,
             "episodes": self.episodes,
             "last_return": "" if self.last_return is None else round(self.last_return, 6),
@@ -333,7 +337,13 @@ class BridgeNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished."""
-    return run_node_main("cea-bridge", BridgeNode, args, finished=lambda n: n.finished)
+    def on_exit(node: BridgeNode, spin_until: Any) -> None:
+        if not node.finished:  # tell the trainer, which then takes its final checkpoint
+            node.stopped = True
+            node.publish_stats()
+            spin_until(lambda: False, 0.5)
+
+    return run_node_main("cea-bridge", BridgeNode, args, finished=lambda n: n.finished, on_exit=on_exit)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ observation by id into transitions for the core, and reports stats. No filesyste
 
 from __future__ import annotations
 
+import array
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -17,16 +18,18 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
+from std_srvs.srv import Trigger
 
 from cea_ros.core.agent import Agent, Transition
+from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
 from cea_ros.core.spaces import SpaceSpec
 from msgs_py import codecs
 from msgs_py.codecs import Action, Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
 from msgs_py.runtime import run_node_main
-from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
+from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 from msgs_py.spec import EnvSpec
 
 AgentFactory = Callable[[SpaceSpec, int], Agent]
@@ -61,6 +64,8 @@ class AgentNodeConfig:
     before it, so the order is fixed: act(t), then learn from transition t-1, then act(t+1)."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
+    wait_for_restore: bool = False
+    """Do not act until a checkpoint arrived on agent/restore (resume, deployment)."""
 
     def __post_init__(self) -> None:
         if not self.ns:
@@ -120,6 +125,12 @@ class AgentNode(Node):
         self._act_pub = self.create_publisher(Float64MultiArray, self.topics.action, HOT_QOS)
         self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
         self.create_timer(self.cfg.stats_period_s, self.publish_stats, clock=self._steady)
+        self._state_pub = self.create_publisher(UInt8MultiArray, self.topics.agent_state, STATE_QOS)
+        self.create_service(Trigger, self.topics.agent_save, self._on_save)
+        self.create_subscription(UInt8MultiArray, self.topics.agent_restore, self._on_restore, STATE_QOS)
+        self._restore_bytes: bytes | None = None  # a checkpoint that came before the spec
+        self.restored = False
+        self.restore_error = ""
 
         self.actions_sent = 0
         self.answers_resent = 0
@@ -127,6 +138,7 @@ class AgentNode(Node):
         self.skipped_fallback = 0
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.drops_no_spec = 0
+        self.drops_waiting_restore = 0
         self.spec_mismatch = 0
         self.last_losses: dict[str, float] = {}
         self._latest: StepId | None = None  # newest observation seen
@@ -161,6 +173,63 @@ class AgentNode(Node):
         self.get_logger().info(
             f"spec received: env {spec.env}, obs {spec.obs_size}, action {spec.action_kind}; agent ready"
         )
+        if self._restore_bytes is not None:
+            self._restore(self._restore_bytes)
+
+    # ------------------------------------------------------------ checkpoints
+
+    def pack(self) -> bytes:
+        """The agent's whole state, serialised (the learning in flight is finished first)."""
+        assert self.agent is not None and self.spec is not None
+        self.wait_for_learning()
+        return pack_state({
+            "format": 1, "algo": self.cfg.algo, "spec": self.spec.to_json(), "agent": self.agent.state_dict(),
+            "node": {"actions": self.actions_sent, "transitions": self.transitions},
+        })
+
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.agent is None or self.spec is None:
+            response.success, response.message = False, f"no agent yet: waiting for {self.topics.spec}"
+            return response
+        data = self.pack()
+        msg = UInt8MultiArray()
+        msg.data = array.array("B", data)  # bulk copy
+        self._state_pub.publish(msg)
+        response.success, response.message = True, f"{len(data)} bytes on {self.topics.agent_state}"
+        return response
+
+    def _on_restore(self, msg: UInt8MultiArray) -> None:
+        data = bytes(msg.data)
+        if self.agent is None:
+            self._restore_bytes = data  # applied when the spec arrives
+            return
+        self._restore(data)
+
+    def _restore(self, data: bytes) -> None:
+        self._restore_bytes = None
+        assert self.agent is not None and self.spec is not None
+        try:
+            state = unpack_state(data)
+            theirs = EnvSpec.from_json(state["spec"])
+            if space_from_spec(theirs) != space_from_spec(self.spec):
+                raise CheckpointError(
+                    f"the checkpoint is for {theirs.env} (obs {theirs.obs_size}, action {theirs.action_kind} "
+                    f"{theirs.action_n or theirs.action_size}) but the bridge speaks {self.spec.env} "
+                    f"(obs {self.spec.obs_size}, action {self.spec.action_kind} "
+                    f"{self.spec.action_n or self.spec.action_size})"
+                )
+            if state["algo"] != self.cfg.algo:
+                raise CheckpointError(f"the checkpoint is of algo {state['algo']!r}, this agent runs {self.cfg.algo!r}")
+            self.wait_for_learning()
+            self.agent.load_state_dict(state["agent"])
+        except (CheckpointError, ContractError, KeyError, ValueError) as exc:
+            self.restore_error = str(exc)
+            self.get_logger().error(f"checkpoint refused: {exc}")
+            return
+        self.actions_sent = int(state["node"]["actions"])
+        self.transitions = int(state["node"]["transitions"])
+        self.restored, self.restore_error = True, ""
+        self.get_logger().info(f"restored from a checkpoint ({len(data)} bytes, {self.transitions} transitions)")
 
     def _on_observation(self, msg: Float64MultiArray) -> None:
         t0 = time.perf_counter()
@@ -168,6 +237,13 @@ class AgentNode(Node):
             self.drops_no_spec += 1
             self.get_logger().warning(f"observation before the spec: waiting for {self.topics.spec}",
                                       throttle_duration_sec=2.0)
+            return
+        if self.cfg.wait_for_restore and not self.restored:
+            self.drops_waiting_restore += 1
+            self.get_logger().warning(
+                f"not acting: waiting for a checkpoint on {self.topics.agent_restore}"
+                + (f" (last one refused: {self.restore_error})" if self.restore_error else ""),
+                throttle_duration_sec=2.0)
             return
         try:
             obs = codecs.decode_observation(msg, self.spec)
@@ -284,6 +360,9 @@ class AgentNode(Node):
         """Current counters (the content of the stats topic)."""
         if self.spec is None:
             state = f"waiting for {self.topics.spec} ({time.monotonic() - self._created_at:.0f} s)"
+        elif self.cfg.wait_for_restore and not self.restored:
+            state = f"waiting for {self.topics.agent_restore}" + (
+                f" (refused: {self.restore_error})" if self.restore_error else "")
         else:
             state = "running"
         d: dict[str, float | int | str] = {
@@ -295,6 +374,8 @@ class AgentNode(Node):
             "skipped_fallback": self.skipped_fallback,
             "learn_errors": self.learn_errors,
             "dropped_no_spec": self.drops_no_spec,
+            "dropped_waiting_restore": self.drops_waiting_restore,
+            "restored": int(self.restored),
             "spec_mismatch": self.spec_mismatch,
             "act_latency_ms_p50": round(self.latency_ms(0.5), 4),
             "act_latency_ms_p99": round(self.latency_ms(0.99), 4),

@@ -7,6 +7,8 @@ row per finished episode to ``run_dir/metrics.csv`` and, on :meth:`TrainerNode.f
 
 from __future__ import annotations
 
+import array
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,16 +16,21 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
+from std_srvs.srv import Trigger
 
-from cea_ros.recording import EpisodeAccumulator, MetricsCsv, write_json_atomic
+from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
+from cea_ros.recording import (
+    CheckpointStore, EpisodeAccumulator, MetricsCsv, keep_rows_before, package_versions, resume_point,
+    write_json_atomic,
+)
 from msgs_py import codecs
 from msgs_py.codecs import StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
 from msgs_py.runtime import run_node_main
 from msgs_py.spec import EnvSpec
-from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
+from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 
 EARLY_LIMIT = 10_000
 """Rewards kept while the spec has not arrived yet (beyond that they are dropped and counted)."""
@@ -36,13 +43,30 @@ class TrainerConfig:
     ns: str = ""
     """Namespace of the entity's topics (the bridge's namespace); required."""
     run_dir: str = "runs/latest"
-    """Folder for metrics.csv and summary.json (created if missing)."""
+    """Folder for metrics.csv, summary.json and checkpoints/ (created if missing)."""
+    checkpoint_every: int = 0
+    """Ask the agent for a checkpoint every N recorded steps (0 = only the final one)."""
+    final_checkpoint: bool = True
+    """Ask for a checkpoint when the bridge reports it finished or stopped, and on shutdown."""
+    keep_last: int = 3
+    """Step checkpoints kept on disk (best.ckpt is kept besides)."""
+    best_metric: str = "return"
+    """Episode column that picks best.ckpt: ``return`` or one of the env's metric names."""
+    best_mode: str = "max"
+    """``max`` (higher is better, e.g. return) or ``min`` (e.g. an average delay)."""
+    resume: bool = False
+    """Continue the run in run_dir: serve its newest valid checkpoint on agent/restore, keep the
+    counters, and append to metrics.csv (rows after that checkpoint are dropped: that work is lost)."""
 
     def __post_init__(self) -> None:
         if not self.ns:
             raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
         if not self.run_dir:
             raise ValueError("run_dir is empty: set -p run_dir:=<folder for metrics.csv and summary.json>")
+        if self.checkpoint_every < 0 or self.keep_last < 1:
+            raise ValueError("checkpoint_every must be >= 0 (0 = final only) and keep_last >= 1")
+        if self.best_mode not in ("max", "min"):
+            raise ValueError(f"best_mode {self.best_mode!r} is not valid; choose max or min")
 
 
 class TrainerNode(Node):
@@ -73,6 +97,22 @@ class TrainerNode(Node):
         self._started = time.monotonic()
         self._episode_started = self._started
         self._finalized = False
+        self.done = False  # the final checkpoint is written (or could not be)
+
+        self.store = CheckpointStore(self.run_dir, self.cfg.keep_last)
+        self.checkpoints_written = 0
+        self.checkpoint_errors = 0
+        self.resumed_from: str = ""
+        self.next_episode = 0  # episode id the bridge starts at (after a resume: the checkpoint's + 1)
+        self._awaiting_state = False
+        self._awaiting_final = False
+        self._final_requested = False
+        self._next_checkpoint = self.cfg.checkpoint_every or 0
+        self._save = self.create_client(Trigger, self.topics.agent_save)
+        self.create_subscription(UInt8MultiArray, self.topics.agent_state, self._on_state, STATE_QOS)
+        self._restore_pub = self.create_publisher(UInt8MultiArray, self.topics.agent_restore, STATE_QOS)
+        if self.cfg.resume:
+            self._resume()
         self._early: list[Float64MultiArray] = []  # rewards that came before the spec
 
     def _on_spec(self, msg: String) -> None:
@@ -84,6 +124,8 @@ class TrainerNode(Node):
             return
         if self.spec is None:
             self.spec = spec
+            if self.cfg.resume:
+                keep_rows_before(self.run_dir / "metrics.csv", self.next_episode)
             self.csv = MetricsCsv(self.run_dir, spec.metric_names)
             self.get_logger().info(f"recording {spec.env} on {self.topics.ns} into {self.run_dir}")
             early, self._early = self._early, []
@@ -92,6 +134,84 @@ class TrainerNode(Node):
 
     def _on_stats(self, msg: DiagnosticArray) -> None:
         self.node_stats.update(codecs.decode_stats(msg))
+        bridge_state = self.node_stats.get("bridge", {}).get("state", "")
+        if bridge_state in ("finished", "stopped") and not self._final_requested:
+            self._final_requested = True
+            if self.cfg.final_checkpoint:
+                self.request_checkpoint(final=True)
+            else:
+                self.done = True
+
+    # ------------------------------------------------------------ checkpoints
+
+    def _resume(self) -> None:
+        info, state, data, skipped = resume_point(self.run_dir, unpack_state)
+        for why in skipped:
+            self.get_logger().error(f"checkpoint skipped: {why}")
+        meta = state.get("trainer", {})
+        self.steps = int(meta.get("steps", 0))
+        self.episodes = int(meta.get("episodes", 0))
+        self.next_episode = int(meta.get("next_episode", 0))
+        self.resumed_from = str(info.path)
+        msg = UInt8MultiArray()
+        msg.data = array.array("B", data)
+        self._restore_pub.publish(msg)
+        self.get_logger().info(f"resuming from {info.path.name}: step {self.steps}, episode {self.next_episode}")
+
+    def request_checkpoint(self, final: bool = False) -> bool:
+        """Ask the agent for its state; the file is written when it arrives. False if not possible now."""
+        if self._awaiting_state:
+            return False
+        if not self._save.service_is_ready():
+            self.get_logger().warning(f"no agent answers {self.topics.agent_save}; checkpoint skipped")
+            self.checkpoint_errors += 1
+            if final:
+                self.done = True
+            return False
+        self._awaiting_state = True
+        self._awaiting_final = final
+        fut = self._save.call_async(Trigger.Request())
+        fut.add_done_callback(self._on_save_answer)
+        return True
+
+    def _on_save_answer(self, fut: Any) -> None:
+        res = fut.result()
+        if res is None or not res.success:
+            self.checkpoint_errors += 1
+            self.get_logger().error(f"the agent could not save: {getattr(res, 'message', 'no answer')}")
+            self._awaiting_state = False
+            if self._awaiting_final:
+                self.done = True
+
+    def _on_state(self, msg: UInt8MultiArray) -> None:
+        if not self._awaiting_state:
+            return  # a latched state from before: not asked for
+        data = bytes(msg.data)
+        try:
+            state = unpack_state(data)
+            # The trainer's own counters ride in the checkpoint, so that resume restores them too.
+            meta = {"steps": self.steps, "episodes": self.episodes,
+                    "next_episode": (self._last.episode + 1) if self._last else self.next_episode}
+            state["trainer"] = meta
+            data = pack_state(state)
+            metric = self._best_value()
+            self.store.save(self.steps, data, {**meta, "algo": state.get("algo"), "env": self.spec.env if self.spec else None,
+                                               "versions": package_versions(),
+                                               "trainer_config": dataclasses.asdict(self.cfg)},
+                            metric=metric, higher_is_better=self.cfg.best_mode == "max")
+            self.checkpoints_written += 1
+        except (CheckpointError, OSError) as exc:
+            self.checkpoint_errors += 1
+            self.get_logger().error(f"checkpoint not written: {exc}")
+        finally:
+            self._awaiting_state = False
+            if self._awaiting_final:
+                self.done = True
+
+    def _best_value(self) -> float | None:
+        """Mean of the best_metric column over the last (up to) 10 episodes."""
+        vals = [float(r[self.cfg.best_metric]) for r in self.rows[-10:] if self.cfg.best_metric in r]
+        return sum(vals) / len(vals) if vals else None
 
     def _on_reward(self, msg: Float64MultiArray) -> None:
         if self.spec is None or self.csv is None:
@@ -120,6 +240,9 @@ class TrainerNode(Node):
                     f"joined episode {rew.episode} at step {rew.step}: it is not recorded in metrics.csv")
         self._last = rew.id
         self.steps += 1
+        if self._next_checkpoint and self.steps >= self._next_checkpoint:
+            self._next_checkpoint += self.cfg.checkpoint_every
+            self.request_checkpoint()
         self._acc.add(rew.reward, rew.fallback, rew.metrics)
         if rew.done:
             if self._acc.partial:
@@ -165,6 +288,9 @@ class TrainerNode(Node):
             "last_return": self.returns[-1] if n else None,
             "last_episode": self.last_row,
             "wall_s": round(time.monotonic() - self._started, 3),
+            "checkpoints_written": self.checkpoints_written,
+            "checkpoint_errors": self.checkpoint_errors,
+            "resumed_from": self.resumed_from,
             "trainer_drops": {**{k: v for k, v in self.drops.items()}, "no_spec": self.drops_no_spec},
             "node_stats": self.node_stats,
         }
@@ -185,7 +311,12 @@ def main(args: list[str] | None = None) -> int:
 
     On SIGINT / SIGTERM it writes summary.json before exiting.
     """
-    return run_node_main("cea-trainer", TrainerNode, args, on_exit=lambda n, _spin: n.finalize())
+    def on_exit(node: TrainerNode, spin_until: Any) -> None:
+        if node.cfg.final_checkpoint and not node.done and node.request_checkpoint(final=True):
+            spin_until(lambda: node.done, 30.0)
+        node.finalize()
+
+    return run_node_main("cea-trainer", TrainerNode, args, finished=lambda n: n.done, on_exit=on_exit)
 
 
 if __name__ == "__main__":

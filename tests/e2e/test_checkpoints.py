@@ -1,0 +1,136 @@
+"""Checkpoints through the stack: resume continues the counters, a corrupt newest checkpoint falls
+back to the previous one, kill -9 of the agent process is survived, a mismatched spec is refused."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cea_ros.core.checkpoint import pack_state, unpack_state
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = [sys.executable, str(ROOT / "scripts" / "run_stack.py")]
+
+
+def run(args: list[str], timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(SCRIPT + args + ["--no-progress"], capture_output=True, text=True, timeout=timeout,
+                          env=os.environ.copy())
+
+
+def summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def episodes(run_dir: Path) -> list[int]:
+    with (run_dir / "metrics.csv").open() as f:
+        return [int(r["episode"]) for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("algo", ["random", "rdqn"])
+def test_two_runs_with_resume_continue_the_counters(tmp_path: Path, algo: str) -> None:
+    d = tmp_path / "run"
+    r = run(["--env", "cartpole", "--algo", algo, "--steps", "400", "--run-dir", str(d), "--checkpoint-every", "150"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    first = summary(d)
+    assert first["steps"] == 400 and first["checkpoints_written"] == 3  # at 150, 300 and the final one
+    ckpt = unpack_state((d / "checkpoints" / "step-000000400.ckpt").read_bytes())
+    assert ckpt["trainer"]["steps"] == 400 and ckpt["algo"] == algo
+    r = run(["--env", "cartpole", "--algo", algo, "--steps", "400", "--resume", str(d)])
+    assert r.returncode == 0, r.stderr[-3000:]
+    second = summary(d)
+    assert second["steps"] == 800 and second["resumed_from"].endswith("step-000000400.ckpt")
+    assert second["node_stats"]["agent"]["restored"] == "1"
+    eps = episodes(d)
+    assert eps == sorted(eps) and len(set(eps)) == len(eps)  # appended, no episode twice
+    assert eps[-1] >= ckpt["trainer"]["next_episode"]
+    assert (d / "checkpoints" / "step-000000800.ckpt").exists()
+    if algo == "rdqn":
+        final = unpack_state((d / "checkpoints" / "step-000000800.ckpt").read_bytes())
+        assert final["agent"]["counters"]["grad_steps"] > ckpt["agent"]["counters"]["grad_steps"]
+
+
+def test_a_truncated_newest_checkpoint_is_refused_and_the_previous_one_used(tmp_path: Path) -> None:
+    d = tmp_path / "run"
+    assert run(["--env", "fake", "--steps", "300", "--run-dir", str(d), "--checkpoint-every", "100"]).returncode == 0
+    newest = d / "checkpoints" / "step-000000300.ckpt"
+    newest.write_bytes(newest.read_bytes()[:-7])
+    r = run(["--env", "fake", "--steps", "100", "--resume", str(d)])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "step-000000300.ckpt" in r.stderr and "truncated or corrupted" in r.stderr
+    s = summary(d)
+    assert s["resumed_from"].endswith("step-000000200.ckpt") and s["steps"] == 300
+
+
+def test_resume_without_any_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:
+    r = run(["--env", "fake", "--resume", str(tmp_path)])
+    assert r.returncode == 2 and "no usable checkpoint" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_checkpoint_of_another_env_is_refused_by_the_agent(tmp_path: Path) -> None:
+    d = tmp_path / "run"
+    assert run(["--env", "fake", "--steps", "60", "--run-dir", str(d)]).returncode == 0
+    # Resume the fake run's checkpoint on cartpole: the agent must refuse it and never act.
+    r = run(["--env", "cartpole", "--steps", "5", "--resume", str(d)], timeout=120)
+    assert "checkpoint refused" in r.stderr and "is for fake" in r.stderr and "cartpole" in r.stderr
+    s = summary(d)
+    assert s["node_stats"]["agent"]["restored"] == "0" and int(s["node_stats"]["agent"]["actions"]) == 0
+
+
+def test_kill_9_of_the_agent_then_resume(tmp_path: Path) -> None:
+    d = tmp_path / "run"
+    proc = subprocess.Popen(
+        SCRIPT + ["--env", "fake", "--steps", "250", "--run-dir", str(d), "--processes", "--checkpoint-every", "100",
+                  "--no-progress", "--ros-args", "-p", "fallback_after_s:=0.1", "-p", "resend_after_s:=0.05"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (d / "checkpoints" / "step-000000100.ckpt").exists():
+            time.sleep(0.05)
+        agent_pid = _child_pid(proc.pid, "cea_ros.nodes.agent_node")
+        os.kill(agent_pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    s = summary(d)
+    # The bridge went on with fallback actions and finished; the run reports the dead agent.
+    assert s["node_stats"]["bridge"]["state"] == "finished" and int(s["node_stats"]["bridge"]["fallbacks"]) > 0
+    assert s["exit_codes"]["agent"] == -signal.SIGKILL and proc.returncode == 1
+    r = run(["--env", "fake", "--steps", "100", "--resume", str(d)])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert summary(d)["node_stats"]["agent"]["restored"] == "1"
+
+
+def _child_pid(parent: int, module: str) -> int:
+    """The pid of run_stack's child running ``python -m module``."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().split(b"\0")
+            stat = (entry / "stat").read_text().split()
+        except OSError:
+            continue
+        if int(stat[3]) == parent and module.encode() in cmd:
+            return int(entry.name)
+    raise AssertionError(f"no child {module} of {parent}")
+
+
+def test_pack_state_of_a_stand_in_agent_round_trips() -> None:
+    from cea_ros.core.random_agent import RandomAgent
+    from cea_ros.core.spaces import SpaceSpec
+
+    a = RandomAgent(SpaceSpec(obs_size=2, action_kind="discrete", action_n=3), seed=1)
+    a.act(None)  # type: ignore[arg-type]
+    b = RandomAgent(SpaceSpec(obs_size=2, action_kind="discrete", action_n=3), seed=99)
+    b.load_state_dict(unpack_state(pack_state(a.state_dict())))
+    assert [a.act(None)[0] for _ in range(5)] == [b.act(None)[0] for _ in range(5)]  # type: ignore[arg-type]
