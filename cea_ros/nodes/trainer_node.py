@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
@@ -54,6 +55,8 @@ class TrainerConfig:
     """Episode column that picks best.ckpt: ``return`` or one of the env's metric names."""
     best_mode: str = "max"
     """``max`` (higher is better, e.g. return) or ``min`` (e.g. an average delay)."""
+    checkpoint_timeout_s: float = 10.0
+    """Give up on a checkpoint the agent has not delivered after this long (it may be dead)."""
     resume: bool = False
     """Continue the run in run_dir: serve its newest valid checkpoint on agent/restore, keep the
     counters, and append to metrics.csv (rows after that checkpoint are dropped: that work is lost)."""
@@ -65,6 +68,8 @@ class TrainerConfig:
             raise ValueError("run_dir is empty: set -p run_dir:=<folder for metrics.csv and summary.json>")
         if self.checkpoint_every < 0 or self.keep_last < 1:
             raise ValueError("checkpoint_every must be >= 0 (0 = final only) and keep_last >= 1")
+        if not self.checkpoint_timeout_s > 0:
+            raise ValueError(f"checkpoint_timeout_s must be > 0, got {self.checkpoint_timeout_s}")
         if self.best_mode not in ("max", "min"):
             raise ValueError(f"best_mode {self.best_mode!r} is not valid; choose max or min")
 
@@ -111,6 +116,8 @@ class TrainerNode(Node):
         self._save = self.create_client(Trigger, self.topics.agent_save)
         self.create_subscription(UInt8MultiArray, self.topics.agent_state, self._on_state, STATE_QOS)
         self._restore_pub = self.create_publisher(UInt8MultiArray, self.topics.agent_restore, STATE_QOS)
+        self._asked_at = 0.0
+        self.create_timer(0.5, self._check_checkpoint_timeout, clock=Clock(clock_type=ClockType.STEADY_TIME))
         if self.cfg.resume:
             self._resume()
         self._early: list[Float64MultiArray] = []  # rewards that came before the spec
@@ -170,9 +177,20 @@ class TrainerNode(Node):
             return False
         self._awaiting_state = True
         self._awaiting_final = final
+        self._asked_at = time.monotonic()
         fut = self._save.call_async(Trigger.Request())
         fut.add_done_callback(self._on_save_answer)
         return True
+
+    def _check_checkpoint_timeout(self) -> None:
+        if self._awaiting_state and time.monotonic() - self._asked_at > self.cfg.checkpoint_timeout_s:
+            self.checkpoint_errors += 1
+            self.get_logger().error(
+                f"no agent state on {self.topics.agent_state} {self.cfg.checkpoint_timeout_s} s after asking; "
+                "checkpoint skipped (is the agent alive?)")
+            self._awaiting_state = False
+            if self._awaiting_final:
+                self.done = True
 
     def _on_save_answer(self, fut: Any) -> None:
         res = fut.result()

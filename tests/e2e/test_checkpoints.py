@@ -87,27 +87,31 @@ def test_a_checkpoint_of_another_env_is_refused_by_the_agent(tmp_path: Path) -> 
 def test_kill_9_of_the_agent_then_resume(tmp_path: Path) -> None:
     d = tmp_path / "run"
     proc = subprocess.Popen(
-        SCRIPT + ["--env", "fake", "--steps", "250", "--run-dir", str(d), "--processes", "--checkpoint-every", "100",
-                  "--no-progress", "--ros-args", "-p", "fallback_after_s:=0.1", "-p", "resend_after_s:=0.05"],
+        SCRIPT + ["--env", "fake", "--steps", "1000000", "--run-dir", str(d), "--processes", "--checkpoint-every", "50",
+                  "--no-progress", "--ros-args", "-p", "fallback_after_s:=0.05", "-p", "resend_after_s:=0.02",
+                  "-p", "checkpoint_timeout_s:=2.0"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
     )
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (d / "checkpoints" / "step-000000100.ckpt").exists():
+        while time.monotonic() < deadline and not (d / "checkpoints" / "step-000000050.ckpt").exists():
             time.sleep(0.05)
-        agent_pid = _child_pid(proc.pid, "cea_ros.nodes.agent_node")
-        os.kill(agent_pid, signal.SIGKILL)
-        out, err = proc.communicate(timeout=240)
+        os.kill(_child_pid(proc.pid, "cea_ros.nodes.agent_node"), signal.SIGKILL)
+        time.sleep(3.0)  # the bridge goes on alone, on fallback actions
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert proc.returncode == 143, err[-3000:]
+    assert "the agent process exited with code -9; the bridge goes on" in err
     s = summary(d)
-    # The bridge went on with fallback actions and finished; the run reports the dead agent.
-    assert s["node_stats"]["bridge"]["state"] == "finished" and int(s["node_stats"]["bridge"]["fallbacks"]) > 0
-    assert s["exit_codes"]["agent"] == -signal.SIGKILL and proc.returncode == 1
+    assert s["node_stats"]["bridge"]["state"] == "stopped" and int(s["node_stats"]["bridge"]["fallbacks"]) > 10
+    assert s["exit_codes"]["agent"] == -signal.SIGKILL and s["checkpoints_written"] >= 1
     r = run(["--env", "fake", "--steps", "100", "--resume", str(d)])
     assert r.returncode == 0, r.stderr[-3000:]
-    assert summary(d)["node_stats"]["agent"]["restored"] == "1"
+    after = summary(d)
+    assert after["node_stats"]["agent"]["restored"] == "1" and after["resumed_from"].endswith(".ckpt")
 
 
 def _child_pid(parent: int, module: str) -> int:
