@@ -32,12 +32,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 run: install
-	@if $(PY) -c "import sys; from sim_bridge.backends import ENV_NAMES; sys.exit('$(ENV)' not in ENV_NAMES)"; then \
-		$(PY) scripts/run_stack.py --env $(ENV) $(ARGS); \
-	else \
-		echo "make run: env '$(ENV)' is not available in this build yet; running the fake env instead"; \
-		$(PY) scripts/run_stack.py --env fake $(ARGS); \
-	fi
+	$(PY) scripts/run_stack.py --env $(ENV) $(ARGS)
 
 # pytest's own exit code is kept in $(VENV)/.pytest-rc (make itself exits 2 on any failure).
 test: install

@@ -17,6 +17,8 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from scripts.common import OneLineParser  # noqa: E402
+
 from sim_bridge.scenarios.intersection import (  # noqa: E402
     EPISODE_BEGIN_S,
     EPISODE_SECONDS,
@@ -26,17 +28,10 @@ from sim_bridge.scenarios.intersection import (  # noqa: E402
 )
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit code 2)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     d = IntersectionConfig()
-    p = _OneLineParser(prog="make_scenario.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    p = OneLineParser(prog="make_scenario.py", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--seed", type=int, default=d.seed, help="demand seed (default 0)")
     p.add_argument("--vehicles", type=int, default=d.vehicles, help=f"vehicles (default {d.vehicles})")
     p.add_argument("--horizon", type=float, default=d.horizon_s, help=f"departure horizon, s (default {d.horizon_s:g})")

@@ -29,6 +29,7 @@ if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cea_ros.core.controllers import CONTROLLER_NAMES  # noqa: E402
+from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options  # noqa: E402
 
 REPORT_KEYS = (
     "trip_delay", "mean_waiting_time", "mean_speed", "total_stopped", "mean_stopped",
@@ -37,27 +38,14 @@ REPORT_KEYS = (
 """Traffic metrics printed for every episode (names of the SUMO backend's metrics)."""
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit code 2)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
-    p = _OneLineParser(prog="run_baselines.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    p = OneLineParser(prog="run_baselines.py", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--env", default="sumo", choices=("sumo",), help="simulator (signal control: sumo)")
     p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES)
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode k: seed + k)")
-    p.add_argument("--net", default="", help="SUMO .net.xml (default: the project's 4-arm intersection)")
-    p.add_argument("--route", default="", help="SUMO .rou.xml (required with --net)")
-    p.add_argument("--begin", type=int, default=-1, help="episode start, s (default 1000; 0 with --net)")
-    p.add_argument("--seconds", type=int, default=0, help="episode length, s (default 2000)")
-    p.add_argument("--reward", default="diff-waiting-time", help="sumo-rl reward reported as the return")
-    p.add_argument("--traci", action="store_true", help="TraCI with a sumo subprocess instead of libsumo")
-    p.add_argument("--scenario-dir", default="", help="cache folder of generated scenarios")
+    add_sumo_args(p)
     p.add_argument("--run-dir", default="", help="bridge run folder (default runs/baseline-<controller>-<time>)")
     p.add_argument("--direct", action="store_true", help="no ROS: the controller drives the backend in a loop")
     p.add_argument("--json", action="store_true", help="one JSON object per episode")
@@ -65,12 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def backend_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The BackendOptions overrides for these arguments."""
-    return {
-        "net": args.net, "route": args.route, "begin": args.begin, "seconds": args.seconds,
-        "reward": args.reward, "use_libsumo": not args.traci, "scenario_dir": args.scenario_dir,
-        "controller_obs": True,
-    }
+    """The BackendOptions overrides for these arguments (the controllers read the ctl:* features)."""
+    return sumo_backend_options(args, controller_obs=True)
 
 
 def _row(controller: str, episode: int, seed: int, ret: float, length: int, fallbacks: int,
@@ -82,15 +66,13 @@ def _row(controller: str, episode: int, seed: int, ret: float, length: int, fall
 def run_direct(env: str, controller: str, episodes: int, seed: int, options: dict[str, Any]) -> list[dict[str, Any]]:
     """The controller against the backend in a plain loop (no ROS); one row per episode."""
     from cea_ros.core.controllers import build_controller
-    from cea_ros.core.spaces import SpaceSpec
+    from cea_ros.nodes.convert import space_from_spec
     from sim_bridge.backends import BackendOptions, make_backend
 
     backend = make_backend(env, BackendOptions(**options))
     try:
         s = backend.spec
-        space = SpaceSpec(obs_size=s.obs_size, action_kind=s.action_kind, action_n=s.action_n,
-                          action_determined=s.action_determined, obs_labels=s.obs_labels)
-        agent = build_controller(controller, space, seed)
+        agent = build_controller(controller, space_from_spec(s), seed)
         rows = []
         for k in range(episodes):
             obs = backend.reset(seed + k)
@@ -133,12 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     options = backend_options(args)
     try:
-        from sim_bridge.backends import BackendOptions
-        from sim_bridge.backends.sumo import check_scenario_files, scenario_config
+        from sim_bridge.backends import BackendOptions, check_backend
 
-        o = BackendOptions(**options)
-        check_scenario_files(scenario_config(net=o.net, route=o.route, begin=o.begin, seconds=o.seconds,
-                                             scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed))
+        check_backend(args.env, BackendOptions(**options))
         if args.direct:
             rows = run_direct(args.env, args.controller, args.episodes, args.seed, options)
         else:

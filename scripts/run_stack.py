@@ -25,7 +25,8 @@ if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from msgs_py.runtime import EXECUTORS, make_executor  # noqa: E402
-from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions  # noqa: E402
+from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options  # noqa: E402
+from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, check_backend  # noqa: E402
 
 DEFAULT_STEPS = 2000
 
@@ -353,16 +354,9 @@ class _Monitor:
         self._ctx.try_shutdown()
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit code 2)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command line of run_stack."""
-    p = _OneLineParser(prog="run_stack.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    p = OneLineParser(prog="run_stack.py", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--env", default="fake", choices=ENV_NAMES, help="simulator (default: fake)")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help=f"decisions to run (default {DEFAULT_STEPS})")
     p.add_argument("--episodes", type=int, default=0, help="stop after N episodes (0 = no limit)")
@@ -377,6 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--processes", action="store_true", help="each node in its own OS process")
     p.add_argument("--executor", default="events", choices=EXECUTORS, help="rclpy executor (default: events)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_sumo_args(p)
     return p
 
 
@@ -398,11 +393,13 @@ def main(argv: list[str] | None = None) -> int:
             env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
             resume=bool(args.resume), checkpoint_every=args.checkpoint_every,
-            backend={"episode_steps": args.episode_steps} if args.episode_steps else {},
+            backend={**({"episode_steps": args.episode_steps} if args.episode_steps else {}),
+                     **(sumo_backend_options(args) if args.env == "sumo" else {})},
         )
         from cea_ros.nodes.agent_node import default_agent_factory
 
         default_agent_factory(cfg.algo)  # a bad --algo fails here, before any node starts
+        check_backend(cfg.env, BackendOptions(**cfg.backend))  # and missing scenario files
         if cfg.resume:
             _start_episode(cfg, Path(cfg.run_dir))  # no usable checkpoint: say so now
     except ValueError as exc:

@@ -24,6 +24,7 @@ from std_srvs.srv import Trigger
 from cea_ros.core.agent import Agent, Transition
 from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.nodes.convert import space_from_spec
 from msgs_py import codecs
 from msgs_py.codecs import Action, Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
@@ -72,19 +73,6 @@ class AgentNodeConfig:
             raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
         if not self.stats_period_s > 0:
             raise ValueError(f"stats_period_s must be > 0, got {self.stats_period_s}")
-
-
-def space_from_spec(spec: EnvSpec) -> SpaceSpec:
-    """The core's space description of a contract spec."""
-    return SpaceSpec(
-        obs_size=spec.obs_size,
-        action_kind=spec.action_kind,
-        action_n=spec.action_n,
-        action_low=spec.action_low,
-        action_high=spec.action_high,
-        action_determined=spec.action_determined,
-        obs_labels=spec.obs_labels,
-    )
 
 
 def default_agent_factory(algo: str) -> AgentFactory:

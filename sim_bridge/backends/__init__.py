@@ -103,6 +103,21 @@ DEFAULT_NS: dict[str, str] = {
 """Env name -> the namespace its entity gets when none is given (``/<ns>/observation`` ...)."""
 
 
+def check_backend(env: str, options: BackendOptions | None = None) -> None:
+    """Validate ``env`` and its options cheaply, without starting a simulator (ValueError, one line).
+
+    For sumo this checks the scenario files (generating the project's intersection if needed).
+    """
+    if env not in BACKENDS:
+        raise ValueError(f"unknown env {env!r}; valid: {', '.join(ENV_NAMES)}")
+    o = options or BackendOptions()
+    if env == "sumo":
+        from sim_bridge.backends.sumo import check_scenario_files, scenario_config
+
+        check_scenario_files(scenario_config(net=o.net, route=o.route, begin=o.begin, seconds=o.seconds,
+                                             scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed))
+
+
 def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:
     """Create the backend for ``env``; raises ValueError listing the valid names."""
     if env not in BACKENDS:
@@ -110,4 +125,5 @@ def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:
     return BACKENDS[env](options or BackendOptions())
 
 
-__all__ = ["BACKENDS", "DEFAULT_NS", "ENV_NAMES", "BackendError", "BackendOptions", "SimBackend", "StepResult", "make_backend"]
+__all__ = ["BACKENDS", "DEFAULT_NS", "ENV_NAMES", "BackendError", "BackendOptions", "SimBackend", "StepResult", "check_backend",
+           "make_backend"]
