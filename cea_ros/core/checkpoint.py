@@ -31,7 +31,8 @@ def _to_safe(x: Any, path: str) -> Any:
     if isinstance(x, torch.Tensor) or x is None or isinstance(x, (bool, int, float, str)):
         return x
     if isinstance(x, dict):
-        return {str(k): _to_safe(v, f"{path}.{k}") for k, v in x.items()}
+        # int keys stay ints (optimizer state dicts are keyed by parameter index)
+        return {(k if isinstance(k, (int, str)) else str(k)): _to_safe(v, f"{path}.{k}") for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_to_safe(v, f"{path}[{i}]") for i, v in enumerate(x)]
     raise TypeError(f"checkpoint value at {path} has type {type(x).__name__}; use tensors, arrays, "

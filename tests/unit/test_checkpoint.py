@@ -16,10 +16,11 @@ from cea_ros.recording import CheckpointStore, write_bytes_atomic
 def test_round_trip_keeps_tensors_arrays_and_rng_state() -> None:
     rng = np.random.default_rng(5)
     state = {"w": torch.arange(6.0).reshape(2, 3), "a": np.array([True, False]), "n": 3, "s": "x",
-             "rng": rng.bit_generator.state, "nested": [{"k": 1.5}, None]}
+             "rng": rng.bit_generator.state, "nested": [{"k": 1.5}, None], "by_index": {0: {"step": 3}}}
     back = unpack_state(pack_state(state))
     assert torch.equal(back["w"], state["w"]) and back["a"].tolist() == [True, False]
     assert back["rng"] == state["rng"] and back["nested"] == [{"k": 1.5}, None] and back["n"] == 3
+    assert back["by_index"] == {0: {"step": 3}}  # int keys survive (optimizer states need them)
 
 
 @pytest.mark.parametrize("damage, match", [

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import numpy as np
+import torch
 
 
 class Batch(NamedTuple):
@@ -46,6 +47,9 @@ class ReplayBuffer:
         self.used_for_aug = np.zeros(capacity, dtype=bool)
         self.ptr = 0
         self.size = 0
+        self.n_added = 0
+        """Rows ever written (real and counterfactual); the row written ``w``-th lives in slot
+        ``w % capacity`` until ``n_added`` exceeds ``w + capacity``."""
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
@@ -101,17 +105,25 @@ class ReplayBuffer:
             raise ValueError("add_batch: all arrays need the same first dimension")
         if k > self.capacity:
             raise ValueError(f"add_batch of {k} rows exceeds capacity {self.capacity}")
+        obs = np.asarray(obs, dtype=np.float32)
+        next_obs = np.asarray(next_obs, dtype=np.float32)
+        if obs.shape != (k, self.obs_size) or next_obs.shape != (k, self.obs_size):
+            raise ValueError(
+                f"add_batch: obs and next_obs must have shape ({k}, {self.obs_size}), "
+                f"got {obs.shape} and {next_obs.shape}"
+            )
         idx = (self.ptr + np.arange(k)) % self.capacity
         self.obs[idx] = obs
         self.action[idx] = np.asarray(action, dtype=np.float32).reshape(k, self.action_size)
-        self.reward[idx] = reward
+        self.reward[idx] = np.asarray(reward, dtype=np.float32).reshape(k)
         self.next_obs[idx] = next_obs
-        self.done[idx] = done
+        self.done[idx] = np.asarray(done, dtype=np.float32).reshape(k)
         self.is_cf[idx] = is_cf
         self.used_for_aug[idx] = False
         self._on_added(idx)
         self.ptr = int((self.ptr + k) % self.capacity)
         self.size = int(min(self.size + k, self.capacity))
+        self.n_added += k
         return idx
 
     def _on_added(self, idx: np.ndarray) -> None:
@@ -147,33 +159,51 @@ class ReplayBuffer:
             raise ValueError("cannot sample from an empty buffer; add transitions first")
         return self.gather(self.rng.integers(0, self.size, size=batch_size))
 
+    _ARRAYS = ("obs", "action", "reward", "next_obs", "done", "is_cf", "used_for_aug")
+    """Names of the per-slot arrays saved by :meth:`state_dict` (subclasses extend it)."""
+
     def state_dict(self) -> dict[str, Any]:
-        """Arrays (filled part only), pointers and RNG state."""
+        """Arrays (filled part only, as CPU tensors), pointers and RNG state (a dict of ints).
+
+        Only tensors and plain Python values, so ``torch.save`` / ``torch.load(weights_only=True)``
+        accept it.
+        """
         n = self.size
-        return {
-            "capacity": self.capacity,
-            "obs": self.obs[:n].copy(),
-            "action": self.action[:n].copy(),
-            "reward": self.reward[:n].copy(),
-            "next_obs": self.next_obs[:n].copy(),
-            "done": self.done[:n].copy(),
-            "is_cf": self.is_cf[:n].copy(),
-            "used_for_aug": self.used_for_aug[:n].copy(),
-            "ptr": self.ptr,
-            "size": self.size,
-            "rng": self.rng.bit_generator.state,
-        }
+        state: dict[str, Any] = {name: to_tensor(getattr(self, name)[:n]) for name in self._ARRAYS}
+        state.update(
+            capacity=self.capacity,
+            ptr=self.ptr,
+            size=self.size,
+            n_added=self.n_added,
+            rng=self.rng.bit_generator.state,
+        )
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore from :meth:`state_dict` (the capacity must match)."""
+        """Restore from :meth:`state_dict` (the capacity must match); arrays may be tensors."""
         if int(state["capacity"]) != self.capacity:
             raise ValueError(
                 f"buffer state has capacity {state['capacity']}, this buffer {self.capacity}; "
                 "build the buffer with the checkpoint's capacity"
             )
         n = int(state["size"])
-        for name in ("obs", "action", "reward", "next_obs", "done", "is_cf", "used_for_aug"):
-            getattr(self, name)[:n] = state[name]
+        for name in self._ARRAYS:
+            arr = getattr(self, name)
+            arr[:n] = to_numpy(state[name])
+            arr[n:] = 0
         self.ptr = int(state["ptr"])
         self.size = n
+        self.n_added = int(state.get("n_added", n))
         self.rng.bit_generator.state = state["rng"]
+
+
+def to_tensor(arr: np.ndarray) -> torch.Tensor:
+    """A CPU tensor holding a copy of ``arr`` (for saveable state dicts)."""
+    return torch.from_numpy(np.ascontiguousarray(arr).copy())
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    """A numpy view of a CPU tensor (or ``np.asarray`` of anything else)."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)

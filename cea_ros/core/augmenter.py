@@ -1,0 +1,455 @@
+"""CTP augmentation: counterfactual transitions matched to the closest real transition pair.
+
+A round draws real transitions not yet used for augmentation, builds every counterfactual
+``(s, â)`` (untaken discrete actions, or maximum-entropy continuous samples), predicts
+``ŝ' = s + d̂`` with the STA, finds for each ``ŝ'`` the nearest real next state in the buffer
+(L2 or L1; counterfactual rows are never matched), keeps the closest ``threshold_ratio`` of the
+pairs, copies reward and done from the matched real transition and stores ``(s, â, r*, ŝ')``
+flagged counterfactual. The nearest-neighbour search is exact (brute force as blocked matrix
+products, so its working memory is ``O(block)`` whatever the buffer size; a first pass keeps only
+each query's smallest distance per block, a second finds the index for the kept queries), and
+selects the kept pairs with ``torch.topk`` instead of a full sort.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from cea_ros.core.agent import Transition
+from cea_ros.core.buffers.base import ReplayBuffer
+from cea_ros.core.cea_config import CEAConfig, cea_config_from_overrides, config_to_dict
+from cea_ros.core.counterfactual import discrete_counterfactuals, max_entropy_actions
+from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.sta import ActionDeterminedMap, StateTransitionAutoencoder
+
+DIAGNOSTIC_KEYS = (
+    "aug_ms", "n_cf_added", "n_sources", "n_queries", "sta_loss", "sta_pretrained",
+    "nan_rejected", "cf_fraction",
+)
+"""Keys of the dict returned by :meth:`CounterfactualAugmenter.on_env_step` (always all of them)."""
+STA_CHUNK = 4096
+"""Rows per STA sampling call inside a round."""
+
+
+class Matches(NamedTuple):
+    """Nearest real next states of a set of queries."""
+
+    query: torch.Tensor
+    """Query rows, ``(k,)`` long."""
+    target: torch.Tensor
+    """Matched target rows (indices into the target array), ``(k,)`` long; -1 where none."""
+    dist: torch.Tensor
+    """Distance of each pair in the chosen metric, ``(k,)`` float32; inf where none."""
+
+
+class _L2Blocks:
+    """Squared-L2 distances up to a per-query constant, as one matrix product per block.
+
+    With queries and targets centred on the queries' mean ``c``, ``|q - t|^2 = |q|^2 + (|t|^2 - 2 q.t)``;
+    the bracket is ``[q, 1, 0..] . [-2 t, |t|^2, 0..]`` (padded to a multiple of 8 columns). A target
+    is invalid (``[0, +inf]``, distance inf) when ``valid`` says so or its row holds NaN/inf.
+    """
+
+    def __init__(self, queries: torch.Tensor) -> None:
+        self.o = queries.shape[1]
+        self.k = ((self.o + 1 + 7) // 8) * 8
+        self.center = queries.mean(0)
+        qc = queries - self.center
+        self.q2 = (qc * qc).sum(1)
+        self.qa = torch.zeros(queries.shape[0], self.k, dtype=torch.float32)
+        self.qa[:, : self.o] = qc
+        self.qa[:, self.o] = 1.0
+
+    def prepare(self, block: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        ta = torch.empty(block.shape[0], self.k, dtype=torch.float32)
+        t = ta[:, : self.o]
+        torch.sub(block, self.center, out=t)
+        t2 = ta[:, self.o]
+        torch.sum(t * t, dim=1, out=t2)
+        t.mul_(-2.0)
+        ta[:, self.o + 1:] = 0.0
+        ok = torch.isfinite(t2)
+        if valid is not None:
+            ok &= valid
+        if not bool(ok.all()):
+            bad = ~ok
+            ta.masked_fill_(bad[:, None], 0.0)
+            t2.masked_fill_(bad, math.inf)
+        return ta
+
+    def dist(self, rows: torch.Tensor | slice, ta: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        if out is None:
+            return torch.mm(self.qa[rows], ta.T)
+        return torch.mm(self.qa[rows], ta.T, out=out)
+
+    @staticmethod
+    def nbytes(prepared: torch.Tensor) -> int:
+        return prepared.numel() * 4
+
+
+class _L1Blocks:
+    """L1 distances per block (``torch.cdist`` with p=1); invalid (or non-finite) targets at inf."""
+
+    def __init__(self, queries: torch.Tensor) -> None:
+        self.queries = queries
+        self.q2 = torch.zeros(queries.shape[0])
+
+    def prepare(self, block: torch.Tensor, valid: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        ok = torch.isfinite(block.sum(1))
+        if valid is not None:
+            ok &= valid
+        return torch.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0), ~ok
+
+    def dist(self, rows: torch.Tensor | slice, prepared: tuple[torch.Tensor, torch.Tensor],
+             out: torch.Tensor | None = None) -> torch.Tensor:
+        block, invalid = prepared
+        d = torch.cdist(self.queries[rows], block, p=1.0)
+        return d.masked_fill_(invalid[None, :], math.inf)
+
+    @staticmethod
+    def nbytes(prepared: tuple[torch.Tensor, torch.Tensor]) -> int:
+        return prepared[0].numel() * 4 + prepared[1].numel()
+
+
+def nearest_real(
+    queries: torch.Tensor,
+    targets: np.ndarray | torch.Tensor,
+    valid: np.ndarray | torch.Tensor | None = None,
+    metric: str = "l2",
+    keep: int | None = None,
+    block_elems: int = 1 << 19,
+    cache_bytes: int = 32 << 20,
+) -> Matches:
+    """Exact nearest target row of every query, or only of the ``keep`` closest queries.
+
+    ``queries``: ``(Q, O)`` finite float32; ``targets``: ``(N, O)`` (a numpy array is used without a
+    copy); ``valid``: ``(N,)`` bool, the rows that may be matched (non-finite rows never are).
+    ``keep=None`` returns every query in order (``target = -1``, ``dist = inf`` when no row is
+    valid); ``keep=k`` returns the ``k`` pairs with the smallest distance, closest first.
+    Memory: about ``block_elems`` distances at a time plus ``O(Q)``, plus at most ``cache_bytes``
+    of prepared target blocks kept between the two passes; independent of ``N``.
+    """
+    if metric not in ("l2", "l1"):
+        raise ValueError(f"metric must be 'l2' or 'l1', got {metric!r}")
+    queries = queries.to(torch.float32)
+    tgt = torch.from_numpy(targets) if isinstance(targets, np.ndarray) else targets
+    tgt_valid = None
+    if valid is not None:
+        tgt_valid = torch.from_numpy(np.asarray(valid, dtype=bool)) if isinstance(valid, np.ndarray) else valid
+    n_q, n_t = queries.shape[0], tgt.shape[0]
+    empty = torch.zeros(0, dtype=torch.long)
+    if n_q == 0 or (keep is not None and keep <= 0):
+        return Matches(empty, empty.clone(), torch.zeros(0))
+    blocks = _L2Blocks(queries) if metric == "l2" else _L1Blocks(queries)
+    qb = min(n_q, 512)
+    tb = max(256, block_elems // qb)
+    n_tb = (n_t + tb - 1) // tb
+    best = torch.full((n_q,), math.inf)
+    best_blk = torch.zeros(n_q, dtype=torch.long)
+    buf = torch.empty(qb * tb)
+    cache: dict[int, Any] = {}
+    cached = 0
+
+    def prepared_block(jb: int) -> Any:
+        if jb in cache:
+            return cache[jb]
+        j = jb * tb
+        block_valid = None if tgt_valid is None else tgt_valid[j: j + tb]
+        prepared = blocks.prepare(tgt[j: j + tb].to(torch.float32), block_valid)
+        nonlocal cached
+        if cached + blocks.nbytes(prepared) <= cache_bytes:
+            cache[jb] = prepared
+            cached += blocks.nbytes(prepared)
+        return prepared
+
+    # pass 1: per query, the smallest (shifted) distance and the target block that holds it.
+    # Block minima go to a (target blocks x queries) table, at most 8 Mi entries at a time.
+    span = max(qb, ((8 << 20) // max(1, n_tb)) // qb * qb)
+    for s0 in range(0, n_q, span):
+        s1 = min(n_q, s0 + span)
+        table = torch.empty(n_tb, s1 - s0)
+        for jb in range(n_tb):
+            prepared = prepared_block(jb)
+            nt = min(tb, n_t - jb * tb)
+            for i in range(s0, s1, qb):
+                nq = min(qb, s1 - i)
+                d = blocks.dist(slice(i, i + nq), prepared, out=buf[: nq * nt].view(nq, nt))
+                torch.amin(d, 1, out=table[jb, i - s0: i - s0 + nq])
+        torch.min(table, 0, out=(best[s0:s1], best_blk[s0:s1]))
+    approx = best + blocks.q2
+    found = torch.isfinite(approx)
+    if keep is None:
+        sel = torch.nonzero(found).reshape(-1)
+    else:
+        k = min(int(keep), int(found.sum()))
+        sel = torch.topk(approx.masked_fill(~found, math.inf), k, largest=False).indices
+    # pass 2: the index of the nearest row, searching only the winning block of each query
+    target = torch.full((sel.shape[0],), -1, dtype=torch.long)
+    if sel.numel():
+        order = torch.argsort(best_blk[sel], stable=True)
+        sel_sorted = sel[order]
+        blk_ids, counts = torch.unique_consecutive(best_blk[sel_sorted], return_counts=True)
+        start = 0
+        for jb, c in zip(blk_ids.tolist(), counts.tolist()):
+            rows = sel_sorted[start: start + c]
+            target[order[start: start + c]] = blocks.dist(rows, prepared_block(jb)).argmin(1) + jb * tb
+            start += c
+    diff = queries[sel] - tgt[target.clamp_min(0)].to(torch.float32)
+    dist = diff.norm(dim=1) if metric == "l2" else diff.abs().sum(1)
+    if keep is None:
+        all_t = torch.full((n_q,), -1, dtype=torch.long)
+        all_d = torch.full((n_q,), math.inf)
+        all_t[sel] = target
+        all_d[sel] = dist
+        return Matches(torch.arange(n_q), all_t, all_d)
+    order = torch.argsort(dist, stable=True)
+    return Matches(sel[order], target[order], dist[order])
+
+
+def _finite_rows(*arrays: np.ndarray) -> np.ndarray:
+    ok = np.ones(len(arrays[0]), dtype=bool)
+    for a in arrays:
+        ok &= np.isfinite(a).all(axis=tuple(range(1, a.ndim))) if a.ndim > 1 else np.isfinite(a)
+    return ok
+
+
+class CounterfactualAugmenter:
+    """Adds counterfactual transitions to a :class:`ReplayBuffer` it wraps (it does not fork it).
+
+    Call :meth:`on_env_step` once per real environment step, after the real transition was
+    stored in the buffer: it pre-trains the STA on the first ``pretrain_transitions`` real
+    transitions (unless a pre-trained STA was loaded with :meth:`load_sta`), fine-tunes it online
+    when configured, and runs an augmentation round (:meth:`augment`) every ``interval_steps``
+    steps until the buffer is full.
+    """
+
+    def __init__(self, space: SpaceSpec, buffer: ReplayBuffer, sta: StateTransitionAutoencoder,
+                 config: CEAConfig, generator: torch.Generator) -> None:
+        if buffer.obs_size != space.obs_size:
+            raise ValueError(f"buffer obs_size {buffer.obs_size} != spec obs_size {space.obs_size}")
+        if buffer.action_size != space.action_size:
+            raise ValueError(
+                f"buffer action_size {buffer.action_size} != spec action dimension {space.action_size}; "
+                "build the buffer with action_size=space.action_size"
+            )
+        if config.sta.set_action_determined and not space.discrete:
+            raise ValueError(
+                "sta.set_action_determined needs a discrete action space; turn it off for box actions"
+            )
+        self.space = space
+        self.buffer = buffer
+        self.sta = sta
+        self.config = config
+        self.generator = generator
+        self.ad_map: ActionDeterminedMap | None = None
+        if config.sta.set_action_determined and space.action_determined:
+            self.ad_map = ActionDeterminedMap(space.action_determined, space.action_n)
+        self.steps = 0
+        self.real_seen = 0
+        self.sta_ready = config.pretrain_transitions == 0
+        self.rounds = 0
+        self.cf_added_total = 0
+        self.nan_rejected = 0
+        self.last_sta_loss = 0.0
+        self._low = torch.as_tensor(space.action_low, dtype=torch.float32)
+        self._high = torch.as_tensor(space.action_high, dtype=torch.float32)
+
+    # --- the per-step entry point -------------------------------------------------------------
+    def on_env_step(self, transition: Transition) -> dict[str, float]:
+        """Account for one real step; train the STA / augment when due. Returns diagnostics."""
+        self.steps += 1
+        out = dict.fromkeys(DIAGNOSTIC_KEYS, 0.0)
+        arrays = tuple(np.asarray(x, dtype=np.float64) for x in (
+            transition.obs, transition.action, transition.next_obs, [transition.reward]))
+        if all(np.isfinite(a).all() for a in arrays):
+            self.real_seen += 1
+            if self.ad_map is not None and self.sta_ready:  # before pre-training it learns from the buffer
+                self.ad_map.update(torch.from_numpy(arrays[1]), torch.from_numpy(arrays[2])[None])
+        else:
+            self.nan_rejected += 1  # the buffer row is skipped by every round and by STA training
+        if not self.sta_ready and self.real_seen >= self.config.pretrain_transitions:
+            if len(self._real_finite()):  # else the caller stored nothing yet: try again next step
+                out["sta_loss"] = self.pretrain_from_buffer()
+                out["sta_pretrained"] = 1.0
+        elif self.sta_ready and self.config.finetune_every and self.steps % self.config.finetune_every == 0:
+            out["sta_loss"] = self.finetune()
+        if self.sta_ready and self.steps % self.config.interval_steps == 0 and not self.buffer.full:
+            out.update(self.augment())
+        out["sta_loss"] = out["sta_loss"] or self.last_sta_loss
+        out["nan_rejected"] = float(self.nan_rejected)
+        out["cf_fraction"] = self.buffer.n_cf / max(1, len(self.buffer))
+        return out
+
+    # --- STA training ---------------------------------------------------------------------------
+    def _real_finite(self) -> np.ndarray:
+        b = self.buffer
+        idx = b.real_indices()
+        return idx[_finite_rows(b.obs[idx], b.action[idx], b.next_obs[idx], b.reward[idx])]
+
+    def pretrain_from_buffer(self) -> float:
+        """Pre-train the STA (and learn the action-determined map) on every real, finite transition
+        in the buffer; returns the final loss."""
+        idx = self._real_finite()
+        if len(idx) == 0:
+            raise ValueError("no finite real transition in the buffer to pre-train the STA on")
+        b = self.buffer
+        stats = self.sta.fit(torch.from_numpy(b.obs[idx]), torch.from_numpy(b.action[idx]),
+                             torch.from_numpy(b.next_obs[idx]), self.config.pretrain_updates, self.generator)
+        if self.ad_map is not None:
+            self.ad_map.update(torch.from_numpy(b.action[idx, 0]), torch.from_numpy(b.next_obs[idx]))
+        self.sta_ready = True
+        self.last_sta_loss = stats["sta_loss"]
+        return self.last_sta_loss
+
+    def finetune(self) -> float:
+        """``finetune_updates`` STA steps on minibatches of real, finite buffer rows."""
+        b = self.buffer
+        bs = self.config.sta.batch_size
+        loss = self.last_sta_loss
+        for _ in range(self.config.finetune_updates):
+            cand = torch.randint(0, len(b), (4 * bs,), generator=self.generator).numpy()
+            cand = cand[~b.is_cf[cand]]
+            cand = cand[_finite_rows(b.obs[cand], b.action[cand], b.next_obs[cand], b.reward[cand])][:bs]
+            if len(cand) == 0:
+                break
+            loss = self.sta.train_step(torch.from_numpy(b.obs[cand]), torch.from_numpy(b.action[cand]),
+                                       torch.from_numpy(b.next_obs[cand]), self.generator)["sta_loss"]
+        self.last_sta_loss = loss
+        return loss
+
+    def load_sta(self, state_dict: dict[str, Any]) -> None:
+        """Use a pre-trained STA (a ``to_payload`` dict or a bare module state dict); skips pre-training."""
+        self.sta.load_payload(state_dict)
+        self.sta_ready = True
+
+    # --- one augmentation round -------------------------------------------------------------------
+    def counterfactual_actions(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(rows, cf_actions)`` for source actions ``(k, action_size)``: source row of each query
+        and its counterfactual action ``(Q, action_size)``."""
+        if self.space.discrete:
+            rows, cf = discrete_counterfactuals(actions[:, 0].round().long(), self.space.action_n)
+            return rows, cf.to(torch.float32)[:, None]
+        c = self.config
+        new = max_entropy_actions(
+            actions, self._low, self._high, c.n_new_actions, self.generator, bandwidth=c.bandwidth,
+            steps=c.entropy_steps, lr=c.entropy_lr, estimator=c.entropy_estimator,
+            grid_points=c.grid_points, mc_points=c.mc_points, normalize=c.entropy_normalize,
+            init=c.entropy_init,
+        )
+        k = actions.shape[0]
+        rows = torch.arange(k).repeat_interleave(c.n_new_actions)
+        return rows, new.reshape(k * c.n_new_actions, self.space.action_size)
+
+    def _budget(self, n_queries: int) -> int:
+        """How many pairs this round may keep: the ratio, the free slots, the counterfactual cap."""
+        b, c = self.buffer, self.config
+        ratio = c.threshold_ratio * ((1.0 - b.n_real / b.capacity) if c.anneal else 1.0)
+        k = int(math.floor(ratio * n_queries + 1e-9))
+        k = min(k, b.capacity - len(b))
+        if c.max_cf_fraction < 1.0:
+            allowed = (c.max_cf_fraction * len(b) - b.n_cf) / (1.0 - c.max_cf_fraction)
+            k = min(k, int(math.floor(allowed + 1e-9)))
+        return max(k, 0)
+
+    def augment(self, sources: np.ndarray | None = None) -> dict[str, float]:
+        """Run one round on ``sources`` (default: every real row not yet used; at most
+        ``rows_per_round`` / ``max_rows_per_round``, drawn at random). Returns ``aug_ms``,
+        ``n_cf_added``, ``n_sources``, ``n_queries``."""
+        t0 = time.perf_counter()
+        b, c = self.buffer, self.config
+        res = {"aug_ms": 0.0, "n_cf_added": 0.0, "n_sources": 0.0, "n_queries": 0.0}
+        if b.full:
+            return res
+        if sources is None:
+            src = b.unused_real_indices()
+        else:
+            src = np.unique(np.asarray(sources, dtype=np.int64))
+            if len(src) and (src.min() < 0 or src.max() >= len(b) or b.is_cf[src].any()):
+                raise ValueError("augment sources must be filled, real rows of the buffer")
+        ok = _finite_rows(b.obs[src], b.action[src], b.next_obs[src], b.reward[src])
+        b.used_for_aug[src[~ok]] = True  # never a source: rows with NaN/inf
+        src = src[ok]
+        limit = min(c.rows_per_round or c.max_rows_per_round, c.max_rows_per_round)
+        if len(src) > limit:
+            pick = torch.randperm(len(src), generator=self.generator)[:limit].numpy()
+            src = np.sort(src[pick])
+        per_row = (self.space.action_n - 1) if self.space.discrete else c.n_new_actions
+        keep = self._budget(len(src) * per_row)
+        if len(src) == 0 or keep == 0:
+            return res  # sources stay unused for a later round
+        obs = torch.from_numpy(b.obs[src])
+        rows, cf_act = self.counterfactual_actions(torch.from_numpy(b.action[src]))
+        q_obs = obs[rows]
+        cf_next = torch.empty_like(q_obs)
+        for i in range(0, len(rows), STA_CHUNK):  # chunks keep the MLP's activations in cache
+            cf_next[i: i + STA_CHUNK] = q_obs[i: i + STA_CHUNK] + self.sta.sample(
+                q_obs[i: i + STA_CHUNK], cf_act[i: i + STA_CHUNK], self.generator)
+        if self.ad_map is not None:
+            self.ad_map.apply(cf_next, cf_act)
+        finite = torch.isfinite(cf_next).all(1)
+        qrows = torch.nonzero(finite).reshape(-1)
+        n = len(b)
+        m = nearest_real(cf_next[qrows], b.next_obs[:n], ~b.is_cf[:n], c.distance, keep, c.nn_block_elems)
+        kept = qrows[m.query].numpy()
+        tgt = m.target.numpy()
+        b.used_for_aug[src] = True
+        if len(kept):
+            b.add_batch(q_obs.numpy()[kept], cf_act.numpy()[kept], b.reward[tgt].copy(),
+                        cf_next.numpy()[kept], b.done[tgt].copy(), is_cf=True)
+        self.rounds += 1
+        self.cf_added_total += len(kept)
+        res.update(aug_ms=(time.perf_counter() - t0) * 1e3, n_cf_added=float(len(kept)),
+                   n_sources=float(len(src)), n_queries=float(len(rows)))
+        return res
+
+    # --- persistence ----------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """STA weights and optimiser, RNG, counters, learned action map (tensors/numbers/strings)."""
+        return {
+            "config": config_to_dict(self.config),
+            "sta": self.sta.to_payload(),
+            "sta_optimizer": self.sta.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "steps": self.steps,
+            "real_seen": self.real_seen,
+            "sta_ready": self.sta_ready,
+            "rounds": self.rounds,
+            "cf_added_total": self.cf_added_total,
+            "nan_rejected": self.nan_rejected,
+            "last_sta_loss": self.last_sta_loss,
+            "ad_map": None if self.ad_map is None else self.ad_map.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from :meth:`state_dict` (the buffer is restored separately, by its owner)."""
+        self.sta.load_payload(state["sta"])
+        self.sta.optimizer.load_state_dict(state["sta_optimizer"])
+        self.generator.set_state(state["generator"])
+        self.steps = int(state["steps"])
+        self.real_seen = int(state["real_seen"])
+        self.sta_ready = bool(state["sta_ready"])
+        self.rounds = int(state["rounds"])
+        self.cf_added_total = int(state["cf_added_total"])
+        self.nan_rejected = int(state["nan_rejected"])
+        self.last_sta_loss = float(state["last_sta_loss"])
+        if self.ad_map is not None and state.get("ad_map") is not None:
+            self.ad_map.load_state_dict(state["ad_map"])
+
+
+def build_augmenter(space: SpaceSpec, buffer: ReplayBuffer, seed: int,
+                    overrides: dict[str, Any] | None = None) -> CounterfactualAugmenter:
+    """A :class:`CounterfactualAugmenter` with a fresh STA, configured by ``overrides``.
+
+    ``overrides``: :class:`CEAConfig` field names (``"sta"``: a dict of STA options). The STA's
+    weights and every random draw of the augmenter come from one ``torch.Generator`` seeded with
+    ``seed``.
+    """
+    config = cea_config_from_overrides(overrides)
+    gen = torch.Generator().manual_seed(int(seed))
+    sta = StateTransitionAutoencoder(space, config.sta, gen)
+    return CounterfactualAugmenter(space, buffer, sta, config, gen)

@@ -1,0 +1,202 @@
+"""Configurations of the learning backbones: frozen dataclasses, paper defaults, checked on creation.
+
+Defaults are the paper's appendix table where it gives a value; other values are stated with the
+reason in the field's docstring. Build a variant with ``dataclasses.replace(cfg, field=value)`` or
+:func:`config_with_overrides` (which names the valid fields when a key is wrong).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+
+def _positive_int(name: str, value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+def _nonneg_int(name: str, value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+
+
+def _in_range(name: str, value: float, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
+    if not ok:
+        lb = "(" if lo_open else "["
+        rb = ")" if hi_open else "]"
+        raise ValueError(f"{name} must be a finite number in {lb}{lo}, {hi}{rb}, got {value!r}")
+
+
+def _check_per(cfg: "RainbowConfig | DDPGConfig") -> None:
+    _in_range("alpha", cfg.alpha, 0.0, math.inf, hi_open=True)
+    _in_range("beta", cfg.beta, 0.0, 1.0)
+    _in_range("prior_eps", cfg.prior_eps, 0.0, math.inf, lo_open=True, hi_open=True)
+    _nonneg_int("beta_anneal_steps", cfg.beta_anneal_steps)
+
+
+@dataclass(frozen=True)
+class RainbowConfig:
+    """Rainbow DQN: dueling, noisy (factorised Gaussian), C51, n-step, double Q; PER optional."""
+
+    gamma: float = 0.99
+    """Discount factor (paper: 0.99). Must be in [0, 1)."""
+    lr: float = 1e-3
+    """Adam learning rate. The paper's table gives none; 1e-3 is Adam's default, which the Rainbow
+    code the CEA authors build on uses."""
+    hidden: int = 128
+    """Width of the feature layer and of each dueling stream's hidden layer."""
+    atoms: int = 51
+    """Number of atoms of the C51 return distribution (paper: 51). At least 2."""
+    v_min: float = 0.0
+    """Lowest atom (paper: 0). Set it below the smallest discounted return for negative rewards."""
+    v_max: float = 200.0
+    """Highest atom (paper: 200). Must exceed ``v_min``."""
+    noisy_std: float = 0.5
+    """Initial sigma of the factorised noisy layers (Fortunato et al.: 0.5). Must be > 0."""
+    n_step: int = 3
+    """Steps summed into the n-step return (1 turns n-step off). The loss is the 1-step C51 loss
+    plus the n-step one, each row's n-step view bootstrapping with its own ``gamma^k``."""
+    memory_size: int = 20000
+    """Replay capacity in transitions, real and counterfactual together (paper: 20000)."""
+    batch_size: int = 128
+    """Transitions per gradient step (paper: 128)."""
+    target_update: int = 100
+    """Gradient steps between hard copies of the online network into the target (paper: 100)."""
+    warmup: int = 128
+    """Real transitions to collect before the first gradient step (the reference code starts once
+    the buffer holds one batch). Never fewer than ``batch_size`` are used."""
+    train_every: int = 1
+    """Env steps per training round (1 = a round after every env step, as in the paper)."""
+    gradient_steps: int = 1
+    """Gradient steps in one training round: the most work one ``update()`` call does."""
+    max_grad_norm: float = 10.0
+    """Gradient-norm clip (the reference code: 10). 0 disables clipping."""
+    per: bool = False
+    """Prioritised replay (the ``-per`` algos). Set by the factory from the algo name."""
+    alpha: float = 0.2
+    """PER priority exponent (paper: 0.2). 0 = uniform."""
+    beta: float = 0.6
+    """PER importance-sampling exponent at the start (paper: 0.6), in [0, 1]."""
+    prior_eps: float = 1e-6
+    """Added to every priority so that no row gets probability 0 (paper: 1e-6)."""
+    beta_anneal_steps: int = 0
+    """Gradient steps over which beta rises linearly to 1; 0 keeps it at ``beta`` (the default,
+    since the paper gives a fixed beta)."""
+
+    def __post_init__(self) -> None:
+        _in_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        _in_range("lr", self.lr, 0.0, math.inf, lo_open=True, hi_open=True)
+        for name in ("hidden", "n_step", "memory_size", "batch_size", "target_update", "train_every", "gradient_steps"):
+            _positive_int(name, getattr(self, name))
+        _nonneg_int("warmup", self.warmup)
+        if isinstance(self.atoms, bool) or not isinstance(self.atoms, int) or self.atoms < 2:
+            raise ValueError(f"atoms must be an integer >= 2, got {self.atoms!r}")
+        _in_range("v_min", self.v_min, -math.inf, math.inf, lo_open=True, hi_open=True)
+        _in_range("v_max", self.v_max, -math.inf, math.inf, lo_open=True, hi_open=True)
+        if self.v_max <= self.v_min:
+            raise ValueError(f"v_max ({self.v_max}) must be greater than v_min ({self.v_min})")
+        _in_range("noisy_std", self.noisy_std, 0.0, math.inf, lo_open=True, hi_open=True)
+        _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
+        if self.batch_size > self.memory_size:
+            raise ValueError(f"batch_size ({self.batch_size}) must not exceed memory_size ({self.memory_size})")
+        if not isinstance(self.per, bool):
+            raise ValueError(f"per must be True or False, got {self.per!r}")
+        _check_per(self)
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """DDPG with Gaussian exploration noise and soft-updated target networks; PER optional."""
+
+    actor_lr: float = 2e-4
+    """Actor Adam learning rate (paper: 2e-4)."""
+    critic_lr: float = 2e-4
+    """Critic Adam learning rate (paper: 2e-4)."""
+    hidden: int = 128
+    """Width of each hidden layer of actor and critic (paper: 128)."""
+    hidden_layers: int = 2
+    """Hidden layers in actor and critic (the paper gives the width only; 2 is the DDPG norm)."""
+    buffer_size: int = 50000
+    """Replay capacity in transitions, real and counterfactual together (paper: 5e4)."""
+    warmup: int = 5000
+    """Real transitions before the first gradient step (paper's "minimal size": 5e3)."""
+    random_warmup: bool = True
+    """Act uniformly at random over the box until ``warmup`` transitions are stored (with the
+    paper's small sigma, the untrained actor alone explores little)."""
+    gamma: float = 0.98
+    """Discount factor (paper: 0.98). Must be in [0, 1)."""
+    sigma: float = 0.01
+    """Exploration noise std as a fraction of the half-width of the action box (paper: 0.01):
+    the noise std in dimension i is ``sigma * (high_i - low_i) / 2``."""
+    tau: float = 0.005
+    """Soft target update rate (paper: 0.005), in (0, 1]."""
+    batch_size: int = 128
+    """Transitions per gradient step (paper: 128)."""
+    train_every: int = 1
+    """Env steps per training round (1 = a round after every env step, as in the paper)."""
+    gradient_steps: int = 1
+    """Gradient steps in one training round: the most work one ``update()`` call does."""
+    max_grad_norm: float = 0.0
+    """Gradient-norm clip for actor and critic; 0 (the default) disables it."""
+    per: bool = False
+    """Prioritised replay (the ``-per`` algos). Set by the factory from the algo name."""
+    alpha: float = 0.2
+    """PER priority exponent (as the paper's Rainbow: 0.2)."""
+    beta: float = 0.6
+    """PER importance-sampling exponent at the start (as the paper's Rainbow: 0.6), in [0, 1]."""
+    prior_eps: float = 1e-6
+    """Added to every priority (|TD error|) so that none is 0."""
+    beta_anneal_steps: int = 0
+    """Gradient steps over which beta rises linearly to 1; 0 keeps it fixed."""
+
+    def __post_init__(self) -> None:
+        for name in ("actor_lr", "critic_lr"):
+            _in_range(name, getattr(self, name), 0.0, math.inf, lo_open=True, hi_open=True)
+        for name in ("hidden", "hidden_layers", "buffer_size", "batch_size", "train_every", "gradient_steps"):
+            _positive_int(name, getattr(self, name))
+        _nonneg_int("warmup", self.warmup)
+        _in_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        _in_range("sigma", self.sigma, 0.0, math.inf, hi_open=True)
+        _in_range("tau", self.tau, 0.0, 1.0, lo_open=True)
+        _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})")
+        for name in ("per", "random_warmup"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        _check_per(self)
+
+
+C = TypeVar("C", RainbowConfig, DDPGConfig)
+
+
+def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
+    """``dataclasses.replace`` that names the valid fields when a key is unknown.
+
+    Integers are accepted for float fields (``lr=1`` means 1.0).
+    """
+    if not overrides:
+        return config
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise ValueError(
+            f"unknown {type(config).__name__} option(s) {unknown}; valid: {', '.join(fields)}"
+        )
+    values = {}
+    for k, v in overrides.items():
+        default = getattr(config, k)
+        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        values[k] = v
+    return dataclasses.replace(config, **values)
+
+
+def config_to_dict(config: RainbowConfig | DDPGConfig) -> dict[str, Any]:
+    """Plain dict of the fields (saveable with ``torch.save``, JSON-serialisable)."""
+    return dataclasses.asdict(config)

@@ -1,0 +1,124 @@
+"""The direct training loop: an agent against an env, no ROS in between. Writes no files.
+
+It is the yardstick for what the ROS stack costs: per env step the agent acts, observes the
+transition and runs :meth:`~cea_ros.core.agent.Agent.update` once, the same order the agent node
+follows in lockstep.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from cea_ros.core.agent import Agent, Transition
+
+
+class StepLike(Protocol):
+    """What one env step returns (``sim_bridge``'s ``StepResult`` fits)."""
+
+    observation: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+    metrics: dict[str, float]
+
+
+class EnvLike(Protocol):
+    """The env seam of the loop (any ``SimBackend`` fits)."""
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Start an episode deterministically from ``seed``; return the first observation."""
+        ...
+
+    def step(self, action: np.ndarray) -> StepLike:
+        """Apply ``action`` for one decision."""
+        ...
+
+
+def train(
+    agent: Agent,
+    env: EnvLike,
+    steps: int,
+    seed: int,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
+    env_errors: tuple[type[BaseException], ...] = (),
+) -> dict[str, Any]:
+    """Run ``steps`` env steps of learning; episode ``k`` (from 0) is reset with ``seed + k``.
+
+    ``on_episode`` receives one dict per finished episode: ``episode`` (index from 0), ``step``
+    (env steps so far, this episode included), ``return``, ``length``, ``wall_s`` (seconds since
+    the loop started), ``fallbacks`` (always 0: nothing times out here) and the per-step mean of
+    every step metric under its own name. An episode still running at the end is not reported.
+
+    An exception of a type in ``env_errors`` raised by ``env.step`` (a simulator crash) ends the
+    episode there, as if it had been truncated just before: the episode is reported with what it
+    had, nothing is recorded for the failed step, and the next episode begins.
+
+    Returns a summary: ``steps``, ``episodes``, ``wall_s``, ``steps_per_s``, ``mean_return``,
+    ``mean_return_last10``, ``best_return``, ``returns`` (all episode returns), ``unfinished_steps``,
+    ``env_errors`` (episodes ended by one) and ``last_update`` (the last non-empty ``update()`` dict).
+    """
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    t0 = time.perf_counter()
+    episode = 0
+    obs = np.asarray(env.reset(seed + episode), dtype=np.float64)
+    ep_return, ep_len = 0.0, 0
+    metric_sums: dict[str, float] = {}
+    returns: list[float] = []
+    last_update: dict[str, float] = {}
+    errors = 0
+    for step in range(1, steps + 1):
+        action = agent.act(obs, explore=True)
+        try:
+            res = env.step(action)
+        except env_errors:
+            errors += 1
+            ended = True
+        else:
+            next_obs = np.asarray(res.observation, dtype=np.float64)
+            agent.observe(
+                Transition(obs, action, float(res.reward), next_obs, bool(res.terminated), bool(res.truncated))
+            )
+            info = agent.update()
+            if info:
+                last_update = info
+            ep_return += float(res.reward)
+            ep_len += 1
+            for k, v in (res.metrics or {}).items():
+                metric_sums[k] = metric_sums.get(k, 0.0) + float(v)
+            ended = bool(res.terminated or res.truncated)
+            obs = next_obs
+        if ended:
+            row: dict[str, Any] = {
+                "episode": episode,
+                "step": step,
+                "return": ep_return,
+                "length": ep_len,
+                "wall_s": time.perf_counter() - t0,
+                "fallbacks": 0,
+            }
+            row.update({k: v / max(ep_len, 1) for k, v in metric_sums.items()})
+            returns.append(ep_return)
+            if on_episode is not None:
+                on_episode(row)
+            episode += 1
+            obs = np.asarray(env.reset(seed + episode), dtype=np.float64)
+            ep_return, ep_len, metric_sums = 0.0, 0, {}
+    wall = time.perf_counter() - t0
+    return {
+        "steps": steps,
+        "episodes": episode,
+        "wall_s": wall,
+        "steps_per_s": steps / wall if wall > 0 else math.inf,
+        "mean_return": float(np.mean(returns)) if returns else math.nan,
+        "mean_return_last10": float(np.mean(returns[-10:])) if returns else math.nan,
+        "best_return": float(np.max(returns)) if returns else math.nan,
+        "returns": returns,
+        "unfinished_steps": ep_len,
+        "env_errors": errors,
+        "last_update": last_update,
+    }

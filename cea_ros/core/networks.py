@@ -1,0 +1,292 @@
+"""Shared network and learner pieces of the backbones (Rainbow, DDPG).
+
+Every layer is initialised from a ``torch.Generator`` passed in, never from the global RNG, so an
+agent's weights follow from its seed alone (``nn.Linear`` would draw from the global RNG).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cea_ros.core.agent import Transition
+
+
+class SeededLinear(nn.Module):
+    """An affine layer initialised ``U(-b, b)`` from a generator, ``b = 1/sqrt(in)`` by default."""
+
+    def __init__(self, in_features: int, out_features: int, generator: torch.Generator, bound: float | None = None) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_features, in_features))
+        self.bias = nn.Parameter(torch.empty(out_features))
+        b = 1.0 / math.sqrt(in_features) if bound is None else float(bound)
+        with torch.no_grad():
+            self.weight.uniform_(-b, b, generator=generator)
+            self.bias.uniform_(-b, b, generator=generator)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x W^T + b``."""
+        return F.linear(x, self.weight, self.bias)
+
+
+def _scale_noise(x: torch.Tensor) -> torch.Tensor:
+    return x.sign() * x.abs().sqrt()
+
+
+class NoisyLinear(nn.Module):
+    """Factorised Gaussian noisy layer (Fortunato et al. 2018).
+
+    ``W = mu_W + sigma_W * (f(e_out) f(e_in)^T)``, ``b = mu_b + sigma_b * f(e_out)`` with
+    ``f(x) = sign(x) sqrt(|x|)`` and ``e ~ N(0, 1)``. The noise is held in buffers and redrawn only
+    by :meth:`reset_noise`; ``forward(x, noisy=False)`` uses the means. (A flag rather than
+    ``train()``/``eval()``, so that acting greedily never flips a mode another thread relies on.)
+    """
+
+    def __init__(self, in_features: int, out_features: int, std_init: float, generator: torch.Generator) -> None:
+        super().__init__()
+        self.in_features = in_features
+        self.out_features = out_features
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features))
+        self.weight_sigma = nn.Parameter(torch.full((out_features, in_features), std_init / math.sqrt(in_features)))
+        self.bias_mu = nn.Parameter(torch.empty(out_features))
+        self.bias_sigma = nn.Parameter(torch.full((out_features,), std_init / math.sqrt(out_features)))
+        self.register_buffer("weight_epsilon", torch.zeros(out_features, in_features))
+        self.register_buffer("bias_epsilon", torch.zeros(out_features))
+        bound = 1.0 / math.sqrt(in_features)
+        with torch.no_grad():
+            self.weight_mu.uniform_(-bound, bound, generator=generator)
+            self.bias_mu.uniform_(-bound, bound, generator=generator)
+
+    @torch.no_grad()
+    def reset_noise(self, generator: torch.Generator) -> None:
+        """Draw new factorised noise from ``generator`` (which must live on the layer's device)."""
+        dev = self.weight_mu.device
+        e_in = _scale_noise(torch.randn(self.in_features, generator=generator, device=dev))
+        e_out = _scale_noise(torch.randn(self.out_features, generator=generator, device=dev))
+        self.weight_epsilon.copy_(torch.outer(e_out, e_in))
+        self.bias_epsilon.copy_(e_out)
+
+    def forward(self, x: torch.Tensor, noisy: bool = True) -> torch.Tensor:
+        """The noisy affine map, or the mean map when ``noisy`` is False."""
+        if noisy:
+            w = self.weight_mu + self.weight_sigma * self.weight_epsilon
+            b = self.bias_mu + self.bias_sigma * self.bias_epsilon
+            return F.linear(x, w, b)
+        return F.linear(x, self.weight_mu, self.bias_mu)
+
+
+class RainbowNet(nn.Module):
+    """Dueling C51 network with noisy streams: returns log-probabilities ``(B, actions, atoms)``."""
+
+    def __init__(
+        self, obs_size: int, n_actions: int, atoms: int, hidden: int, noisy_std: float, generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        self.n_actions = n_actions
+        self.atoms = atoms
+        self.feature = SeededLinear(obs_size, hidden, generator)
+        self.adv_hidden = NoisyLinear(hidden, hidden, noisy_std, generator)
+        self.adv = NoisyLinear(hidden, n_actions * atoms, noisy_std, generator)
+        self.val_hidden = NoisyLinear(hidden, hidden, noisy_std, generator)
+        self.val = NoisyLinear(hidden, atoms, noisy_std, generator)
+
+    def forward(self, x: torch.Tensor, noisy: bool = True) -> torch.Tensor:
+        """Log-probabilities of the return atoms for every action (mean weights if not ``noisy``)."""
+        h = F.relu(self.feature(x))
+        adv = self.adv(F.relu(self.adv_hidden(h, noisy)), noisy).view(-1, self.n_actions, self.atoms)
+        val = self.val(F.relu(self.val_hidden(h, noisy)), noisy).view(-1, 1, self.atoms)
+        return F.log_softmax(val + adv - adv.mean(dim=1, keepdim=True), dim=-1)
+
+    def reset_noise(self, generator: torch.Generator) -> None:
+        """Redraw the noise of every noisy layer."""
+        for layer in (self.adv_hidden, self.adv, self.val_hidden, self.val):
+            layer.reset_noise(generator)
+
+
+def _mlp(sizes: Sequence[int], generator: torch.Generator, last_bound: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        last = i == len(sizes) - 2
+        layers.append(SeededLinear(sizes[i], sizes[i + 1], generator, bound=last_bound if last else None))
+        if not last:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Deterministic policy ``mu(s) = mid + half * tanh(MLP(s))`` inside the action box."""
+
+    def __init__(
+        self, obs_size: int, low: np.ndarray, high: np.ndarray, hidden: int, layers: int, generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        low_t = torch.as_tensor(low, dtype=torch.float32)
+        high_t = torch.as_tensor(high, dtype=torch.float32)
+        self.register_buffer("center", (low_t + high_t) / 2)
+        self.register_buffer("half_width", (high_t - low_t) / 2)
+        # the DDPG paper's small uniform init of the output layer keeps early actions near the middle
+        self.body = _mlp([obs_size] + [hidden] * layers + [len(low)], generator, last_bound=3e-3)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Actions within ``[low, high]``."""
+        return self.center + self.half_width * torch.tanh(self.body(obs))
+
+
+class Critic(nn.Module):
+    """``Q(s, a)``; the action enters scaled to ``[-1, 1]`` by the box's middle and half-width."""
+
+    def __init__(
+        self, obs_size: int, low: np.ndarray, high: np.ndarray, hidden: int, layers: int, generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        low_t = torch.as_tensor(low, dtype=torch.float32)
+        high_t = torch.as_tensor(high, dtype=torch.float32)
+        self.register_buffer("center", (low_t + high_t) / 2)
+        self.register_buffer("half_width", (high_t - low_t) / 2)
+        self.body = _mlp([obs_size + len(low)] + [hidden] * layers + [1], generator, last_bound=3e-3)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q-values, shape ``(B,)``."""
+        a = (action - self.center) / self.half_width
+        return self.body(torch.cat([obs, a], dim=-1)).squeeze(-1)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """``target <- (1 - tau) target + tau source`` over parameters (buffers are copied)."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.lerp_(s, tau)
+    for t, s in zip(target.buffers(), source.buffers()):
+        t.copy_(s)
+
+
+@torch.no_grad()
+def hard_update(target: nn.Module, source: nn.Module) -> None:
+    """Copy every parameter and buffer of ``source`` into ``target``."""
+    target.load_state_dict(source.state_dict())
+
+
+def finite_rows(*arrays: np.ndarray) -> np.ndarray:
+    """Boolean mask of the rows (first axis) where every value of every array is finite."""
+    mask = np.ones(len(arrays[0]), dtype=bool)
+    for a in arrays:
+        a = np.asarray(a)
+        mask &= np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+    return mask
+
+
+def transition_is_finite(t: Transition) -> bool:
+    """True when obs, action, reward and next_obs of ``t`` hold only finite numbers."""
+    return bool(
+        np.all(np.isfinite(t.obs)) and np.all(np.isfinite(t.action)) and math.isfinite(float(t.reward))
+        and np.all(np.isfinite(t.next_obs))
+    )
+
+
+def saveable(obj: Any) -> Any:
+    """A copy of ``obj`` with numpy arrays as tensors and numpy scalars as Python numbers.
+
+    The result holds only what ``torch.load(weights_only=True)`` accepts (given ``obj`` holds
+    nothing stranger than numpy values, containers and plain Python values).
+    """
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj).copy())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: saveable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(saveable(v) for v in obj)
+    return obj
+
+
+def derive_seeds(seed: int, n: int) -> list[int]:
+    """``n`` independent integer seeds from one seed (numpy ``SeedSequence``)."""
+    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(n)]
+
+
+def clone_state(obj: Any) -> Any:
+    """Deep copy of a state dict with every tensor detached, cloned and moved to the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().clone()
+    if isinstance(obj, dict):
+        return type(obj)((k, clone_state(v)) for k, v in obj.items())
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(clone_state(v) for v in obj)
+    return copy.deepcopy(obj)
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
+    """``optimizer.load_state_dict`` that also accepts the state with string keys and lists.
+
+    A serialiser that turns dict keys into strings (JSON-like formats) would otherwise make torch
+    drop the per-parameter state silently: it looks the state up by the integer parameter ids.
+    """
+    per_param = {int(k): v for k, v in state["state"].items()}
+    groups = [{**g, "params": [int(i) for i in g["params"]]} for g in state["param_groups"]]
+    optimizer.load_state_dict({"state": per_param, "param_groups": groups})
+
+
+@runtime_checkable
+class AugmenterLike(Protocol):
+    """What an agent needs of a counterfactual augmenter (``cea_ros.core.augmenter``)."""
+
+    def on_env_step(self, transition: Transition) -> dict[str, float]:
+        """Called once per real env step after the real row was stored; may add counterfactual rows."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """The augmenter's state."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from :meth:`state_dict`."""
+        ...
+
+
+class UpdateSchedule:
+    """When gradient steps are due: after ``warmup`` env steps, one round every ``train_every``.
+
+    :meth:`observed` is called once per stored real transition; :meth:`take` returns the number of
+    gradient steps to run now (``gradient_steps`` when a round is due, else 0) and consumes the
+    round. Steps observed while nobody called :meth:`take` are not made up later: one call never
+    does more than one round, so the work per ``update()`` is bounded.
+    """
+
+    def __init__(self, warmup: int, train_every: int, gradient_steps: int) -> None:
+        self.warmup = warmup
+        self.train_every = train_every
+        self.gradient_steps = gradient_steps
+        self.env_steps = 0
+        self.since_round = 0
+        self.rounds = 0
+
+    def observed(self) -> None:
+        """Count one real env step."""
+        self.env_steps += 1
+        if self.env_steps >= self.warmup:
+            self.since_round += 1
+
+    def take(self) -> int:
+        """Gradient steps due now (consumes the round)."""
+        if self.since_round >= self.train_every:
+            self.since_round = 0
+            self.rounds += 1
+            return self.gradient_steps
+        return 0
+
+    def state_dict(self) -> dict[str, int]:
+        """Counters."""
+        return {"env_steps": self.env_steps, "since_round": self.since_round, "rounds": self.rounds}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the counters."""
+        self.env_steps = int(state["env_steps"])
+        self.since_round = int(state["since_round"])
+        self.rounds = int(state["rounds"])

@@ -1,0 +1,413 @@
+"""CTP augmentation: sources, matching, threshold, schedule, bisimilar toy MDP, persistence, config."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cea_ros.core.agent import Transition
+from cea_ros.core.augmenter import (
+    DIAGNOSTIC_KEYS,
+    CounterfactualAugmenter,
+    build_augmenter,
+    nearest_real,
+)
+from cea_ros.core.buffers.base import ReplayBuffer
+from cea_ros.core.cea_config import CEAConfig, STAConfig, cea_config_from_overrides
+from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.sta import StateTransitionAutoencoder
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    """Small tensors: one thread is faster and steadier on a shared machine (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+MOVES = torch.tensor([[0.0, 1.0], [0.0, -1.0], [-1.0, 0.0], [1.0, 0.0]])  # up, down, left, right
+GRID = SpaceSpec(obs_size=2, action_kind="discrete", action_n=4)
+
+
+class OracleSTA(StateTransitionAutoencoder):
+    """An STA whose samples come from a given function (the true, or a wrong, dynamics)."""
+
+    def __init__(self, space: SpaceSpec, fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> None:
+        super().__init__(space, STAConfig(hidden=4), torch.Generator().manual_seed(0))
+        self.fn = fn
+        self.seen_obs: list[torch.Tensor] = []
+
+    def sample(self, obs: torch.Tensor, action: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        self.seen_obs.append(obs.clone())
+        return self.fn(obs, action)
+
+
+def grid_moves(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    return MOVES[action[:, 0].round().long()]
+
+
+def augmenter(buf: ReplayBuffer, sta: StateTransitionAutoencoder, space: SpaceSpec = GRID,
+              **overrides: object) -> CounterfactualAugmenter:
+    cfg = cea_config_from_overrides({"pretrain_transitions": 0, **overrides})
+    return CounterfactualAugmenter(space, buf, sta, cfg, torch.Generator().manual_seed(0))
+
+
+# --- the treasure-chest grid: a bisimilar toy MDP ----------------------------------------------
+CHEST = (3.0, 3.0)
+
+
+def chest_reward(next_obs: np.ndarray) -> np.ndarray:
+    """Reward of entering a cell: +10 at the chest, minus the Manhattan distance to it elsewhere."""
+    dist = np.abs(next_obs - np.asarray(CHEST)).sum(-1)
+    return np.where(dist == 0, 10.0, -dist).astype(np.float32)
+
+
+def chest_buffer(capacity: int = 400, actions_per_cell: int = 3, seed: int = 0) -> ReplayBuffer:
+    """Real transitions from the cells of a 5x5 grid (1..5)^2, ``actions_per_cell`` random moves each."""
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(capacity, 2, 1, seed=seed)
+    for x in range(1, 6):
+        for y in range(1, 6):
+            for a in rng.permutation(4)[:actions_per_cell]:
+                s = np.array([x, y], dtype=np.float32)
+                s2 = s + MOVES[a].numpy()
+                buf.add(s, np.array([a], np.float32), float(chest_reward(s2)), s2, bool((s2 == CHEST).all()))
+    return buf
+
+
+def test_ctp_on_the_chest_grid_copies_the_true_rewards() -> None:
+    buf = chest_buffer()
+    n_real = len(buf)
+    aug = augmenter(buf, OracleSTA(GRID, grid_moves), threshold_ratio=0.5)
+    out = aug.augment()
+    assert out["n_queries"] == n_real * 3 and out["n_cf_added"] == math.floor(0.5 * n_real * 3)
+    cf = np.flatnonzero(buf.is_cf[: len(buf)])
+    s, a, s2 = buf.obs[cf], buf.action[cf, 0].astype(int), buf.next_obs[cf]
+    assert np.array_equal(s2, s + MOVES.numpy()[a])  # ŝ' = s + d̂
+    assert np.array_equal(buf.reward[cf], chest_reward(s2))  # the counterfactual rewards are the true ones
+    assert np.array_equal(buf.done[cf], (s2 == CHEST).all(1).astype(np.float32))
+
+
+def test_ctp_with_a_wrong_model_gets_wrong_rewards() -> None:
+    # the same test fails when the model is wrong: moves reversed
+    buf = chest_buffer()
+    aug = augmenter(buf, OracleSTA(GRID, lambda o, a: -grid_moves(o, a)), threshold_ratio=0.5)
+    aug.augment()
+    cf = np.flatnonzero(buf.is_cf[: len(buf)])
+    true_next = buf.obs[cf] + MOVES.numpy()[buf.action[cf, 0].astype(int)]
+    assert not np.array_equal(buf.reward[cf], chest_reward(true_next))
+
+
+def test_ctp_with_a_trained_sta_copies_the_true_rewards() -> None:
+    buf = chest_buffer(actions_per_cell=3)
+    aug = build_augmenter(GRID, buf, seed=3, overrides={"pretrain_transitions": 1, "pretrain_updates": 800,
+                                                         "threshold_ratio": 0.3})
+    aug.pretrain_from_buffer()
+    aug.augment()
+    cf = np.flatnonzero(buf.is_cf[: len(buf)])
+    assert len(cf) == math.floor(0.3 * 75 * 3)
+    true_next = buf.obs[cf] + MOVES.numpy()[buf.action[cf, 0].astype(int)]
+    assert np.abs(buf.next_obs[cf] - true_next).max() < 0.35  # the STA learned the moves
+    assert np.array_equal(buf.reward[cf], chest_reward(true_next))
+
+
+# --- which rows are sources and targets --------------------------------------------------------
+def _mixed_buffer() -> ReplayBuffer:
+    """30 real rows, then 10 counterfactual rows, in a buffer of capacity 200."""
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(200, 2, 1, seed=0)
+    obs = rng.integers(0, 6, (30, 2)).astype(np.float32)
+    act = rng.integers(0, 4, (30, 1)).astype(np.float32)
+    nxt = obs + MOVES.numpy()[act[:, 0].astype(int)]
+    buf.add_batch(obs, act, chest_reward(nxt), nxt, np.zeros(30, np.float32))
+    buf.add_batch(np.full((10, 2), 50.0, np.float32), np.zeros((10, 1), np.float32),
+                  np.full(10, 999.0, np.float32),
+                  np.full((10, 2), 50.0, np.float32), np.zeros(10, np.float32), is_cf=True)
+    return buf
+
+
+def test_sources_are_unused_real_rows_only() -> None:
+    buf = _mixed_buffer()
+    buf.used_for_aug[:5] = True  # already used
+    sta = OracleSTA(GRID, grid_moves)
+    aug = augmenter(buf, sta, threshold_ratio=1.0)
+    out = aug.augment()
+    assert out["n_sources"] == 25
+    seen = torch.cat(sta.seen_obs).numpy()
+    allowed = {tuple(r) for r in buf.obs[5:30]}
+    assert {tuple(r) for r in seen} <= allowed  # never cf rows, used rows or empty slots (zeros)
+    assert buf.used_for_aug[:30].all() and not buf.used_for_aug[30:40].any()
+    assert aug.augment()["n_sources"] == 0  # nothing left to draw (the new rows are counterfactual)
+    with pytest.raises(ValueError, match="real rows"):
+        aug.augment(np.array([35]))  # a counterfactual row
+    with pytest.raises(ValueError, match="real rows"):
+        aug.augment(np.array([150]))  # an empty slot
+
+
+def test_matches_only_real_rows() -> None:
+    buf = _mixed_buffer()
+    # a model that sends every query exactly onto the counterfactual rows' next state
+    aug = augmenter(buf, OracleSTA(GRID, lambda o, a: 50.0 - o), threshold_ratio=1.0)
+    aug.augment()
+    new = np.arange(40, len(buf))
+    assert len(new) == 90 and not (buf.reward[new] == 999.0).any()
+
+
+def test_threshold_keeps_the_closest_ratio() -> None:
+    buf = _mixed_buffer()
+    noise = torch.rand(90, 2, generator=torch.Generator().manual_seed(1)) * 2
+    calls = []
+
+    def noisy(o: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        calls.append(1)
+        return grid_moves(o, a) + noise[: len(o)]
+
+    aug = augmenter(buf, OracleSTA(GRID, noisy), threshold_ratio=0.1)
+    out = aug.augment()
+    assert out["n_queries"] == 90 and out["n_cf_added"] == 9
+    # recompute every query's nearest real distance by brute force: the kept ones are the 9 smallest
+    obs = torch.from_numpy(buf.obs[:30])
+    rows = torch.arange(30).repeat_interleave(3)
+    taken = torch.from_numpy(buf.action[:30, 0]).long()
+    cf_act = torch.stack([torch.tensor([a for a in range(4) if a != int(t)]) for t in taken]).reshape(-1)
+    q = obs[rows] + MOVES[cf_act] + noise
+    d = torch.cdist(q, torch.from_numpy(buf.next_obs[:30])).min(1).values
+    kept = torch.from_numpy(buf.next_obs[40:49])
+    kept_d = torch.cdist(kept, torch.from_numpy(buf.next_obs[:30])).min(1).values
+    assert torch.allclose(kept_d.sort().values, d.sort().values[:9], atol=1e-5)
+
+
+def test_stops_when_full_and_never_overwrites() -> None:
+    buf = chest_buffer(capacity=90)  # 75 real rows, room for 15
+    aug = augmenter(buf, OracleSTA(GRID, grid_moves), threshold_ratio=0.5)
+    out = aug.augment()
+    assert out["n_cf_added"] == 15 and buf.full and buf.n_real == 75
+    assert aug.augment()["n_cf_added"] == 0
+    t = Transition(np.zeros(2), np.zeros(1), 0.0, np.zeros(2), False, False)
+    assert all(aug.on_env_step(t)["n_cf_added"] == 0 for _ in range(600))
+
+
+def test_cap_on_the_counterfactual_share_and_annealing() -> None:
+    buf = chest_buffer(capacity=400)
+    augmenter(buf, OracleSTA(GRID, grid_moves), threshold_ratio=1.0, max_cf_fraction=0.2).augment()
+    assert buf.n_cf == math.floor((0.2 * 75) / 0.8) and buf.n_cf / len(buf) <= 0.2
+    buf2 = chest_buffer(capacity=150)  # n_real / capacity = 0.5
+    augmenter(buf2, OracleSTA(GRID, grid_moves), threshold_ratio=0.4, anneal=True).augment()
+    assert buf2.n_cf == math.floor(0.4 * 0.5 * 225)
+
+
+# --- the nearest-neighbour search --------------------------------------------------------------
+@pytest.mark.parametrize("metric,p", [("l2", 2.0), ("l1", 1.0)])
+def test_chunked_nearest_neighbour_equals_brute_force(metric: str, p: float) -> None:
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(333, 7, generator=g)
+    t = torch.randn(1001, 7, generator=g).numpy() + 5.0  # an offset, as real observations have
+    valid = np.random.default_rng(0).random(1001) > 0.3
+    t[10, 2] = np.nan
+    t[11, 0] = np.inf
+    q = q + 5.0
+    tt = torch.from_numpy(t)
+    ok = torch.from_numpy(valid) & torch.isfinite(tt).all(1)
+    brute = ((q[:, None, :] - torch.nan_to_num(tt)[None]).abs() ** p).sum(-1) ** (1 / p)
+    brute[:, ~ok] = math.inf
+    bd, bi = brute.min(1)
+    for block in (64, 5000, 1 << 20):  # many tiny blocks, a few, one
+        m = nearest_real(q, t, valid, metric, None, block_elems=block)
+        assert torch.equal(m.target, bi) and torch.allclose(m.dist, bd, atol=1e-4)
+        k = nearest_real(q, t, valid, metric, 40, block_elems=block)
+        top = torch.topk(bd, 40, largest=False)
+        assert set(k.query.tolist()) == set(top.indices.tolist())
+        assert torch.allclose(k.dist, top.values, atol=1e-4) and bool((k.dist[1:] >= k.dist[:-1]).all())
+
+
+def test_nearest_neighbour_with_no_valid_row() -> None:
+    q = torch.zeros(3, 2)
+    m = nearest_real(q, np.ones((4, 2), np.float32), np.zeros(4, bool))
+    assert m.target.tolist() == [-1, -1, -1] and bool(torch.isinf(m.dist).all())
+    assert nearest_real(q, np.ones((4, 2), np.float32), np.zeros(4, bool), keep=2).query.numel() == 0
+
+
+# --- the per-step schedule -----------------------------------------------------------------------
+def _grid_step(rng: np.random.Generator) -> Transition:
+    s = rng.integers(1, 6, 2).astype(np.float64)
+    a = int(rng.integers(4))
+    s2 = s + MOVES[a].numpy()
+    return Transition(s, np.array([float(a)]), float(chest_reward(s2)), s2, False, False)
+
+
+def test_schedule_pretrains_then_augments_every_k_steps() -> None:
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(2000, 2, 1, seed=0)
+    aug = build_augmenter(GRID, buf, seed=0, overrides={
+        "pretrain_transitions": 40, "pretrain_updates": 5, "interval_steps": 16, "threshold_ratio": 0.2})
+    rounds, pretrained = [], []
+    for step in range(1, 121):
+        t = _grid_step(rng)
+        buf.add(t.obs, t.action, t.reward, t.next_obs, t.terminated)
+        out = aug.on_env_step(t)
+        assert set(out) == set(DIAGNOSTIC_KEYS)
+        if out["sta_pretrained"]:
+            pretrained.append(step)
+        if out["n_sources"]:
+            rounds.append(step)
+    assert pretrained == [40]
+    assert rounds == [48, 64, 80, 96, 112]
+    assert buf.n_real == 120 and buf.n_cf > 0
+    assert aug.state_dict()["rounds"] == 5
+
+
+def test_nan_transitions_are_reported_and_never_used() -> None:
+    rng = np.random.default_rng(1)
+    buf = ReplayBuffer(500, 2, 1, seed=0)
+    aug = build_augmenter(GRID, buf, seed=0, overrides={"pretrain_transitions": 30, "pretrain_updates": 3,
+                                                        "interval_steps": 50, "threshold_ratio": 1.0})
+    nan_rows = []
+    for step in range(50):
+        t = _grid_step(rng)
+        if step in (3, 33):
+            t = Transition(t.obs, t.action, float("nan"), t.next_obs * np.nan, False, False)
+            nan_rows.append(len(buf))
+        buf.add(t.obs, t.action, t.reward, t.next_obs, t.terminated)
+        out = aug.on_env_step(t)
+    assert out["nan_rejected"] == 2.0
+    new = np.arange(50, len(buf))
+    assert len(new) == 48 * 3  # every finite real row was a source, the two NaN rows were not
+    assert np.isfinite(buf.next_obs[new]).all() and np.isfinite(buf.reward[new]).all()
+    assert buf.used_for_aug[nan_rows].all()  # marked so they are never drawn
+
+
+# --- options ---------------------------------------------------------------------------------------
+def test_action_determined_components_come_from_the_counterfactual_action() -> None:
+    # obs = [phase one-hot (2), queue]; the phase after an action is that action's one-hot
+    space = SpaceSpec(obs_size=3, action_kind="discrete", action_n=2, action_determined=(0, 1))
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(300, 3, 1, seed=0)
+    for _ in range(100):
+        a = int(rng.integers(2))
+        s = np.concatenate([np.eye(2)[int(rng.integers(2))], [rng.random()]]).astype(np.float32)
+        s2 = np.concatenate([np.eye(2)[a], [s[2] * 0.5]]).astype(np.float32)
+        buf.add(s, np.array([a], np.float32), 0.0, s2, False)
+    garbage = OracleSTA(space, lambda o, a: torch.full_like(o, 0.3))  # predicts nonsense for the phase
+    on = CounterfactualAugmenter(space, buf, garbage, cea_config_from_overrides(
+        {"pretrain_transitions": 1, "pretrain_updates": 0, "threshold_ratio": 1.0,
+         "sta": {"set_action_determined": True}}), torch.Generator().manual_seed(0))
+    on.pretrain_from_buffer()  # learns the action -> phase map from the buffer
+    on.augment()
+    cf = np.flatnonzero(buf.is_cf[: len(buf)])
+    assert np.array_equal(buf.next_obs[cf, :2], np.eye(2, dtype=np.float32)[buf.action[cf, 0].astype(int)])
+    with pytest.raises(ValueError, match="discrete"):
+        box = SpaceSpec(obs_size=3, action_kind="box", action_low=(-1.0,), action_high=(1.0,))
+        build_augmenter(box, ReplayBuffer(10, 3, 1), 0, {"sta": {"set_action_determined": True}})
+
+
+def test_continuous_round_uses_max_entropy_actions() -> None:
+    space = SpaceSpec(obs_size=2, action_kind="box", action_low=(-2.0,), action_high=(2.0,))
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(500, 2, 1, seed=0)
+    obs = rng.random((40, 2)).astype(np.float32)
+    act = rng.uniform(-2, 2, (40, 1)).astype(np.float32)
+    buf.add_batch(obs, act, np.zeros(40, np.float32), obs + act * [1.0, 0.0], np.zeros(40, np.float32))
+    aug = augmenter(buf, OracleSTA(space, lambda o, a: torch.cat([a, torch.zeros_like(a)], 1)), space,
+                    threshold_ratio=1.0, n_new_actions=3)
+    out = aug.augment()
+    assert out["n_queries"] == 120 and out["n_cf_added"] == 120
+    cf_act = buf.action[40:160, 0].reshape(40, 3)
+    assert (np.abs(cf_act) <= 2.0).all()
+    assert (np.abs(cf_act - act) > 1e-3).all()  # new actions, not copies of the real one
+    assert np.allclose(buf.next_obs[40:160, 0], buf.obs[40:160, 0] + buf.action[40:160, 0], atol=1e-6)
+
+
+# --- persistence -----------------------------------------------------------------------------------
+def test_state_dict_round_trip_with_weights_only(tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    steps = [_grid_step(rng) for _ in range(80)]
+    ov = {"pretrain_transitions": 20, "pretrain_updates": 10, "interval_steps": 10, "threshold_ratio": 0.3}
+    buf = ReplayBuffer(1000, 2, 1, seed=0)
+    aug = build_augmenter(GRID, buf, seed=4, overrides=ov)
+    for t in steps[:40]:
+        buf.add(t.obs, t.action, t.reward, t.next_obs, t.terminated)
+        aug.on_env_step(t)
+    torch.save(aug.state_dict(), tmp_path / "aug.pt")
+    aug_state = torch.load(tmp_path / "aug.pt", weights_only=True)  # tensors, numbers, strings only
+    buf2 = ReplayBuffer(1000, 2, 1, seed=9)
+    buf2.load_state_dict(buf.state_dict())
+    aug2 = build_augmenter(GRID, buf2, seed=123, overrides=ov)
+    aug2.load_state_dict(aug_state)
+    for t in steps[40:]:
+        for b, a in ((buf, aug), (buf2, aug2)):
+            b.add(t.obs, t.action, t.reward, t.next_obs, t.terminated)
+            a.on_env_step(t)
+    assert len(buf) == len(buf2) > 80
+    assert np.array_equal(buf.next_obs[: len(buf)], buf2.next_obs[: len(buf2)])
+    assert np.array_equal(buf.is_cf[: len(buf)], buf2.is_cf[: len(buf2)])
+
+
+def test_augmenter_state_loads_with_weights_only(tmp_path: Path) -> None:
+    buf = chest_buffer()
+    aug = build_augmenter(GRID, buf, seed=0, overrides={"pretrain_transitions": 1, "pretrain_updates": 3})
+    aug.pretrain_from_buffer()
+    aug.augment()
+    torch.save(aug.state_dict(), tmp_path / "aug.pt")
+    state = torch.load(tmp_path / "aug.pt", weights_only=True)
+    assert state["rounds"] == 1 and state["sta_ready"] is True
+
+
+def test_load_sta_skips_pretraining() -> None:
+    ov = {"pretrain_transitions": 1, "pretrain_updates": 3}
+    src = build_augmenter(GRID, chest_buffer(), seed=0, overrides=ov)
+    src.pretrain_from_buffer()
+    buf = ReplayBuffer(100, 2, 1)
+    aug = build_augmenter(GRID, buf, seed=1, overrides={"pretrain_transitions": 50})
+    assert not aug.sta_ready
+    aug.load_sta(src.sta.to_payload())
+    assert aug.sta_ready
+    x = torch.zeros(2, 2)
+    act = torch.zeros(2, 1)
+    assert torch.equal(aug.sta.sample(x, act, torch.Generator().manual_seed(0)),
+                       src.sta.sample(x, act, torch.Generator().manual_seed(0)))
+
+
+# --- configuration ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad,match", [
+    ({"threshold_ratio": 0.0}, r"\(0, 1\]"),
+    ({"threshold_ratio": 1.5}, r"\(0, 1\]"),
+    ({"threshold_ratio": float("nan")}, r"\(0, 1\]"),
+    ({"interval_steps": 0}, ">= 1"),
+    ({"rows_per_round": -1}, "negative"),
+    ({"pretrain_transitions": -5}, "negative"),
+    ({"bandwidth": 0.0}, "standard deviation"),
+    ({"bandwidth": -1.0}, "> 0"),
+    ({"distance": "cosine"}, "l2"),
+    ({"entropy_estimator": "kde"}, "grid"),
+    ({"max_cf_fraction": 0.0}, r"\(0, 1\]"),
+    ({"grid_points": 1}, ">= 2"),
+    ({"entropy_init": "grid"}, "uniform"),
+    ({"no_such_option": 1}, "valid"),
+    ({"sta": {"hidden": 0}}, "hidden"),
+    ({"sta": {"nope": 1}}, "valid"),
+])
+def test_config_rejects_impossible_values(bad: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        cea_config_from_overrides(bad)
+
+
+def test_config_defaults_are_the_papers() -> None:
+    c = CEAConfig()
+    assert (c.threshold_ratio, c.interval_steps, c.entropy_steps, c.entropy_lr) == (0.1, 256, 20, 0.08)
+    assert c.bandwidth == pytest.approx(math.sqrt(0.2)) and c.distance == "l2"
+    sta = c.sta
+    assert (sta.hidden, sta.latent, sta.condition_on_state, sta.set_action_determined) == (128, 0, False, False)
+
+
+def test_buffer_must_fit_the_space() -> None:
+    with pytest.raises(ValueError, match="action"):
+        build_augmenter(GRID, ReplayBuffer(10, 2, 3), 0)
+    with pytest.raises(ValueError, match="obs_size"):
+        build_augmenter(GRID, ReplayBuffer(10, 5, 1), 0)

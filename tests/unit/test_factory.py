@@ -1,0 +1,103 @@
+"""build_agent: names, space checks, overrides, the CEA hook."""
+
+import importlib.util
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from cea_ros.core.agent import Agent
+from cea_ros.core.ddpg import DDPGAgent
+from cea_ros.core.factory import ALGOS, build_agent, parse_algo
+from cea_ros.core.buffers import PrioritizedReplayBuffer
+from cea_ros.core.rainbow import RainbowAgent
+from cea_ros.core.spaces import SpaceSpec
+
+DISCRETE = SpaceSpec(4, "discrete", action_n=3)
+BOX = SpaceSpec(3, "box", action_low=(-2.0,), action_high=(2.0,))
+HAVE_AUGMENTER = importlib.util.find_spec("cea_ros.core.augmenter") is not None
+
+
+def test_algo_names():
+    assert ALGOS == ("rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per", "ddpg", "ddpg-per", "ddpg-cea", "ddpg-cea-per")
+    assert parse_algo("rdqn-cea-per") == ("rdqn", True, True)
+    assert parse_algo("ddpg-per") == ("ddpg", False, True)
+    assert parse_algo("ddpg") == ("ddpg", False, False)
+
+
+def test_unknown_algo_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="rdqn, rdqn-per, rdqn-cea"):
+        build_agent("dqn", DISCRETE, 0)
+
+
+@pytest.mark.parametrize("algo", ["rdqn", "rdqn-per"])
+def test_discrete_algos(algo):
+    agent = build_agent(algo, DISCRETE, 0, {"memory_size": 500, "hidden": 8})
+    assert isinstance(agent, RainbowAgent) and isinstance(agent, Agent)
+    assert isinstance(agent.buffer, PrioritizedReplayBuffer) == algo.endswith("per")
+    assert agent.config.memory_size == 500 and agent.augmenter is None
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "ddpg-per"])
+def test_box_algos(algo):
+    agent = build_agent(algo, BOX, 0, {"buffer_size": 500, "sigma": 0})
+    assert isinstance(agent, DDPGAgent)
+    assert isinstance(agent.buffer, PrioritizedReplayBuffer) == algo.endswith("per")
+    assert agent.config.sigma == 0.0 and isinstance(agent.config.sigma, float)
+
+
+def test_space_mismatch_says_which_to_use():
+    with pytest.raises(ValueError, match="use one of ddpg"):
+        build_agent("rdqn", BOX, 0)
+    with pytest.raises(ValueError, match="use one of rdqn"):
+        build_agent("ddpg-per", DISCRETE, 0)
+
+
+def test_bad_overrides():
+    with pytest.raises(ValueError, match="valid: gamma, lr"):
+        build_agent("rdqn", DISCRETE, 0, {"learning_rate": 1e-3})
+    with pytest.raises(ValueError, match="-per"):
+        build_agent("rdqn", DISCRETE, 0, {"per": True})
+    with pytest.raises(ValueError, match="tau"):
+        build_agent("ddpg", BOX, 0, {"tau": 2.0})
+    with pytest.raises(ValueError, match="no CEA"):
+        build_agent("ddpg", BOX, 0, {"cea": {}})
+
+
+@pytest.mark.parametrize("algo, space", [("rdqn-cea", DISCRETE), ("rdqn-cea-per", DISCRETE), ("ddpg-cea", BOX), ("ddpg-cea-per", BOX)])
+def test_cea_algos(algo, space):
+    small = {"memory_size": 500} if algo.startswith("rdqn") else {"buffer_size": 500}
+    if not HAVE_AUGMENTER:
+        with pytest.raises(NotImplementedError, match="augmenter"):
+            build_agent(algo, space, 0, small)
+        return
+    agent = build_agent(algo, space, 0, small)
+    assert agent.augmenter is not None
+    assert isinstance(agent.buffer, PrioritizedReplayBuffer) == algo.endswith("per")
+
+
+@pytest.mark.skipif(not HAVE_AUGMENTER, reason="cea_ros.core.augmenter not in this build")
+@pytest.mark.parametrize("algo, space", [("rdqn-cea-per", DISCRETE), ("ddpg-cea", BOX)])
+def test_cea_agent_state_round_trips_through_weights_only_load(algo, space):
+    from cea_ros.core.agent import Transition
+
+    size = "memory_size" if algo.startswith("rdqn") else "buffer_size"
+    opts = {size: 400, "hidden": 8, "batch_size": 8, "warmup": 8,
+            "cea": {"pretrain_transitions": 40, "pretrain_updates": 5, "interval_steps": 20}}
+    agent = build_agent(algo, space, 0, opts)
+    rng = np.random.default_rng(0)
+    for i in range(80):
+        obs = rng.normal(size=space.obs_size)
+        a = agent.act(obs)
+        agent.observe(Transition(obs, a, float(rng.normal()), obs + 0.1 * rng.normal(size=space.obs_size), False, i % 20 == 19))
+        agent.update()
+    assert agent.buffer.n_cf > 0  # the augmenter wrote into the agent's own buffer
+    f = io.BytesIO()
+    torch.save(agent.state_dict(), f)
+    f.seek(0)
+    other = build_agent(algo, space, 1, opts)
+    other.load_state_dict(torch.load(f, weights_only=True))
+    np.testing.assert_array_equal(other.buffer.is_cf, agent.buffer.is_cf)
+    obs = np.zeros(space.obs_size)
+    np.testing.assert_array_equal(other.act(obs, explore=False), agent.act(obs, explore=False))
