@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+import json
+from typing import Any, Sequence
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -37,3 +38,22 @@ def sumo_backend_options(args: argparse.Namespace, controller_obs: bool = False)
 
     defaults = BackendOptions()
     return {k: v for k, v in opts.items() if v != getattr(defaults, k)}
+
+
+def parse_set(items: Sequence[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` items -> config overrides (values parsed as JSON where they can be;
+    ``cea.KEY`` goes to the nested ``cea`` dict). ValueError on a malformed item."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set wants KEY=VALUE, got {item!r}")
+        try:
+            value: Any = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key.startswith("cea."):
+            out.setdefault("cea", {})[key[4:]] = value
+        else:
+            out[key] = value
+    return out

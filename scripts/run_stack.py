@@ -25,7 +25,7 @@ if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from msgs_py.runtime import EXECUTORS, make_executor  # noqa: E402
-from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options  # noqa: E402
+from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options  # noqa: E402
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, check_backend  # noqa: E402
 
 DEFAULT_STEPS = 2000
@@ -47,8 +47,10 @@ class StackConfig:
     """Where metrics.csv and summary.json go; empty = runs/<env>-<time>."""
     ns: str = ""
     """Namespace of the entity; empty = the env's default."""
-    algo: str = "random"
-    """Agent algorithm (``random`` is the stand-in)."""
+    algo: str = "auto"
+    """Agent algorithm: auto (rdqn-cea / ddpg-cea by action kind), an ALGOS name, or random (stand-in)."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """Config overrides of the algorithm (``--set KEY=VALUE``)."""
     mode: str = "lockstep"
     """Bridge mode: lockstep or live."""
     processes: bool = False
@@ -135,7 +137,8 @@ def _trainer_config(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
 
 
 def _agent_config(cfg: StackConfig) -> dict[str, Any]:
-    return {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed, "wait_for_restore": cfg.resume}
+    return {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed, "wait_for_restore": cfg.resume,
+            "overrides": json.dumps(cfg.overrides) if cfg.overrides else ""}
 
 
 def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
@@ -363,7 +366,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--run-dir", default="", help="output folder (default runs/<env>-<time>)")
     p.add_argument("--ns", default="", help="entity namespace (default: the env's own)")
-    p.add_argument("--algo", default="random", help="agent algorithm (random: the stand-in)")
+    p.add_argument("--algo", default="auto",
+                   help="auto (default: rdqn-cea for discrete, ddpg-cea for box actions), rdqn, rdqn-per, "
+                        "rdqn-cea, rdqn-cea-per, ddpg, ddpg-per, ddpg-cea, ddpg-cea-per, or random (stand-in)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="algorithm config override, repeatable (cea.KEY for the augmenter)")
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "live"))
     p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
@@ -392,13 +399,13 @@ def main(argv: list[str] | None = None) -> int:
         cfg = StackConfig(
             env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
-            resume=bool(args.resume), checkpoint_every=args.checkpoint_every,
+            resume=bool(args.resume), checkpoint_every=args.checkpoint_every, overrides=parse_set(args.set),
             backend={**({"episode_steps": args.episode_steps} if args.episode_steps else {}),
                      **(sumo_backend_options(args) if args.env == "sumo" else {})},
         )
-        from cea_ros.nodes.agent_node import default_agent_factory
+        from cea_ros.nodes.agent_node import check_algo
 
-        default_agent_factory(cfg.algo)  # a bad --algo fails here, before any node starts
+        check_algo(cfg.algo)  # a bad --algo fails here, before any node starts
         check_backend(cfg.env, BackendOptions(**cfg.backend))  # and missing scenario files
         if cfg.resume:
             _start_episode(cfg, Path(cfg.run_dir))  # no usable checkpoint: say so now

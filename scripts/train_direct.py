@@ -10,40 +10,21 @@ are parsed as JSON where they can be (``--set lr=5e-4 --set n_step=1``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
 import sys
 from pathlib import Path
-from typing import Any, NoReturn, Sequence
+from typing import Any, Sequence
+
+if __package__ in (None, ""):  # run as a file: make the project importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cea_ros.nodes.convert import space_from_spec, spec_overrides  # noqa: E402
+from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options  # noqa: E402
 
 ENVS = ("cartpole", "highway", "pendulum", "lunar", "sumo")
 """Valid values of ``--env``."""
-
-
-class _Parser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line (with the valid choices) and exit 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def _parse_set(items: Sequence[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set wants KEY=VALUE, got {item!r}")
-        try:
-            value: Any = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        if key.startswith("cea."):
-            out.setdefault("cea", {})[key[4:]] = value
-        else:
-            out[key] = value
-    return out
 
 
 def _finite_or_none(x: Any) -> Any:
@@ -56,26 +37,11 @@ def _finite_or_none(x: Any) -> Any:
     return x
 
 
-def space_from_spec(spec: Any) -> Any:
-    """The core's :class:`SpaceSpec` for a ``msgs_py.spec.EnvSpec``."""
-    from cea_ros.core.spaces import SpaceSpec
-
-    return SpaceSpec(
-        obs_size=spec.obs_size,
-        action_kind=spec.action_kind,
-        action_n=spec.action_n,
-        action_low=tuple(spec.action_low),
-        action_high=tuple(spec.action_high),
-        action_determined=tuple(spec.action_determined),
-        obs_labels=tuple(spec.obs_labels),
-    )
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse arguments, train, write metrics.csv and summary.json; returns the exit status."""
     from cea_ros.core.factory import ALGOS
 
-    p = _Parser(prog="train_direct.py", description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="train_direct.py", description=__doc__.splitlines()[0])
     p.add_argument("--env", required=True, choices=ENVS, help="simulator backend")
     p.add_argument("--algo", required=True, choices=ALGOS, help="backbone and variants")
     p.add_argument("--steps", required=True, type=int, help="env steps to train for (>= 1)")
@@ -85,6 +51,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--device", default="cpu", help="torch device for the networks (default cpu)")
+    add_sumo_args(p)
     args = p.parse_args(argv)
     if args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")
@@ -93,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.threads < 1:
         p.error(f"--threads must be >= 1, got {args.threads}")
     try:
-        overrides = _parse_set(args.set)
+        overrides = parse_set(args.set)
     except ValueError as exc:
         p.error(str(exc))
 
@@ -102,7 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cea_ros.core.factory import build_agent
     from cea_ros.core.loop import train
     from cea_ros.recording import MetricsCsv, write_json_atomic
-    from sim_bridge.backends import ENV_NAMES, BackendError, BackendOptions, make_backend
+    from sim_bridge.backends import ENV_NAMES, BackendError, BackendOptions, check_backend, make_backend
 
     # Seeding, in one place: the global torch RNG (for any library code that uses it), the agent's
     # own generators (from the same seed), and the env (episode k is reset with seed + k).
@@ -111,12 +78,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.env not in ENV_NAMES:
         p.error(f"env {args.env!r} has no backend in sim_bridge.backends yet; available: {', '.join(ENV_NAMES)}")
-    backend = make_backend(args.env, BackendOptions(episode_steps=args.episode_steps))
+    try:
+        options = BackendOptions(episode_steps=args.episode_steps,
+                                 **(sumo_backend_options(args) if args.env == "sumo" else {}))
+        check_backend(args.env, options)
+    except ValueError as exc:
+        p.error(str(exc))
+    backend = make_backend(args.env, options)
     csv = None
     try:
         spec = backend.spec
         try:
-            agent = build_agent(args.algo, space_from_spec(spec), args.seed, overrides, device=args.device)
+            opts = {**spec_overrides(args.algo, spec), **overrides}  # the same as the agent node
+            agent = build_agent(args.algo, space_from_spec(spec), args.seed, opts, device=args.device)
         except (ValueError, NotImplementedError) as exc:
             p.error(str(exc))
         csv = MetricsCsv(args.run_dir, tuple(spec.metric_names))

@@ -8,6 +8,7 @@ observation by id into transitions for the core, and reports stats. No filesyste
 from __future__ import annotations
 
 import array
+import json
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -24,7 +25,7 @@ from std_srvs.srv import Trigger
 from cea_ros.core.agent import Agent, Transition
 from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
 from cea_ros.core.spaces import SpaceSpec
-from cea_ros.nodes.convert import space_from_spec
+from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
 from msgs_py import codecs
 from msgs_py.codecs import Action, Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
@@ -49,8 +50,11 @@ class AgentNodeConfig:
 
     ns: str = ""
     """Namespace of the entity's topics (the bridge's namespace); required."""
-    algo: str = "random"
-    """Which agent to build from the spec (``random`` is the stand-in)."""
+    algo: str = "auto"
+    """Which agent to build from the spec: ``auto`` (rdqn-cea for discrete actions, ddpg-cea for
+    box actions), an algo of cea_ros.core.factory.ALGOS, or ``random`` (the stand-in, for tests)."""
+    overrides: str = ""
+    """JSON object of config overrides for the algorithm (e.g. '{"lr": 0.0005, "cea": {...}}')."""
     seed: int = 0
     """Seed of the agent's RNGs."""
     explore: bool = True
@@ -73,21 +77,41 @@ class AgentNodeConfig:
             raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
         if not self.stats_period_s > 0:
             raise ValueError(f"stats_period_s must be > 0, got {self.stats_period_s}")
+        check_algo(self.algo)
+        try:
+            parsed = json.loads(self.overrides) if self.overrides else {}
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"overrides is not valid JSON ({exc}); give a JSON object") from None
+        if not isinstance(parsed, dict):
+            raise ValueError("overrides must be a JSON object, e.g. '{\"lr\": 0.0005}'")
+
+    def override_dict(self) -> dict[str, Any]:
+        """The parsed ``overrides``."""
+        return json.loads(self.overrides) if self.overrides else {}
 
 
-def default_agent_factory(algo: str) -> AgentFactory:
-    """Factory for ``algo``: the random stand-in, or an algorithm of the learning core."""
+def check_algo(algo: str) -> None:
+    """ValueError listing the valid names unless ``algo`` is one."""
+    from cea_ros.core.factory import ALGOS
+
+    valid = ("auto",) + STAND_IN_ALGOS + tuple(ALGOS)
+    if algo not in valid:
+        raise ValueError(f"algo {algo!r} is not valid; choose one of: {', '.join(valid)}")
+
+
+def default_agent_factory(algo: str, spec: EnvSpec, overrides: dict[str, Any] | None = None) -> AgentFactory:
+    """Factory for ``algo`` on this spec: the random stand-in, or an algorithm of the learning core
+    (``auto`` resolved by action kind; the spec's own overrides, then ``overrides``, applied)."""
+    check_algo(algo)
     if algo == "random":
         from cea_ros.core.random_agent import RandomAgent
 
         return lambda space, seed: RandomAgent(space, seed)
-    try:
-        from cea_ros.core.factory import ALGOS, build_agent
-    except ImportError:
-        raise ValueError(f"algo {algo!r} is not available; valid: {', '.join(STAND_IN_ALGOS)}") from None
-    if algo not in ALGOS:
-        raise ValueError(f"algo {algo!r} is not valid; choose one of: {', '.join(STAND_IN_ALGOS + tuple(ALGOS))}")
-    return lambda space, seed: build_agent(algo, space, seed)
+    from cea_ros.core.factory import build_agent
+
+    name = resolve_algo(algo, spec)
+    opts = {**spec_overrides(name, spec), **(overrides or {})}
+    return lambda space, seed: build_agent(name, space, seed, opts)
 
 
 class AgentNode(Node):
@@ -101,11 +125,12 @@ class AgentNode(Node):
     ) -> None:
         super().__init__("agent", **node_kwargs)
         self.cfg = declare_config(self, AgentNodeConfig, config)
-        self._factory = agent_factory or default_agent_factory(self.cfg.algo)
+        self._factory = agent_factory
         self.topics = Topics.of(self.cfg.ns)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.spec: EnvSpec | None = None
         self.agent: Agent | None = None
+        self.algo_name = self.cfg.algo  # resolved ("auto" -> the CEA algo) when the spec arrives
 
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.observation, self._on_observation, HOT_QOS)
@@ -156,8 +181,16 @@ class AgentNode(Node):
                     f"while the agent is built for ({self.spec.env}, obs {self.spec.obs_size}); ignored"
                 )
             return
+        factory = self._factory or default_agent_factory(self.cfg.algo, spec, self.cfg.override_dict())
+        try:
+            agent = factory(space_from_spec(spec), self.cfg.seed)
+        except (ValueError, NotImplementedError) as exc:
+            self.spec_mismatch += 1
+            self.get_logger().error(f"cannot build {self.cfg.algo!r} for {spec.env}: {exc}")
+            return
         self.spec = spec
-        self.agent = self._factory(space_from_spec(spec), self.cfg.seed)
+        self.agent = agent
+        self.algo_name = resolve_algo(self.cfg.algo, spec) if self._factory is None else self.cfg.algo
         self.get_logger().info(
             f"spec received: env {spec.env}, obs {spec.obs_size}, action {spec.action_kind}; agent ready"
         )
@@ -171,7 +204,7 @@ class AgentNode(Node):
         assert self.agent is not None and self.spec is not None
         self.wait_for_learning()
         return pack_state({
-            "format": 1, "algo": self.cfg.algo, "spec": self.spec.to_json(), "agent": self.agent.state_dict(),
+            "format": 1, "algo": self.algo_name, "spec": self.spec.to_json(), "agent": self.agent.state_dict(),
             "node": {"actions": self.actions_sent, "transitions": self.transitions},
         })
 
@@ -206,8 +239,8 @@ class AgentNode(Node):
                     f"(obs {self.spec.obs_size}, action {self.spec.action_kind} "
                     f"{self.spec.action_n or self.spec.action_size})"
                 )
-            if state["algo"] != self.cfg.algo:
-                raise CheckpointError(f"the checkpoint is of algo {state['algo']!r}, this agent runs {self.cfg.algo!r}")
+            if state["algo"] != self.algo_name:
+                raise CheckpointError(f"the checkpoint is of algo {state['algo']!r}, this agent runs {self.algo_name!r}")
             self.wait_for_learning()
             self.agent.load_state_dict(state["agent"])
         except (CheckpointError, ContractError, KeyError, ValueError) as exc:
@@ -355,7 +388,7 @@ class AgentNode(Node):
             state = "running"
         d: dict[str, float | int | str] = {
             "state": state,
-            "algo": self.cfg.algo,
+            "algo": self.algo_name,
             "actions": self.actions_sent,
             "answers_resent": self.answers_resent,
             "transitions": self.transitions,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from cea_ros.core.spaces import SpaceSpec
 from msgs_py.spec import EnvSpec
 
@@ -17,3 +19,21 @@ def space_from_spec(spec: EnvSpec) -> SpaceSpec:
         action_determined=spec.action_determined,
         obs_labels=spec.obs_labels,
     )
+
+
+AUTO_ALGO = {"discrete": "rdqn-cea", "box": "ddpg-cea"}
+"""What ``--algo auto`` (the default) means for each action kind: the CEA agent of the paper."""
+
+
+def resolve_algo(algo: str, spec: EnvSpec) -> str:
+    """``auto`` -> the CEA algorithm for the spec's action kind; any other name unchanged."""
+    return AUTO_ALGO[spec.action_kind] if algo == "auto" else algo
+
+
+def spec_overrides(algo: str, spec: EnvSpec) -> dict[str, Any]:
+    """Config overrides an env asks for through its spec (``extra["value_range"]``: the span of
+    discounted returns, which sets Rainbow's C51 support ``v_min``/``v_max``)."""
+    vr = spec.extra.get("value_range")
+    if algo.startswith("rdqn") and isinstance(vr, (list, tuple)) and len(vr) == 2:
+        return {"v_min": float(vr[0]), "v_max": float(vr[1])}
+    return {}

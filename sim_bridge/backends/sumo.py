@@ -872,6 +872,10 @@ class SumoBackend:
             extra={
                 "namespace": info["ts_id"],
                 "ts_id": info["ts_id"],
+                # Discounted returns (gamma 0.99) of diff-waiting-time measured on the project's
+                # intersection: max-pressure -18..30, random -620..600; learning agents sit
+                # between. Sets Rainbow's C51 support (the paper's 0..200 clips every negative return).
+                "value_range": [-100.0, 100.0],
                 "net": cfg.net,
                 "route": cfg.route,
                 "begin_s": cfg.begin,

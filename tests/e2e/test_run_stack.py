@@ -37,7 +37,8 @@ def test_processes_mode_runs_and_matches_one_process(tmp_path: Path) -> None:
     assert f"run directory: {many}" in r2.stdout
     rows1, rows2 = read_rows(one), read_rows(many)
     assert len(rows1) == len(rows2) == 10
-    # Same seed, same episodes: the random stand-in and the fake env are seeded.
+    # Same seed, same episodes: the default agent (rdqn-cea, learning on its own thread) and the fake
+    # env are seeded, and learning is ordered the same way in both modes.
     assert [r["return"] for r in rows1] == [r["return"] for r in rows2]
     s = json.loads((many / "summary.json").read_text())
     assert s["steps"] == 200 and s["episodes"] == 10 and s["exit_codes"] == {"trainer": 0, "agent": 0, "bridge": 0}
@@ -100,7 +101,8 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
 def test_hostile_messages_move_drop_counters_and_the_run_finishes(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
-        SCRIPT + ["--env", "fake", "--steps", "10000", "--run-dir", str(run_dir), "--processes", "--no-progress"],
+        SCRIPT + ["--env", "fake", "--algo", "random", "--steps", "10000", "--run-dir", str(run_dir), "--processes",
+                  "--no-progress"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
     )
     try:
@@ -122,7 +124,7 @@ def test_hostile_messages_move_drop_counters_and_the_run_finishes(tmp_path: Path
 def test_sigterm_stops_cleanly_and_writes_metrics(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
-        SCRIPT + ["--env", "fake", "--steps", "10000000", "--run-dir", str(run_dir), "--no-progress"],
+        SCRIPT + ["--env", "fake", "--algo", "random", "--steps", "10000000", "--run-dir", str(run_dir), "--no-progress"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
     )
     try:

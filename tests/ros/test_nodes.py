@@ -222,7 +222,7 @@ def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(r
 def test_simulator_fault_truncates_the_episode_and_the_run_continues(ros_context, tmp_path) -> None:
     bridge = BridgeNode(FakeBackend(episode_steps=10, fail_at_step=4), {"ns": NS, "max_steps": 25, "min_reward_readers": 2},
                         context=ros_context)
-    agent = AgentNode(None, {"ns": NS}, context=ros_context)
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
     ex = make_executor(ros_context, bridge, agent, trainer)
     try:
@@ -236,7 +236,7 @@ def test_simulator_fault_truncates_the_episode_and_the_run_continues(ros_context
 
 def test_use_sim_time_follows_the_bridge_clock(ros_context) -> None:
     bridge = BridgeNode(FakeBackend(episode_steps=50), {"ns": NS, "max_steps": 30}, context=ros_context)
-    agent = AgentNode(None, {"ns": NS}, context=ros_context,
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context,
                       parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
     ex = make_executor(ros_context, bridge, agent)
     try:
@@ -265,7 +265,7 @@ def test_clean_shutdown_closes_the_backend(ros_context) -> None:
             closed.append(True)
 
     bridge = BridgeNode(Closing(), {"ns": NS}, context=ros_context)
-    agent = AgentNode(None, {"ns": NS}, context=ros_context)
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     ex = make_executor(ros_context, bridge, agent)
     spin_until(ex, lambda: bridge.total_steps > 5, 10)
     teardown(ex, bridge, agent)
