@@ -59,6 +59,8 @@ class StackConfig:
     """Continue the run in run_dir from its newest usable checkpoint."""
     checkpoint_every: int = 0
     """Checkpoint every N steps (0: only the final one)."""
+    live_checkpoint: str = ""
+    """Live: no bridge; an inference-only agent from this checkpoint file serves existing topics."""
     executor: str = "events"
     """rclpy executor: ``events`` (rclpy's EventsExecutor, C++: ~4x less overhead per message
     than ``single``, measured) or ``single`` (SingleThreadedExecutor)."""
@@ -73,6 +75,8 @@ class StackConfig:
         if self.steps == 0 and self.episodes == 0:
             raise ValueError("give --steps N or --episodes N (both 0 would never stop)")
         BackendOptions(**self.backend)  # validates the names and values
+        if self.live_checkpoint and (self.resume or self.processes):
+            raise ValueError("--live runs in one process and starts from --checkpoint, not --resume")
         if self.resume and not self.run_dir:
             raise ValueError("--resume needs the run directory to continue")
         if self.checkpoint_every < 0:
@@ -132,13 +136,18 @@ def _bridge_config(cfg: StackConfig, start_episode: int = 0) -> dict[str, Any]:
 
 
 def _trainer_config(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
+    if cfg.live_checkpoint:
+        return {"ns": cfg.namespace, "run_dir": str(run_dir), "checkpoint_file": cfg.live_checkpoint,
+                "final_checkpoint": False}
     return {"ns": cfg.namespace, "run_dir": str(run_dir), "resume": cfg.resume,
             "checkpoint_every": cfg.checkpoint_every}
 
 
 def _agent_config(cfg: StackConfig) -> dict[str, Any]:
-    return {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed, "wait_for_restore": cfg.resume,
-            "overrides": json.dumps(cfg.overrides) if cfg.overrides else ""}
+    live = bool(cfg.live_checkpoint)
+    return {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed, "wait_for_restore": cfg.resume or live,
+            "overrides": json.dumps(cfg.overrides) if cfg.overrides else "",
+            "explore": not live, "learn": not live}
 
 
 def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
@@ -184,6 +193,8 @@ def run_in_process(
     try:
         trainer = TrainerNode(_trainer_config(cfg, run_dir), parameter_overrides=sim_time)
         agent = AgentNode(agent_factory, _agent_config(cfg), parameter_overrides=sim_time)
+        if cfg.live_checkpoint:
+            return _run_live(cfg, trainer, agent, bar, stop, run_dir)
         bridge = BridgeNode(config=_bridge_config(cfg, trainer.next_episode), backend_options=cfg.backend)
         ex = make_executor(cfg.executor)
         for n in (trainer, agent, bridge):
@@ -220,6 +231,44 @@ def run_in_process(
         for sig, handler in old.items():
             signal.signal(sig, handler)
     return summary
+
+
+def _run_live(cfg: StackConfig, trainer: Any, agent: Any, bar: Progress, stop: list[str], run_dir: Path) -> dict[str, Any]:
+    """Agent + trainer only, on topics someone else (a real controller) publishes."""
+    ex = make_executor(cfg.executor)
+    for n in (trainer, agent):
+        ex.add_node(n)
+    last_note = time.monotonic()
+    try:
+        while not stop and (cfg.steps == 0 or trainer.steps < cfg.steps):
+            ex.spin_once(timeout_sec=0.05)
+            bar.update(trainer.steps, trainer.episodes, trainer.returns[-1] if trainer.returns else None)
+            state = str(agent.stats()["state"])
+            if state != "running" and time.monotonic() - last_note > 5.0:
+                last_note = time.monotonic()  # say why nothing happens (a wrong remap, say)
+                print(f"run_stack: agent {state}", file=sys.stderr, flush=True)
+    finally:
+        bar.close()
+        trainer.node_stats.update({"agent": {k: str(v) for k, v in agent.stats().items()}})
+        summary = trainer.finalize({"interrupted": stop[0] if stop else "", "live": True,
+                                    "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                                    "agent": agent.stats(), "episodes_rows": trainer.rows})
+        ex.shutdown()
+        for n in (agent, trainer):
+            n.destroy_node()
+    return summary
+
+
+def _check_checkpoint_file(path: Path) -> None:
+    """ValueError (one line) unless ``path`` is a readable, intact checkpoint."""
+    from cea_ros.core.checkpoint import CheckpointError, unpack_state
+
+    try:
+        unpack_state(path.read_bytes())
+    except OSError as exc:
+        raise ValueError(f"checkpoint file {str(path)!r} cannot be read: {exc.strerror}") from None
+    except CheckpointError as exc:
+        raise ValueError(f"checkpoint file {str(path)!r}: {exc}") from None
 
 
 def _ros_params(d: dict[str, Any]) -> list[str]:
@@ -375,6 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
     p.add_argument("--checkpoint-every", type=int, default=0, help="checkpoint every N steps (0: final only)")
+    p.add_argument("--live", action="store_true",
+                   help="no bridge: an inference-only agent from --checkpoint on existing topics of --ns")
+    p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
+    p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="ROS topic remap (repeatable)")
     p.add_argument("--processes", action="store_true", help="each node in its own OS process")
     p.add_argument("--executor", default="events", choices=EXECUTORS, help="rclpy executor (default: events)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -393,6 +446,17 @@ def main(argv: list[str] | None = None) -> int:
         ros_args = raw[i + 1:]
         raw = remove_ros_args(["run_stack", *raw])[1:]
     args = build_parser().parse_args(raw)
+    for r in args.remap:
+        if ":=" not in r:
+            print(f"run_stack.py: error: --remap wants OLD:=NEW, got {r!r}", file=sys.stderr)
+            return 2
+        ros_args += ["-r", r]
+    if args.live != bool(args.checkpoint):
+        print("run_stack.py: error: --live and --checkpoint F go together", file=sys.stderr)
+        return 2
+    if args.live and not args.ns:
+        print("run_stack.py: error: --live needs --ns (the namespace of the controller's topics)", file=sys.stderr)
+        return 2
     try:
         if args.resume and args.run_dir and args.run_dir != args.resume:
             raise ValueError("--resume DIR continues DIR: leave --run-dir out")
@@ -400,13 +464,17 @@ def main(argv: list[str] | None = None) -> int:
             env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
             resume=bool(args.resume), checkpoint_every=args.checkpoint_every, overrides=parse_set(args.set),
+            live_checkpoint=args.checkpoint,
             backend={**({"episode_steps": args.episode_steps} if args.episode_steps else {}),
                      **(sumo_backend_options(args) if args.env == "sumo" else {})},
         )
         from cea_ros.nodes.agent_node import check_algo
 
         check_algo(cfg.algo)  # a bad --algo fails here, before any node starts
-        check_backend(cfg.env, BackendOptions(**cfg.backend))  # and missing scenario files
+        if cfg.live_checkpoint:
+            _check_checkpoint_file(Path(cfg.live_checkpoint))
+        else:
+            check_backend(cfg.env, BackendOptions(**cfg.backend))  # and missing scenario files
         if cfg.resume:
             _start_episode(cfg, Path(cfg.run_dir))  # no usable checkpoint: say so now
     except ValueError as exc:

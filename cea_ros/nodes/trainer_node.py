@@ -55,6 +55,8 @@ class TrainerConfig:
     """Episode column that picks best.ckpt: ``return`` or one of the env's metric names."""
     best_mode: str = "max"
     """``max`` (higher is better, e.g. return) or ``min`` (e.g. an average delay)."""
+    checkpoint_file: str = ""
+    """Serve this checkpoint file on agent/restore (deployment: an inference-only agent)."""
     checkpoint_timeout_s: float = 10.0
     """Give up on a checkpoint the agent has not delivered after this long (it may be dead)."""
     resume: bool = False
@@ -118,8 +120,12 @@ class TrainerNode(Node):
         self._restore_pub = self.create_publisher(UInt8MultiArray, self.topics.agent_restore, STATE_QOS)
         self._asked_at = 0.0
         self.create_timer(0.5, self._check_checkpoint_timeout, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if self.cfg.resume and self.cfg.checkpoint_file:
+            raise ValueError("give resume or checkpoint_file, not both")
         if self.cfg.resume:
             self._resume()
+        elif self.cfg.checkpoint_file:
+            self._serve_file(Path(self.cfg.checkpoint_file))
         self._early: list[Float64MultiArray] = []  # rewards that came before the spec
 
     def _on_spec(self, msg: String) -> None:
@@ -160,10 +166,26 @@ class TrainerNode(Node):
         self.episodes = int(meta.get("episodes", 0))
         self.next_episode = int(meta.get("next_episode", 0))
         self.resumed_from = str(info.path)
+        self._publish_restore(data)
+        self.get_logger().info(f"resuming from {info.path.name}: step {self.steps}, episode {self.next_episode}")
+
+    def _serve_file(self, path: Path) -> None:
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"checkpoint file {str(path)!r} cannot be read: {exc.strerror}") from None
+        try:
+            unpack_state(data)
+        except CheckpointError as exc:
+            raise ValueError(f"checkpoint file {str(path)!r}: {exc}") from None
+        self._publish_restore(data)
+        self.resumed_from = str(path)
+        self.get_logger().info(f"serving {path} ({len(data)} bytes) on {self.topics.agent_restore}")
+
+    def _publish_restore(self, data: bytes) -> None:
         msg = UInt8MultiArray()
         msg.data = array.array("B", data)
         self._restore_pub.publish(msg)
-        self.get_logger().info(f"resuming from {info.path.name}: step {self.steps}, episode {self.next_episode}")
 
     def request_checkpoint(self, final: bool = False) -> bool:
         """Ask the agent for its state; the file is written when it arrives. False if not possible now."""
