@@ -1,8 +1,8 @@
 """The direct training loop: an agent against an env, no ROS in between. Writes no files.
 
-It is the yardstick for what the ROS stack costs: per env step the agent acts, observes the
-transition and runs :meth:`~cea_ros.core.agent.Agent.update` once, the same order the agent node
-follows in lockstep.
+It is the yardstick for what the ROS stack costs: per env step the agent acts, then observes the
+previous transition and runs :meth:`~cea_ros.core.agent.Agent.update` once — the order the agent
+node follows in lockstep (it learns from t-1 while the bridge steps the simulator for t).
 """
 
 from __future__ import annotations
@@ -38,6 +38,11 @@ class EnvLike(Protocol):
         ...
 
 
+def _learn(agent: Agent, tr: Transition) -> dict[str, float]:
+    agent.observe(tr)
+    return agent.update()
+
+
 def train(
     agent: Agent,
     env: EnvLike,
@@ -54,8 +59,12 @@ def train(
     every step metric under its own name. An episode still running at the end is not reported.
 
     An exception of a type in ``env_errors`` raised by ``env.step`` (a simulator crash) ends the
-    episode there, as if it had been truncated just before: the episode is reported with what it
-    had, nothing is recorded for the failed step, and the next episode begins.
+    episode there, as the bridge does: the failed step counts as a truncated step with reward 0
+    and the same observation, and the next episode begins.
+
+    Order (the agent node's, so that a lockstep stack run gives the same returns): act on s_t,
+    then learn from transition t-1, then step; an episode's last transition is learned before
+    the next episode's first act.
 
     Returns a summary: ``steps``, ``episodes``, ``wall_s``, ``steps_per_s``, ``mean_return``,
     ``mean_return_last10``, ``best_return``, ``returns`` (all episode returns), ``unfinished_steps``,
@@ -71,28 +80,27 @@ def train(
     returns: list[float] = []
     last_update: dict[str, float] = {}
     errors = 0
+    pending: Transition | None = None  # learned from right after the next act (as the agent node)
     for step in range(1, steps + 1):
         action = agent.act(obs, explore=True)
+        if pending is not None:
+            last_update = _learn(agent, pending) or last_update
+            pending = None
         try:
             res = env.step(action)
-        except env_errors:
-            errors += 1
-            ended = True
-        else:
             next_obs = np.asarray(res.observation, dtype=np.float64)
-            agent.observe(
-                Transition(obs, action, float(res.reward), next_obs, bool(res.terminated), bool(res.truncated))
-            )
-            info = agent.update()
-            if info:
-                last_update = info
-            ep_return += float(res.reward)
-            ep_len += 1
-            for k, v in (res.metrics or {}).items():
-                metric_sums[k] = metric_sums.get(k, 0.0) + float(v)
-            ended = bool(res.terminated or res.truncated)
-            obs = next_obs
-        if ended:
+            reward, terminated, truncated = float(res.reward), bool(res.terminated), bool(res.truncated)
+            metrics = res.metrics or {}
+        except env_errors:  # as the bridge does: the step ends the episode, truncated, reward 0
+            errors += 1
+            next_obs, reward, terminated, truncated, metrics = obs, 0.0, False, True, {}
+        tr = Transition(obs, action, reward, next_obs, terminated, truncated)
+        ep_return += reward
+        ep_len += 1
+        for k, v in metrics.items():
+            metric_sums[k] = metric_sums.get(k, 0.0) + float(v)
+        if terminated or truncated:
+            last_update = _learn(agent, tr) or last_update  # learned before the next episode's act
             row: dict[str, Any] = {
                 "episode": episode,
                 "step": step,
@@ -108,6 +116,9 @@ def train(
             episode += 1
             obs = np.asarray(env.reset(seed + episode), dtype=np.float64)
             ep_return, ep_len, metric_sums = 0.0, 0, {}
+        else:
+            pending = tr
+            obs = next_obs
     wall = time.perf_counter() - t0
     return {
         "steps": steps,

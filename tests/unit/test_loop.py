@@ -87,7 +87,8 @@ def test_env_errors_end_the_episode_and_are_counted():
 
     env, rows = Crashy(), []
     out = train(FixedAgent(SpaceSpec(2, "discrete", action_n=2)), env, 6, 0, rows.append, env_errors=(RuntimeError,))
-    assert [(r["episode"], r["step"], r["length"]) for r in rows] == [(0, 2, 1), (1, 6, 4)]
+    # The failed step counts, truncated with reward 0 (as the bridge counts it), then episode 1 starts.
+    assert [(r["episode"], r["step"], r["length"]) for r in rows] == [(0, 2, 2), (1, 6, 4)]
     assert out["env_errors"] == 1 and env.seeds == [0, 1, 2]
     with pytest.raises(RuntimeError):  # not listed: it propagates
         train(FixedAgent(SpaceSpec(2, "discrete", action_n=2)), Crashy(), 6, 0)
