@@ -63,10 +63,12 @@ class AgentNodeConfig:
     """Record transitions and run the agent's updates."""
     learn_from_fallback: bool = True
     """Learn from steps where the bridge applied its fallback (the executed action is used)."""
-    learn_in_background: bool = True
-    """Run observe + update on the node's learner thread (its own "callback group"), so the
-    bridge steps the simulator while the agent learns. Acting waits for the learning submitted
-    before it, so the order is fixed: act(t), then learn from transition t-1, then act(t+1)."""
+    learn_in_background: bool = False
+    """Run observe + update on the node's learner thread (its own "callback group") instead of
+    right after publishing the action. Either way the order is fixed: act(t), then learn from
+    transition t-1, then act(t+1). Off by default: on 2 cores the thread's GIL hand-offs made
+    acting slower (SUMO act latency p99 22.7 ms threaded vs 1.6 ms inline, Pendulum stack/direct
+    1.55 vs 0.96; scripts/bench_stack.py)."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
     wait_for_restore: bool = False
