@@ -93,8 +93,9 @@ def teardown(ex, *nodes) -> None:
         n.destroy_node()
 
 
-@pytest.mark.parametrize("executor", runtime.EXECUTORS)
-def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path, executor: str) -> None:
+@pytest.mark.parametrize("executor, background", [("events", False), ("single", False), ("events", True)])
+def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path, executor: str,
+                                                          background: bool) -> None:
     agents: list[GreedyL1Agent] = []
 
     def factory(space: SpaceSpec, seed: int) -> GreedyL1Agent:
@@ -103,7 +104,7 @@ def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path,
 
     bridge = BridgeNode(FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 60, "seed": 3, "min_reward_readers": 3},
                         context=ros_context)
-    agent = AgentNode(factory, {"ns": NS}, context=ros_context)
+    agent = AgentNode(factory, {"ns": NS, "learn_in_background": background}, context=ros_context)
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
     probe = Probe(ros_context)
     ex = make_executor(ros_context, bridge, agent, trainer, probe.node, kind=executor)
