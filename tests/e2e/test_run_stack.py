@@ -142,6 +142,9 @@ def test_sigterm_stops_cleanly_and_writes_metrics(tmp_path: Path) -> None:
     s = json.loads((run_dir / "summary.json").read_text())
     assert s["interrupted"] == "SIGTERM" and s["episodes"] >= 1
     assert len(read_rows(run_dir)) == s["episodes"]
+    # SIGTERM also took a final checkpoint, at the last recorded step.
+    assert s["checkpoints_written"] == 1
+    assert (run_dir / "checkpoints" / f"step-{s['steps']:09d}.ckpt").exists()
 
 
 @pytest.mark.parametrize("env", ["cartpole", "pendulum"])

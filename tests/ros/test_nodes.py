@@ -289,3 +289,29 @@ def test_agent_and_trainer_need_a_namespace(ros_context) -> None:
         AgentNode(None, {}, context=ros_context)
     with pytest.raises(ValueError, match="ns is empty"):
         TrainerNode({}, context=ros_context)
+
+
+def test_live_sumo_without_agent_keeps_the_signal_program(ros_context) -> None:
+    """Live mode on SUMO, nobody answering: every decision is the backend's fallback (the signal's
+    own program), counted, and reported as executed."""
+    from sim_bridge.backends import BackendOptions, make_backend
+
+    backend = make_backend("sumo", BackendOptions(seconds=100))
+    bridge = BridgeNode(backend, {"env": "sumo", "ns": "center", "mode": "live", "live_deadline_s": 0.01,
+                                  "wait_for_agent_s": 0.0, "max_steps": 12}, context=ros_context)
+    rewards: list[list[float]] = []
+    import rclpy
+
+    probe = rclpy.create_node("probe", context=ros_context)
+    probe.create_subscription(Float64MultiArray, "/center/reward", lambda m: rewards.append(list(m.data)), REWARD_QOS)
+    ex = make_executor(ros_context, bridge, probe)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 60)
+        spin_until(ex, lambda: len(rewards) >= 12, 5)
+    finally:
+        teardown(ex, bridge, probe)
+    assert bridge.total_steps == 12 and bridge.fallbacks == 12 and bridge.timeouts == 12
+    assert all(r[5] == 1.0 for r in rewards) and len(rewards) >= 12
+    # The first executed phases follow the program (35 s / 15 s greens on the 5 s grid: 7, 3, 7, 3).
+    phases = [int(r[7]) for r in rewards[:12]]
+    assert phases[:7] == [phases[0]] * 7 and phases[7] != phases[0], phases
