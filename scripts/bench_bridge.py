@@ -48,7 +48,7 @@ def direct_steps_per_s(env: str, steps: int, seed: int, backend: dict[str, objec
 def bridge_steps_per_s(env: str, steps: int, seed: int, backend: dict[str, object]) -> float:
     """Decisions per second through the lockstep stack in one process (from the first to the last step)."""
     with tempfile.TemporaryDirectory() as d:
-        cfg = StackConfig(env=env, steps=steps, seed=seed, run_dir=d, backend=backend)
+        cfg = StackConfig(env=env, steps=steps, seed=seed, run_dir=d, backend=backend, algo="random")
         summary = run_in_process(cfg, progress=False)
     run_s = float(summary["bridge"]["run_s"])
     return (steps - 1) / run_s  # run_s spans the first to the last applied step

@@ -71,6 +71,9 @@ class AgentNodeConfig:
     1.55 vs 0.96; scripts/bench_stack.py)."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
+    torch_threads: int = 1
+    """torch intra-op threads of the agent's process (0 = torch's default, one per core). One is
+    faster for these small networks and leaves the other core to the simulator."""
     wait_for_restore: bool = False
     """Do not act until a checkpoint arrived on agent/restore (resume, deployment)."""
 
@@ -79,6 +82,8 @@ class AgentNodeConfig:
             raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
         if not self.stats_period_s > 0:
             raise ValueError(f"stats_period_s must be > 0, got {self.stats_period_s}")
+        if self.torch_threads < 0:
+            raise ValueError(f"torch_threads must be >= 0 (0 = torch's default), got {self.torch_threads}")
         check_algo(self.algo)
         try:
             parsed = json.loads(self.overrides) if self.overrides else {}
@@ -128,6 +133,10 @@ class AgentNode(Node):
         super().__init__("agent", **node_kwargs)
         self.cfg = declare_config(self, AgentNodeConfig, config)
         self._factory = agent_factory
+        if self.cfg.torch_threads:
+            import torch
+
+            torch.set_num_threads(self.cfg.torch_threads)  # process-wide: this is the process's edge
         self.topics = Topics.of(self.cfg.ns)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.spec: EnvSpec | None = None
