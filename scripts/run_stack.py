@@ -61,6 +61,8 @@ class StackConfig:
     """Checkpoint every N steps (0: only the final one)."""
     live_checkpoint: str = ""
     """Live: no bridge; an inference-only agent from this checkpoint file serves existing topics."""
+    sim_time: bool = False
+    """Agent and trainer run with use_sim_time (their clocks follow the bridge's /clock)."""
     executor: str = "events"
     """rclpy executor: ``events`` (rclpy's EventsExecutor, C++: ~4x less overhead per message
     than ``single``, measured) or ``single`` (SingleThreadedExecutor)."""
@@ -181,7 +183,7 @@ def run_in_process(
     from sim_bridge.node import BridgeNode
 
     run_dir = cfg.resolved_run_dir()
-    sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, True)]
+    sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, cfg.sim_time)]
     interrupted = ""
     bar = Progress(cfg.steps, progress)
     # Our own signal handling: the loop stops between two callbacks (rclpy's handler would shut
@@ -283,7 +285,7 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
     """Run each node in its own OS process (DDS between them); returns the summary."""
     run_dir = cfg.resolved_run_dir()
     py = [sys.executable, "-m"]
-    common = ["-p", "use_sim_time:=true"]
+    common = ["-p", f"use_sim_time:={'true' if cfg.sim_time else 'false'}"]
     cmds = {
         "trainer": py + ["cea_ros.nodes.trainer_node", "--ros-args", *common,
                          *_ros_params(_trainer_config(cfg, run_dir)), *ros_args],
@@ -431,6 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--processes", action="store_true", help="each node in its own OS process")
     p.add_argument("--executor", default="events", choices=EXECUTORS, help="rclpy executor (default: events)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--sim-time", action="store_true",
+                   help="agent and trainer use_sim_time (follow /clock; costs two callbacks per step)")
     add_sumo_args(p)
     return p
 
@@ -464,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
             env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
             resume=bool(args.resume), checkpoint_every=args.checkpoint_every, overrides=parse_set(args.set),
-            live_checkpoint=args.checkpoint,
+            live_checkpoint=args.checkpoint, sim_time=args.sim_time,
             backend={**({"episode_steps": args.episode_steps} if args.episode_steps else {}),
                      **(sumo_backend_options(args) if args.env == "sumo" else {})},
         )
