@@ -159,7 +159,12 @@ def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
     from cea_ros.core.checkpoint import unpack_state
     from cea_ros.recording import resume_point
 
-    _, state, _, _ = resume_point(run_dir, unpack_state)
+    from msgs_py.spec import EnvSpec
+
+    info, state, _, _ = resume_point(run_dir, unpack_state)
+    env = EnvSpec.from_json(state["spec"]).env if "spec" in state else cfg.env
+    if env != cfg.env:
+        raise ValueError(f"{info.path} is a checkpoint of env {env!r}; resume it with --env {env}")
     return int(state.get("trainer", {}).get("next_episode", 0))
 
 

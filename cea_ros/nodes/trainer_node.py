@@ -136,10 +136,14 @@ class TrainerNode(Node):
             self.get_logger().warning(f"dropped spec ({exc.kind}): {exc.reason}")
             return
         if self.spec is None:
+            try:
+                if self.cfg.resume:
+                    keep_rows_before(self.run_dir / "metrics.csv", self.next_episode)
+                self.csv = MetricsCsv(self.run_dir, spec.metric_names)
+            except (ValueError, OSError) as exc:
+                self.get_logger().error(f"not recording {spec.env}: {exc}")
+                return
             self.spec = spec
-            if self.cfg.resume:
-                keep_rows_before(self.run_dir / "metrics.csv", self.next_episode)
-            self.csv = MetricsCsv(self.run_dir, spec.metric_names)
             self.get_logger().info(f"recording {spec.env} on {self.topics.ns} into {self.run_dir}")
             early, self._early = self._early, []
             for m in early:

@@ -59,10 +59,11 @@ def test_two_runs_with_resume_continue_the_counters(tmp_path: Path, algo: str) -
 
 def test_a_truncated_newest_checkpoint_is_refused_and_the_previous_one_used(tmp_path: Path) -> None:
     d = tmp_path / "run"
-    assert run(["--env", "fake", "--steps", "300", "--run-dir", str(d), "--checkpoint-every", "100"]).returncode == 0
+    assert run(["--env", "fake", "--algo", "random", "--steps", "300", "--run-dir", str(d),
+                "--checkpoint-every", "100"]).returncode == 0
     newest = d / "checkpoints" / "step-000000300.ckpt"
     newest.write_bytes(newest.read_bytes()[:-7])
-    r = run(["--env", "fake", "--steps", "100", "--resume", str(d)])
+    r = run(["--env", "fake", "--algo", "random", "--steps", "100", "--resume", str(d)])
     assert r.returncode == 0, r.stderr[-3000:]
     assert "step-000000300.ckpt" in r.stderr and "truncated or corrupted" in r.stderr
     s = summary(d)
@@ -74,14 +75,28 @@ def test_resume_without_any_checkpoint_is_a_one_line_error(tmp_path: Path) -> No
     assert r.returncode == 2 and "no usable checkpoint" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_a_checkpoint_of_another_env_is_refused_by_the_agent(tmp_path: Path) -> None:
+def test_a_checkpoint_of_another_env_is_refused(tmp_path: Path) -> None:
     d = tmp_path / "run"
-    assert run(["--env", "fake", "--steps", "60", "--run-dir", str(d)]).returncode == 0
-    # Resume the fake run's checkpoint on cartpole: the agent must refuse it and never act.
-    r = run(["--env", "cartpole", "--steps", "5", "--resume", str(d)], timeout=120)
+    assert run(["--env", "fake", "--algo", "random", "--steps", "60", "--run-dir", str(d)]).returncode == 0
+    # --resume on another env: refused up front, in one line.
+    r = run(["--env", "cartpole", "--algo", "random", "--resume", str(d)])
+    assert r.returncode == 2 and "checkpoint of env 'fake'" in r.stderr and "--env fake" in r.stderr
+    # --live against a cartpole bridge: the agent refuses the fake checkpoint and never acts; the
+    # bridge carries on with its fallback, and the run says why the agent waits.
+    bridge = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge.node", "--ros-args", "-p", "env:=cartpole", "-p", "mode:=live",
+         "-p", "live_deadline_s:=0.05", "-p", "max_steps:=400", "-p", "wait_for_agent_s:=20.0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    try:
+        r = run(["--live", "--checkpoint", str(d / "checkpoints" / "step-000000060.ckpt"), "--ns", "cartpole",
+                 "--algo", "random", "--steps", "20", "--run-dir", str(tmp_path / "live")], timeout=120)
+    finally:
+        bridge.kill()
+        bridge.wait()
+    assert r.returncode == 0, r.stderr[-3000:]
     assert "checkpoint refused" in r.stderr and "is for fake" in r.stderr and "cartpole" in r.stderr
-    s = summary(d)
-    assert s["node_stats"]["agent"]["restored"] == "0" and int(s["node_stats"]["agent"]["actions"]) == 0
+    s = summary(tmp_path / "live")
+    assert s["agent"]["restored"] == 0 and s["agent"]["actions"] == 0 and s["steps"] >= 20
 
 
 def test_kill_9_of_the_agent_then_resume(tmp_path: Path) -> None:
