@@ -210,7 +210,7 @@ def run_in_process(
             while not bridge.finished and not stop:
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(bridge.total_steps, bridge.episodes,
-                           trainer.returns[-1] if trainer.returns else None)
+                           trainer.returns[-1] if trainer.returns else None, _extra(trainer, agent))
             deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
             while trainer.steps < bridge.total_steps and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
@@ -238,6 +238,18 @@ def run_in_process(
         for sig, handler in old.items():
             signal.signal(sig, handler)
     return summary
+
+
+def _extra(trainer: Any, agent: Any) -> str:
+    """The progress bar's tail: a traffic metric of the last episode and the CEA pool."""
+    out = ""
+    delay = trainer.last_row.get("trip_delay")
+    if isinstance(delay, float):
+        out += f"  delay {delay:.1f} s"
+    losses = agent.last_losses
+    if "n_real" in losses:
+        out += f"  pool {int(losses['n_real'])} real / {int(losses.get('n_cf', 0))} cf"
+    return out
 
 
 def _run_live(cfg: StackConfig, trainer: Any, agent: Any, bar: Progress, stop: list[str], run_dir: Path) -> dict[str, Any]:

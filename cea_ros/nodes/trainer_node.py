@@ -1,7 +1,8 @@
 """The trainer node: the only node that writes files.
 
 It follows the reward topic, adds up each episode (deduplicated by (episode, step)), writes one
-row per finished episode to ``run_dir/metrics.csv`` and, on :meth:`TrainerNode.finalize`,
+row per finished episode to ``run_dir/metrics.csv`` and TensorBoard scalars to ``run_dir/tb/``,
+checkpoints to ``run_dir/checkpoints/``, and, on :meth:`TrainerNode.finalize`,
 ``run_dir/summary.json`` with the totals and the latest stats of every node.
 """
 
@@ -22,8 +23,8 @@ from std_srvs.srv import Trigger
 
 from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
 from cea_ros.recording import (
-    CheckpointStore, EpisodeAccumulator, MetricsCsv, keep_rows_before, package_versions, resume_point,
-    write_json_atomic,
+    CheckpointStore, EpisodeAccumulator, MetricsCsv, ScalarWriter, keep_rows_before, package_versions,
+    resume_point, write_json_atomic,
 )
 from msgs_py import codecs
 from msgs_py.codecs import StepId
@@ -86,6 +87,7 @@ class TrainerNode(Node):
         self.run_dir = Path(self.cfg.run_dir)
         self.spec: EnvSpec | None = None
         self.csv: MetricsCsv | None = None
+        self.tb: ScalarWriter | None = None
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
         self.create_subscription(DiagnosticArray, self.topics.stats, self._on_stats, STATS_QOS)
@@ -140,6 +142,7 @@ class TrainerNode(Node):
                 if self.cfg.resume:
                     keep_rows_before(self.run_dir / "metrics.csv", self.next_episode)
                 self.csv = MetricsCsv(self.run_dir, spec.metric_names)
+                self.tb = ScalarWriter(self.run_dir)
             except (ValueError, OSError) as exc:
                 self.get_logger().error(f"not recording {spec.env}: {exc}")
                 return
@@ -311,6 +314,15 @@ class TrainerNode(Node):
             **metrics,
         }
         self.csv.write(row)
+        if self.tb is not None:  # TensorBoard: the episode, then the agent's latest diagnostics
+            scalars = {f"episode/{k}": v for k, v in row.items() if k not in ("episode", "step")}
+            for k, v in self.node_stats.get("agent", {}).items():
+                if k.startswith("loss_"):
+                    try:
+                        scalars[f"agent/{k[5:]}"] = float(v)
+                    except ValueError:
+                        continue
+            self.tb.scalars(self.steps, scalars)
         self.episodes += 1
         self.returns.append(acc.ret)
         self.last_row = row
@@ -346,6 +358,8 @@ class TrainerNode(Node):
             write_json_atomic(self.run_dir / "summary.json", data)
             if self.csv is not None:
                 self.csv.close()
+            if self.tb is not None:
+                self.tb.close()
             self._finalized = True
         return data
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from cea_ros.core.checkpoint import pack_state, unpack_state
+from cea_ros.recording import read_scalars
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = [sys.executable, str(ROOT / "scripts" / "run_stack.py")]
@@ -52,7 +53,10 @@ def test_two_runs_with_resume_continue_the_counters(tmp_path: Path, algo: str) -
     assert eps == sorted(eps) and len(set(eps)) == len(eps)  # appended, no episode twice
     assert eps[-1] >= ckpt["trainer"]["next_episode"]
     assert (d / "checkpoints" / "step-000000800.ckpt").exists()
+    tags = {t for f in (d / "tb").iterdir() for _, t, _ in read_scalars(f)}
+    assert {"episode/return", "episode/length"} <= tags  # TensorBoard scalars beside metrics.csv
     if algo == "rdqn":
+        assert {"agent/loss", "agent/n_real"} <= tags
         final = unpack_state((d / "checkpoints" / "step-000000800.ckpt").read_bytes())
         assert final["agent"]["counters"]["grad_steps"] > ckpt["agent"]["counters"]["grad_steps"]
 
