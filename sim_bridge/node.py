@@ -215,9 +215,10 @@ class BridgeNode(Node):
         if res.info and not info:
             self.get_logger().warning(f"episode {sid.episode} truncated: {res.info}")
         done = res.terminated or res.truncated
+        executed = action if res.executed_action is None else res.executed_action
         rew = Reward(
             sid.episode, sid.step, float(res.reward), bool(res.terminated), bool(res.truncated),
-            fallback, self.backend.sim_time(), np.asarray(action, dtype=np.float64), dict(res.metrics),
+            fallback, self.backend.sim_time(), np.asarray(executed, dtype=np.float64), dict(res.metrics),
         )
         self._rew_msg = codecs.encode_reward(rew, self.spec)
         self._rew_pub.publish(self._rew_msg)

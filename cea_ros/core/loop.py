@@ -91,6 +91,9 @@ def train(
             next_obs = np.asarray(res.observation, dtype=np.float64)
             reward, terminated, truncated = float(res.reward), bool(res.terminated), bool(res.truncated)
             metrics = res.metrics or {}
+            executed = getattr(res, "executed_action", None)  # what the simulator really applied
+            if executed is not None:
+                action = np.asarray(executed, dtype=np.float64)
         except env_errors:  # as the bridge does: the step ends the episode, truncated, reward 0
             errors += 1
             next_obs, reward, terminated, truncated, metrics = obs, 0.0, False, True, {}

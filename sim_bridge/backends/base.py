@@ -26,6 +26,9 @@ class StepResult:
     """Per-step metrics, keyed by the spec's ``metric_names`` (missing ones are sent as 0)."""
     info: str = ""
     """Why the episode was truncated, when it was for a reason other than the time limit."""
+    executed_action: np.ndarray | None = None
+    """The action the simulator actually applied, when it can differ from the one asked for (SUMO
+    holds the phase when a change comes before min green); None = the action asked for."""
 
 
 class BackendError(RuntimeError):

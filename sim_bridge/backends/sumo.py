@@ -955,12 +955,17 @@ class SumoBackend:
             self._done = True
             self._current.stop()
             self._current = None
+        obs = np.asarray(reply["obs"], dtype=np.float64)
+        n = self._spec.action_n
         return StepResult(
-            observation=np.asarray(reply["obs"], dtype=np.float64),
+            observation=obs,
             reward=float(reply["reward"]),
             terminated=False,
             truncated=truncated,
             metrics=dict(reply["metrics"]),
+            # The green shown now (the phase one-hot leads the observation): the asked-for phase,
+            # or the old one when sumo-rl held it because min green had not passed.
+            executed_action=np.array([float(np.argmax(obs[:n]))]),
         )
 
     def fallback_action(self) -> np.ndarray:
