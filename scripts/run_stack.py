@@ -189,7 +189,6 @@ def run_in_process(
 
     run_dir = cfg.resolved_run_dir()
     sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, cfg.sim_time)]
-    interrupted = ""
     bar = Progress(cfg.steps, progress)
     # Our own signal handling: the loop stops between two callbacks (rclpy's handler would shut
     # the context down under a running callback, whose next publish then raises).
