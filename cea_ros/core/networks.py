@@ -119,17 +119,24 @@ def _mlp(sizes: Sequence[int], generator: torch.Generator, last_bound: float) ->
     return nn.Sequential(*layers)
 
 
-class Actor(nn.Module):
-    """Deterministic policy ``mu(s) = mid + half * tanh(MLP(s))`` inside the action box."""
+class _BoxModule(nn.Module):
+    """Holds the action box's middle and half-width as buffers ``center``, ``half_width``."""
 
-    def __init__(
-        self, obs_size: int, low: np.ndarray, high: np.ndarray, hidden: int, layers: int, generator: torch.Generator
-    ) -> None:
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
         super().__init__()
         low_t = torch.as_tensor(low, dtype=torch.float32)
         high_t = torch.as_tensor(high, dtype=torch.float32)
         self.register_buffer("center", (low_t + high_t) / 2)
         self.register_buffer("half_width", (high_t - low_t) / 2)
+
+
+class Actor(_BoxModule):
+    """Deterministic policy ``mu(s) = mid + half * tanh(MLP(s))`` inside the action box."""
+
+    def __init__(
+        self, obs_size: int, low: np.ndarray, high: np.ndarray, hidden: int, layers: int, generator: torch.Generator
+    ) -> None:
+        super().__init__(low, high)
         # the DDPG paper's small uniform init of the output layer keeps early actions near the middle
         self.body = _mlp([obs_size] + [hidden] * layers + [len(low)], generator, last_bound=3e-3)
 
@@ -138,17 +145,13 @@ class Actor(nn.Module):
         return self.center + self.half_width * torch.tanh(self.body(obs))
 
 
-class Critic(nn.Module):
+class Critic(_BoxModule):
     """``Q(s, a)``; the action enters scaled to ``[-1, 1]`` by the box's middle and half-width."""
 
     def __init__(
         self, obs_size: int, low: np.ndarray, high: np.ndarray, hidden: int, layers: int, generator: torch.Generator
     ) -> None:
-        super().__init__()
-        low_t = torch.as_tensor(low, dtype=torch.float32)
-        high_t = torch.as_tensor(high, dtype=torch.float32)
-        self.register_buffer("center", (low_t + high_t) / 2)
-        self.register_buffer("half_width", (high_t - low_t) / 2)
+        super().__init__(low, high)
         self.body = _mlp([obs_size + len(low)] + [hidden] * layers + [1], generator, last_bound=3e-3)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -28,26 +28,10 @@ import numpy as np
 import torch
 
 from cea_ros.core.agent import Transition
-from cea_ros.core.buffers import (
-    NStepAccumulator,
-    NStepReplayBuffer,
-    NStepTransition,
-    PrioritizedReplayBuffer,
-    ReplayBuffer,
-)
-from cea_ros.core.config import RainbowConfig, config_to_dict
-from cea_ros.core.networks import (
-    AugmenterLike,
-    RainbowNet,
-    UpdateSchedule,
-    clone_state,
-    derive_seeds,
-    finite_rows,
-    hard_update,
-    load_optimizer_state,
-    saveable,
-    transition_is_finite,
-)
+from cea_ros.core.backbone import OffPolicyAgent
+from cea_ros.core.buffers import NStepAccumulator, NStepReplayBuffer, NStepTransition
+from cea_ros.core.config import RainbowConfig
+from cea_ros.core.networks import RainbowNet, clone_state, derive_seeds, hard_update, load_optimizer_state
 from cea_ros.core.spaces import SpaceSpec
 
 _SHAPE_FIELDS = ("hidden", "atoms", "n_step", "memory_size", "per")
@@ -82,8 +66,12 @@ def project_distribution(
     return proj.view(n, atoms)
 
 
-class RainbowAgent:
+class RainbowAgent(OffPolicyAgent):
     """Rainbow DQN implementing the :class:`~cea_ros.core.agent.Agent` protocol."""
+
+    kind = "rainbow"
+    _SHAPE_FIELDS = _SHAPE_FIELDS
+    config: RainbowConfig
 
     def __init__(
         self,
@@ -112,13 +100,7 @@ class RainbowAgent:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr, foreach=True)
         self.support = torch.linspace(cfg.v_min, cfg.v_max, cfg.atoms, device=self.device)
 
-        self.buffer: ReplayBuffer
-        if cfg.per:
-            self.buffer = PrioritizedReplayBuffer(
-                cfg.memory_size, space.obs_size, 1, s_buf, cfg.alpha, cfg.beta, cfg.prior_eps
-            )
-        else:
-            self.buffer = ReplayBuffer(cfg.memory_size, space.obs_size, 1, s_buf)
+        self._init_replay(cfg.memory_size, 1, s_buf)
         self.nstep: NStepAccumulator | None = None
         self.nstep_buffer: NStepReplayBuffer | None = None
         self.nstep_link = np.full(cfg.memory_size, -1, dtype=np.int64)
@@ -126,52 +108,37 @@ class RainbowAgent:
             self.nstep = NStepAccumulator(cfg.n_step, cfg.gamma)
             self.nstep_buffer = NStepReplayBuffer(cfg.memory_size, space.obs_size, 1, cfg.gamma, s_nbuf)
 
-        self.schedule = UpdateSchedule(max(cfg.warmup, cfg.batch_size), cfg.train_every, cfg.gradient_steps)
-        self.augmenter: AugmenterLike | None = None
-        self.grad_steps = 0
-        self.nonfinite_rows = 0
-        self.skipped_steps = 0
-        self.rejected_transitions = 0
-        self.aug_info: dict[str, float] = {}
-        """The augmenter's latest report (diagnostics only), merged into :meth:`update`'s result."""
+        self._init_learner()
 
     # ----------------------------------------------------------------- acting and recording
-    def attach_augmenter(self, augmenter: AugmenterLike) -> None:
-        """Attach a CEA augmenter that writes counterfactual rows into :attr:`buffer`."""
-        self.augmenter = augmenter
-
     def _q_values(self, obs: torch.Tensor, noisy: bool = True) -> torch.Tensor:
         return (self.online(obs, noisy).exp() * self.support).sum(-1)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
         """Greedy action of the noisy network (``explore``) or of its mean weights; shape ``(1,)``."""
-        x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).view(1, -1)
-        if x.shape[1] != self.space.obs_size or not torch.isfinite(x).all():
-            raise ValueError(f"observation must be {self.space.obs_size} finite numbers, got {obs!r}")
-        q = self._q_values(x, noisy=explore)
+        q = self._q_values(self._obs_tensor(obs), noisy=explore)
         return np.array([float(q.argmax(dim=1).item())])
 
-    def observe(self, transition: Transition) -> None:
-        """Store a real transition (1-step and n-step views), then let the augmenter run."""
-        t = transition
-        if not transition_is_finite(t):
-            self.rejected_transitions += 1
-            if self.nstep is not None:
-                self._store_nstep(self.nstep.flush())
-            return
-        a = float(np.asarray(t.action, dtype=np.float64).reshape(-1)[0])
+    def _on_rejected(self) -> None:
+        """A non-finite transition breaks the n-step chain: flush what is pending."""
+        if self.nstep is not None:
+            self._store_nstep(self.nstep.flush())
+
+    def _check_action(self, action: np.ndarray) -> float:
+        a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
         if not (a == int(a) and 0 <= int(a) < self.space.action_n):
             raise ValueError(f"discrete action must be an index in [0, {self.space.action_n}), got {a}")
+        return a
+
+    def _store(self, t: Transition, a: float) -> None:
+        """Store the 1-step and n-step views of a real transition."""
         slot = self.buffer.add(t.obs, np.array([a]), float(t.reward), t.next_obs, bool(t.terminated))
         self.nstep_link[slot] = -1
         if self.nstep is not None:
             write = self.buffer.n_added - 1
             rows = self.nstep.push(t.obs, [a], t.reward, t.next_obs, t.terminated, t.truncated, tag=write)
             self._store_nstep(rows)
-        self.schedule.observed()
-        if self.augmenter is not None:
-            self.aug_info = dict(self.augmenter.on_env_step(t))
 
     def _store_nstep(self, rows: list[NStepTransition]) -> None:
         assert self.nstep_buffer is not None
@@ -184,24 +151,6 @@ class RainbowAgent:
             self.nstep_link[r.tag % cap] = s
 
     # ----------------------------------------------------------------------------- learning
-    def update(self) -> dict[str, float]:
-        """Run the gradient steps due now (0 or ``gradient_steps``); return losses and counters."""
-        n = self.schedule.take()
-        if n == 0 or len(self.buffer) < self.config.batch_size:
-            return {}
-        info: dict[str, float] = {}
-        for _ in range(n):
-            info = self._gradient_step()
-        info.update(
-            grad_steps=float(self.grad_steps),
-            nonfinite_rows=float(self.nonfinite_rows),
-            skipped_steps=float(self.skipped_steps),
-            n_real=float(self.buffer.n_real),
-            n_cf=float(self.buffer.n_cf),
-        )
-        info.update({f"cea_{k}": float(v) for k, v in self.aug_info.items()})
-        return info
-
     def _nstep_view(
         self, idx: np.ndarray, reward: np.ndarray, next_obs: np.ndarray, done: np.ndarray, is_cf: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -218,27 +167,15 @@ class RainbowAgent:
 
     def _gradient_step(self) -> dict[str, float]:
         cfg = self.config
-        per = isinstance(self.buffer, PrioritizedReplayBuffer)
-        if per and cfg.beta_anneal_steps > 0:
-            frac = min(1.0, self.grad_steps / cfg.beta_anneal_steps)
-            self.buffer.beta = cfg.beta + frac * (1.0 - cfg.beta)
-        b = self.buffer.sample(cfg.batch_size)
+        b, per = self._sample()
         views = [(b.reward, b.next_obs, b.done, np.full(len(b.reward), cfg.gamma, dtype=np.float32))]
         if self.nstep_buffer is not None:
             views.append(self._nstep_view(b.indices, b.reward, b.next_obs, b.done, b.is_cf))
-        ok = finite_rows(b.obs, b.action, *[a for v in views for a in v])
-        if not ok.all():
-            self.nonfinite_rows += int((~ok).sum())
-            if per:
-                self.buffer.update_priorities(b.indices[~ok], np.zeros(int((~ok).sum())))
-            if not ok.any():
-                self.skipped_steps += 1
-                return {}
+        good = self._finite_rows(b, per, b.obs, b.action, *[a for v in views for a in v])
+        if good is None:
+            return {}
+        ok, t = good
         dev = self.device
-
-        def t(x: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(x[ok], device=dev)
-
         obs = t(b.obs)
         act = t(b.action[:, 0].astype(np.int64))
         weights = t(b.weights)
@@ -256,11 +193,7 @@ class RainbowAgent:
         if not torch.isfinite(loss):
             self.skipped_steps += 1
             return {}
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(self.online.parameters(), cfg.max_grad_norm)
-        self.optimizer.step()
+        self._optimize(self.optimizer, loss, self.online)
         if per:
             self.buffer.update_priorities(b.indices[ok], elem.detach().cpu().numpy())
         self.grad_steps += 1
@@ -280,16 +213,19 @@ class RainbowAgent:
         return project_distribution(next_p, rew, done, disc, self.config.v_min, self.config.v_max)
 
     # ------------------------------------------------------------------------- persistence
-    def state_dict(self) -> dict[str, Any]:
-        """Networks, optimiser, noise RNG, buffers, n-step chain, counters, augmenter (copies).
+    def _space_state(self) -> dict[str, Any]:
+        return {"obs_size": self.space.obs_size, "action_n": self.space.action_n}
 
-        Holds only tensors and plain Python values: ``torch.load(weights_only=True)`` accepts it.
-        """
+    def _check_space(self, state: dict[str, Any]) -> None:
+        if (state["obs_size"], state["action_n"]) != (self.space.obs_size, self.space.action_n):
+            raise ValueError(
+                f"state is for obs_size={state['obs_size']}, action_n={state['action_n']}; this agent "
+                f"has obs_size={self.space.obs_size}, action_n={self.space.action_n}"
+            )
+
+    def _learner_state(self) -> dict[str, Any]:
+        """Networks, optimiser, noise RNG, buffers, n-step chain (copies)."""
         return {
-            "kind": "rainbow",
-            "obs_size": self.space.obs_size,
-            "action_n": self.space.action_n,
-            "config": config_to_dict(self.config),
             "online": clone_state(self.online.state_dict()),
             "target": clone_state(self.target.state_dict()),
             "optimizer": clone_state(self.optimizer.state_dict()),
@@ -298,31 +234,9 @@ class RainbowAgent:
             "nstep": None if self.nstep is None else self.nstep.state_dict(),
             "nstep_buffer": None if self.nstep_buffer is None else self.nstep_buffer.state_dict(),
             "nstep_link": torch.from_numpy(self.nstep_link.copy()),
-            "schedule": self.schedule.state_dict(),
-            "counters": {
-                "grad_steps": self.grad_steps,
-                "nonfinite_rows": self.nonfinite_rows,
-                "skipped_steps": self.skipped_steps,
-                "rejected_transitions": self.rejected_transitions,
-            },
-            "augmenter": None if self.augmenter is None else saveable(self.augmenter.state_dict()),
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore from :meth:`state_dict`; refuses a state of another space or network shape."""
-        if state.get("kind") != "rainbow":
-            raise ValueError(f"state is of a {state.get('kind')!r} agent, not 'rainbow'")
-        if (state["obs_size"], state["action_n"]) != (self.space.obs_size, self.space.action_n):
-            raise ValueError(
-                f"state is for obs_size={state['obs_size']}, action_n={state['action_n']}; this agent "
-                f"has obs_size={self.space.obs_size}, action_n={self.space.action_n}"
-            )
-        mine = config_to_dict(self.config)
-        for k in _SHAPE_FIELDS:
-            if state["config"][k] != mine[k]:
-                raise ValueError(f"state has {k}={state['config'][k]!r}, this agent {k}={mine[k]!r}")
-        if (state["augmenter"] is None) != (self.augmenter is None):
-            raise ValueError("state and agent disagree on CEA: build the agent with the checkpoint's algo")
+    def _load_learner_state(self, state: dict[str, Any]) -> None:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         load_optimizer_state(self.optimizer, state["optimizer"])
@@ -332,11 +246,3 @@ class RainbowAgent:
             self.nstep.load_state_dict(state["nstep"])
             self.nstep_buffer.load_state_dict(state["nstep_buffer"])
         self.nstep_link[:] = np.asarray(state["nstep_link"])
-        self.schedule.load_state_dict(state["schedule"])
-        c = state["counters"]
-        self.grad_steps = int(c["grad_steps"])
-        self.nonfinite_rows = int(c["nonfinite_rows"])
-        self.skipped_steps = int(c["skipped_steps"])
-        self.rejected_transitions = int(c["rejected_transitions"])
-        if self.augmenter is not None:
-            self.augmenter.load_state_dict(state["augmenter"])

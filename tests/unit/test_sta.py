@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -23,13 +22,8 @@ from cea_ros.core.sta import (
 DISCRETE = SpaceSpec(obs_size=3, action_kind="discrete", action_n=3)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    """Small tensors: one thread is faster and steadier on a shared machine (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 BOX = SpaceSpec(obs_size=2, action_kind="box", action_low=(-2.0, 0.0), action_high=(2.0, 1.0))
 
 
