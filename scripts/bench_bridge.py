@@ -4,8 +4,9 @@
 
 Direct: the backend in a loop with the random stand-in choosing actions. Bridge: the same backend,
 seed and random agent through the lockstep stack in one process (bridge + agent + trainer nodes,
-one executor). Prints one JSON object per env: env, steps, direct_steps_per_s,
-bridge_steps_per_s, ratio (bridge / direct; 1.0 = no overhead).
+one executor). Prints one JSON object per env: env, steps, repeats, direct_steps_per_s,
+bridge_steps_per_s (best of the repeats), ratio (bridge / direct; 1.0 = no overhead), and every
+repeat's figure (direct_all, bridge_all).
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: sumo, highway, pendulum")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--repeats", type=int, default=1, help="best of R runs of each (default 1)")
+    p.add_argument("--repeats", type=int, default=1, help="best of R interleaved runs of each (default 1)")
     p.add_argument("--json", action="store_true", help="print JSON objects only")
     args = p.parse_args(argv)
     if args.steps < 10:
@@ -69,10 +70,14 @@ def main(argv: list[str] | None = None) -> int:
         if env not in ENV_NAMES:
             print(f"bench_bridge.py: env {env!r} is not in this build", file=sys.stderr)
             return 2
-        direct = max(direct_steps_per_s(env, args.steps, args.seed, {}) for _ in range(args.repeats))
-        bridge = max(bridge_steps_per_s(env, args.steps, args.seed, {}) for _ in range(args.repeats))
-        row = {"env": env, "steps": args.steps, "direct_steps_per_s": round(direct, 2),
-               "bridge_steps_per_s": round(bridge, 2), "ratio": round(bridge / direct, 4)}
+        directs, bridges = [], []
+        for _ in range(args.repeats):  # interleaved, so that a slow spell of the machine hits both
+            directs.append(direct_steps_per_s(env, args.steps, args.seed, {}))
+            bridges.append(bridge_steps_per_s(env, args.steps, args.seed, {}))
+        direct, bridge = max(directs), max(bridges)
+        row = {"env": env, "steps": args.steps, "repeats": args.repeats, "direct_steps_per_s": round(direct, 2),
+               "bridge_steps_per_s": round(bridge, 2), "ratio": round(bridge / direct, 4),
+               "direct_all": [round(x, 1) for x in directs], "bridge_all": [round(x, 1) for x in bridges]}
         print(json.dumps(row), flush=True)
     return 0
 
