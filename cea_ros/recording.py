@@ -50,8 +50,8 @@ class MetricsCsv:
     An existing file is appended to (resume); its header must match.
     """
 
-    def __init__(self, run_dir: Path, metric_names: tuple[str, ...] = ()) -> None:
-        self.path = Path(run_dir) / "metrics.csv"
+    def __init__(self, run_dir: Path, metric_names: tuple[str, ...] = (), filename: str = "metrics.csv") -> None:
+        self.path = Path(run_dir) / filename
         self.columns = BASE_COLUMNS + tuple(metric_names)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         exists = self.path.exists() and self.path.stat().st_size > 0

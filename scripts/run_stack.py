@@ -59,6 +59,8 @@ class StackConfig:
     """Continue the run in run_dir from its newest usable checkpoint."""
     checkpoint_every: int = 0
     """Checkpoint every N steps (0: only the final one)."""
+    eval_every: int = 0
+    """A greedy evaluation episode after every N training steps (logged to eval.csv); 0 = none."""
     live_checkpoint: str = ""
     """Live: no bridge; an inference-only agent from this checkpoint file serves existing topics."""
     sim_time: bool = False
@@ -81,6 +83,8 @@ class StackConfig:
             raise ValueError("--live runs in one process and starts from --checkpoint, not --resume")
         if self.resume and not self.run_dir:
             raise ValueError("--resume needs the run directory to continue")
+        if self.eval_every < 0:
+            raise ValueError(f"--eval-every must be >= 0, got {self.eval_every}")
         if self.checkpoint_every < 0:
             raise ValueError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
         if self.executor not in EXECUTORS:
@@ -142,14 +146,14 @@ def _trainer_config(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
         return {"ns": cfg.namespace, "run_dir": str(run_dir), "checkpoint_file": cfg.live_checkpoint,
                 "final_checkpoint": False}
     return {"ns": cfg.namespace, "run_dir": str(run_dir), "resume": cfg.resume,
-            "checkpoint_every": cfg.checkpoint_every}
+            "checkpoint_every": cfg.checkpoint_every, "eval_every": cfg.eval_every}
 
 
 def _agent_config(cfg: StackConfig) -> dict[str, Any]:
     live = bool(cfg.live_checkpoint)
     return {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed, "wait_for_restore": cfg.resume or live,
             "overrides": json.dumps(cfg.overrides) if cfg.overrides else "",
-            "explore": not live, "learn": not live}
+            "explore": not live, "learn": not live, "eval_every": 0 if live else cfg.eval_every}
 
 
 def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
@@ -442,6 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
     p.add_argument("--checkpoint-every", type=int, default=0, help="checkpoint every N steps (0: final only)")
+    p.add_argument("--eval-every", type=int, default=0,
+                   help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)")
     p.add_argument("--live", action="store_true",
                    help="no bridge: an inference-only agent from --checkpoint on existing topics of --ns")
     p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
@@ -484,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
             env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
             resume=bool(args.resume), checkpoint_every=args.checkpoint_every, overrides=parse_set(args.set),
-            live_checkpoint=args.checkpoint, sim_time=args.sim_time,
+            live_checkpoint=args.checkpoint, sim_time=args.sim_time, eval_every=args.eval_every,
             backend={**({"episode_steps": args.episode_steps} if args.episode_steps else {}),
                      **(sumo_backend_options(args) if args.env == "sumo" else {})},
         )

@@ -24,6 +24,7 @@ from std_srvs.srv import Trigger
 
 from cea_ros.core.agent import Agent, Transition
 from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
+from cea_ros.core.schedule import EvalSchedule
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
 from msgs_py import codecs
@@ -71,6 +72,9 @@ class AgentNodeConfig:
     1.55 vs 0.96; scripts/bench_stack.py)."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
+    eval_every: int = 0
+    """After every N training steps the next episode is a greedy evaluation episode (no
+    exploration, no learning); the trainer, given the same N, logs it apart. 0 = never."""
     torch_threads: int = 1
     """torch intra-op threads of the agent's process (0 = torch's default, one per core). One is
     faster for these small networks and leaves the other core to the simulator."""
@@ -82,6 +86,8 @@ class AgentNodeConfig:
             raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
         if not self.stats_period_s > 0:
             raise ValueError(f"stats_period_s must be > 0, got {self.stats_period_s}")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0 (0 = no evaluation), got {self.eval_every}")
         if self.torch_threads < 0:
             raise ValueError(f"torch_threads must be >= 0 (0 = torch's default), got {self.torch_threads}")
         check_algo(self.algo)
@@ -171,6 +177,9 @@ class AgentNode(Node):
         self._rewards: dict[StepId, Reward] = {}
         self._latency_ms: deque[float] = deque(maxlen=1000)
         self._created_at = time.monotonic()
+        self._eval = EvalSchedule(self.cfg.eval_every)
+        self._eval_episodes: deque[int] = deque(maxlen=8)  # recent evaluation episodes
+        self.eval_actions = 0
         self._learner = ThreadPoolExecutor(1, thread_name_prefix="learner") if self.cfg.learn_in_background else None
         self._learning: Future[None] | None = None
         self.learn_errors = 0
@@ -291,17 +300,25 @@ class AgentNode(Node):
                        f"observation {obs.id} is not newer than {self._latest}")
             return
         self._latest = obs.id
-        if self.cfg.learn:
+        evaluating = False
+        if not obs.final:
+            evaluating = self._eval.is_eval(obs.episode)
+            if evaluating and (not self._eval_episodes or self._eval_episodes[-1] != obs.episode):
+                self._eval_episodes.append(obs.episode)
+        evaluating = evaluating or obs.episode in self._eval_episodes
+        learn = self.cfg.learn and not evaluating
+        if learn:
             self._obs[obs.id] = obs.values
         if not obs.final:
             self.wait_for_learning()
-            values = self.agent.act(obs.values, explore=self.cfg.explore)
+            values = self.agent.act(obs.values, explore=self.cfg.explore and not evaluating)
+            self.eval_actions += int(evaluating)
             out = codecs.encode_action(Action(obs.episode, obs.step, np.asarray(values, dtype=np.float64)))
             self._act_pub.publish(out)
             self._answer = (obs.id, out)
             self.actions_sent += 1
             self._latency_ms.append((time.perf_counter() - t0) * 1e3)
-        if self.cfg.learn:
+        if learn:
             self._pair(StepId(obs.episode, obs.step - 1))
 
     def _on_reward(self, msg: Float64MultiArray) -> None:
@@ -313,7 +330,7 @@ class AgentNode(Node):
         except ContractError as exc:
             self._drop(exc.kind, f"reward: {exc.reason}")
             return
-        if not self.cfg.learn:
+        if not self.cfg.learn or rew.episode in self._eval_episodes:
             return
         if rew.id in self._rewards or (self._latest is not None and rew.id.episode < self._latest.episode - 1):
             self._drop("duplicate" if rew.id in self._rewards else "stale", f"reward {rew.id} already handled")
@@ -405,6 +422,7 @@ class AgentNode(Node):
             "transitions": self.transitions,
             "skipped_fallback": self.skipped_fallback,
             "learn_errors": self.learn_errors,
+            "eval_actions": self.eval_actions,
             "dropped_no_spec": self.drops_no_spec,
             "dropped_waiting_restore": self.drops_waiting_restore,
             "restored": int(self.restored),

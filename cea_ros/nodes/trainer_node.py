@@ -22,6 +22,7 @@ from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
+from cea_ros.core.schedule import EvalSchedule
 from cea_ros.recording import (
     CheckpointStore, EpisodeAccumulator, MetricsCsv, ScalarWriter, keep_rows_before, package_versions,
     resume_point, write_json_atomic,
@@ -56,6 +57,9 @@ class TrainerConfig:
     """Episode column that picks best.ckpt: ``return`` or one of the env's metric names."""
     best_mode: str = "max"
     """``max`` (higher is better, e.g. return) or ``min`` (e.g. an average delay)."""
+    eval_every: int = 0
+    """The agent's eval_every: its evaluation episodes go to eval.csv (and eval/ scalars), not to
+    metrics.csv, the returns or best.ckpt. 0 = no evaluation."""
     checkpoint_file: str = ""
     """Serve this checkpoint file on agent/restore (deployment: an inference-only agent)."""
     checkpoint_timeout_s: float = 10.0
@@ -71,6 +75,8 @@ class TrainerConfig:
             raise ValueError("run_dir is empty: set -p run_dir:=<folder for metrics.csv and summary.json>")
         if self.checkpoint_every < 0 or self.keep_last < 1:
             raise ValueError("checkpoint_every must be >= 0 (0 = final only) and keep_last >= 1")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0 (0 = no evaluation), got {self.eval_every}")
         if not self.checkpoint_timeout_s > 0:
             raise ValueError(f"checkpoint_timeout_s must be > 0, got {self.checkpoint_timeout_s}")
         if self.best_mode not in ("max", "min"):
@@ -87,7 +93,10 @@ class TrainerNode(Node):
         self.run_dir = Path(self.cfg.run_dir)
         self.spec: EnvSpec | None = None
         self.csv: MetricsCsv | None = None
+        self.eval_csv: MetricsCsv | None = None
         self.tb: ScalarWriter | None = None
+        self._eval = EvalSchedule(self.cfg.eval_every)
+        self.eval_rows: list[dict[str, Any]] = []
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
         self.create_subscription(DiagnosticArray, self.topics.stats, self._on_stats, STATS_QOS)
@@ -102,6 +111,7 @@ class TrainerNode(Node):
         self.partial_episodes = 0
         self.node_stats: dict[str, dict[str, str]] = {}
         self._acc: EpisodeAccumulator | None = None
+        self._acc_eval = False
         self._last: StepId | None = None
         self._started = time.monotonic()
         self._episode_started = self._started
@@ -142,6 +152,8 @@ class TrainerNode(Node):
                 if self.cfg.resume:
                     keep_rows_before(self.run_dir / "metrics.csv", self.next_episode)
                 self.csv = MetricsCsv(self.run_dir, spec.metric_names)
+                if self.cfg.eval_every:
+                    self.eval_csv = MetricsCsv(self.run_dir, spec.metric_names, filename="eval.csv")
                 self.tb = ScalarWriter(self.run_dir)
             except (ValueError, OSError) as exc:
                 self.get_logger().error(f"not recording {spec.env}: {exc}")
@@ -285,6 +297,7 @@ class TrainerNode(Node):
                 self._acc.partial = True
                 self.get_logger().warning(
                     f"joined episode {rew.episode} at step {rew.step}: it is not recorded in metrics.csv")
+        self._acc_eval = self._eval.is_eval(rew.episode)  # every step, as the agent does
         self._last = rew.id
         self.steps += 1
         if self._next_checkpoint and self.steps >= self._next_checkpoint:
@@ -305,6 +318,7 @@ class TrainerNode(Node):
     def _write_episode(self, last_metrics: dict[str, float]) -> None:
         assert self._acc is not None and self.csv is not None and self.spec is not None
         acc = self._acc
+        evaluating = self._acc_eval
         metrics = acc.metric_means()
         for name in self.spec.episode_metrics:  # episode-valued metrics: the value on the last step
             metrics[name] = last_metrics.get(name, float("nan"))
@@ -313,6 +327,13 @@ class TrainerNode(Node):
             "wall_s": round(time.monotonic() - self._episode_started, 4), "fallbacks": acc.fallbacks,
             **metrics,
         }
+        if evaluating and self.eval_csv is not None:  # greedy evaluation: logged apart
+            self.eval_csv.write(row)
+            self.eval_rows.append(row)
+            if self.tb is not None:
+                self.tb.scalars(self.steps, {f"eval/{k}": v for k, v in row.items() if k not in ("episode", "step")})
+            self._acc = None
+            return
         self.csv.write(row)
         if self.tb is not None:  # TensorBoard: the episode, then the agent's latest diagnostics
             scalars = {f"episode/{k}": v for k, v in row.items() if k not in ("episode", "step")}
@@ -343,6 +364,7 @@ class TrainerNode(Node):
             "mean_return": sum(self.returns) / n if n else None,
             "last_return": self.returns[-1] if n else None,
             "last_episode": self.last_row,
+            "eval_episodes": self.eval_rows,
             "wall_s": round(time.monotonic() - self._started, 3),
             "checkpoints_written": self.checkpoints_written,
             "checkpoint_errors": self.checkpoint_errors,
@@ -358,6 +380,8 @@ class TrainerNode(Node):
             write_json_atomic(self.run_dir / "summary.json", data)
             if self.csv is not None:
                 self.csv.close()
+            if self.eval_csv is not None:
+                self.eval_csv.close()
             if self.tb is not None:
                 self.tb.close()
             self._finalized = True

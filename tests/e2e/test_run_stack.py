@@ -165,3 +165,21 @@ def test_node_entry_points_reject_bad_parameters_with_exit_2(entry: str, args: l
     r = subprocess.run([sys.executable, "-m", entry, "--ros-args", *args], capture_output=True, text=True,
                        timeout=60, env=os.environ.copy())
     assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_eval_every_runs_greedy_episodes_logged_apart(tmp_path: Path) -> None:
+    r = run(["--env", "cartpole", "--algo", "rdqn", "--steps", "600", "--eval-every", "200", "--run-dir",
+             str(tmp_path), "--no-progress", "--set", "warmup=100"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    with (tmp_path / "eval.csv").open() as f:
+        evals = list(csv.DictReader(f))
+    assert len(evals) == len(s["eval_episodes"]) >= 2
+    eval_steps = sum(int(e["length"]) for e in evals)
+    agent = s["node_stats"]["agent"]
+    # The agent and the trainer agree on which episodes were evaluations, without talking.
+    assert int(agent["eval_actions"]) == eval_steps
+    train_ids = {r["episode"] for r in read_rows(tmp_path)}
+    assert train_ids.isdisjoint({e["episode"] for e in evals})
+    # Nothing was learned from the evaluation steps (the last transition may still be pending).
+    assert s["steps"] - eval_steps - 2 <= int(agent["transitions"]) <= s["steps"] - eval_steps
