@@ -1,6 +1,5 @@
 """DDPG: exploration inside the box, soft targets, PER priorities, NaN rows, state round trip."""
 
-import io
 
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ from cea_ros.core.config import DDPGConfig
 from cea_ros.core.ddpg import DDPGAgent
 from cea_ros.core.networks import soft_update
 from cea_ros.core.spaces import SpaceSpec
+from tests.unit.state_helpers import assert_same, saved
 
 SPACE = SpaceSpec(obs_size=3, action_kind="box", action_low=(-2.0, 0.0), action_high=(2.0, 1.0))
 SMALL = DDPGConfig(hidden=16, buffer_size=300, warmup=10, batch_size=8)
@@ -31,28 +31,6 @@ def run(agent, steps, start=0):
         if info:
             out.append((info["critic_loss"], info["actor_loss"]))
     return out
-
-
-def saved(state):
-    f = io.BytesIO()
-    torch.save(state, f)
-    f.seek(0)
-    return torch.load(f, weights_only=True)
-
-
-def assert_same(a, b, path="state"):
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), path
-    elif isinstance(a, dict):
-        assert isinstance(b, dict) and list(a) == list(b), path
-        for k in a:
-            assert_same(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            assert_same(x, y, f"{path}[{i}]")
-    else:
-        assert a == b, path
 
 
 def test_protocol_and_actions_inside_the_box():

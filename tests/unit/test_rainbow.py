@@ -1,6 +1,5 @@
 """Rainbow DQN: C51 projection by hand, noisy layers, n-step/1-step replay, NaN rows, state round trip."""
 
-import io
 
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ from cea_ros.core.config import RainbowConfig
 from cea_ros.core.networks import NoisyLinear
 from cea_ros.core.rainbow import RainbowAgent, project_distribution
 from cea_ros.core.spaces import SpaceSpec
+from tests.unit.state_helpers import assert_same, saved
 
 SPACE = SpaceSpec(obs_size=3, action_kind="discrete", action_n=2)
 SMALL = RainbowConfig(hidden=16, atoms=11, v_min=-5.0, v_max=5.0, memory_size=200, batch_size=8,
@@ -31,29 +31,6 @@ def run(agent, steps, start=0):
         if out:
             losses.append(out["loss"])
     return losses
-
-
-def saved(state):
-    f = io.BytesIO()
-    torch.save(state, f)
-    f.seek(0)
-    return torch.load(f, weights_only=True)
-
-
-def assert_same(a, b, path="state"):
-    assert type(a) is type(b) or (isinstance(a, dict) and isinstance(b, dict)), path
-    if isinstance(a, torch.Tensor):
-        assert a.dtype == b.dtype and torch.equal(a, b), path
-    elif isinstance(a, dict):
-        assert list(a) == list(b), path
-        for k in a:
-            assert_same(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            assert_same(x, y, f"{path}[{i}]")
-    else:
-        assert a == b, path
 
 
 # ------------------------------------------------------------------------------- C51 projection
