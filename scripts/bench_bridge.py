@@ -5,14 +5,20 @@
 Direct: the backend in a loop with the random stand-in choosing actions. Bridge: the same backend,
 seed and random agent through the lockstep stack in one process (bridge + agent + trainer nodes,
 one executor). Prints one JSON object per env: env, steps, repeats, direct_steps_per_s,
-bridge_steps_per_s (best of the repeats), ratio (bridge / direct; 1.0 = no overhead), and every
-repeat's figure (direct_all, bridge_all).
+bridge_steps_per_s (best of the repeats), ratio (bridge / direct of those bests; 1.0 = no
+overhead), ratio_of_medians, ratio_median_of_pairs (the median of bridge_i / direct_i over the
+interleaved pairs), and every repeat's figure (direct_all, bridge_all).
+
+The best of several runs is the figure least disturbed by the rest of the machine (SUMO's own
+speed varied by +-15 % between identical back-to-back runs here), which is why ``ratio`` uses it;
+the medians are printed so that a reader can see the spread. Use ``--repeats`` >= 8 for SUMO.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import tempfile
 import time
@@ -75,8 +81,11 @@ def main(argv: list[str] | None = None) -> int:
             directs.append(direct_steps_per_s(env, args.steps, args.seed, {}))
             bridges.append(bridge_steps_per_s(env, args.steps, args.seed, {}))
         direct, bridge = max(directs), max(bridges)
+        pairs = sorted(b / d for d, b in zip(directs, bridges))
         row = {"env": env, "steps": args.steps, "repeats": args.repeats, "direct_steps_per_s": round(direct, 2),
                "bridge_steps_per_s": round(bridge, 2), "ratio": round(bridge / direct, 4),
+               "ratio_of_medians": round(statistics.median(bridges) / statistics.median(directs), 4),
+               "ratio_median_of_pairs": round(statistics.median(pairs), 4),
                "direct_all": [round(x, 1) for x in directs], "bridge_all": [round(x, 1) for x in bridges]}
         print(json.dumps(row), flush=True)
     return 0

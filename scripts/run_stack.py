@@ -214,6 +214,7 @@ def run_in_process(
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(bridge.total_steps, bridge.episodes,
                            trainer.returns[-1] if trainer.returns else None, _extra(trainer, agent))
+            bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
             deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
             while trainer.steps < bridge.total_steps and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)

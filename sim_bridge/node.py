@@ -9,7 +9,7 @@ whether or not the agent answered (``realtime``: at the decision period in wall-
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -26,7 +26,7 @@ from msgs_py.params import declare_config
 from msgs_py.runtime import run_node_main
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, SimBackend, make_backend
-from sim_bridge.backends.base import BackendError, StepResult
+from sim_bridge.backends.base import BackendError, SplitStepBackend, StepResult
 
 MODES = ("lockstep", "live")
 
@@ -65,6 +65,12 @@ class BridgeConfig:
     """Clip out-of-bounds box actions (counted) instead of rejecting them."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
+    overlap_metrics: bool = True
+    """Lockstep with a simulator that steps in two parts (SUMO): publish the observation as soon
+    as it is there and the reward once the simulator has computed its metrics (meanwhile the agent
+    decides). The reward then follows the observation, when the next action arrives or within one
+    watchdog tick (25 ms). False: the reward is published before the observation, the metrics
+    waited for."""
 
     def __post_init__(self) -> None:
         if self.env not in ENV_NAMES:
@@ -137,6 +143,11 @@ class BridgeNode(Node):
         self._previous: StepId | None = None  # the last step applied
         self._obs_msg: Float64MultiArray | None = None
         self._rew_msg: Float64MultiArray | None = None
+        self._split = self.cfg.overlap_metrics and isinstance(self.backend, SplitStepBackend)
+        self._unfinished: Reward | None = None  # split step: its reward is published by _finish_step
+        self._unfinished_at = 0.0
+        self._unfinished_obs_sent = False
+        self._last_reward: Reward | None = None
         self._last_obs = np.zeros(self.spec.obs_size)
         self._asked_at = 0.0
         self._sent_at = 0.0
@@ -151,6 +162,7 @@ class BridgeNode(Node):
         tick = min(self.cfg.resend_after_s, self.cfg.live_deadline_s, 0.05) / 2
         if self.cfg.mode == "live" and self.cfg.realtime:
             tick = self.spec.decision_period_s
+        self._tick_s = tick
         self._watchdog = self.create_timer(tick, self._on_tick, clock=self._steady)
         self.create_timer(self.cfg.stats_period_s, self.publish_stats, clock=self._steady)
         self.get_logger().info(
@@ -195,13 +207,35 @@ class BridgeNode(Node):
         self._obs_pub.publish(self._obs_msg)
 
     def _apply(self, action: np.ndarray, fallback: bool) -> None:
+        """Step the simulator with ``action``, publish the reward and the next observation.
+
+        With a :class:`SplitStepBackend` in lockstep (``overlap_metrics``) the steps overlap:
+        the action goes to the simulator first, then the reward of the step before (its metrics
+        were computed while the agent decided) is published, then the new observation, whose
+        reward stays pending (:meth:`_finish_step`) until the next action, or at once when the
+        episode or the run ends, or after one watchdog tick when no action comes.
+        """
         assert self._expected is not None
         sid = self._expected
         self._expected = None
+        split = self._split and self.cfg.mode == "lockstep"
+        if not split:
+            self._finish_step()
         info = ""
         try:
-            res = self.backend.step(action)
+            if split:
+                self.backend.start_step(action)  # type: ignore[attr-defined]
+                if self._unfinished is not None and not self._finish_step():
+                    return  # the simulator failed finishing the step before: this action is void
+                res = self.backend.step_result()  # type: ignore[attr-defined]
+            else:
+                res = self.backend.step(action)
         except BackendError as exc:
+            if self._unfinished is not None:  # start_step failed: the step before is lost too
+                self.get_logger().error(f"simulator fault at {sid}: {exc}")
+                self._finish_step()
+                return
+            split = False
             self.sim_faults += 1
             info = str(exc)
             self.get_logger().error(f"simulator fault at {sid}: {exc}; episode ends as truncated, restarting")
@@ -214,33 +248,79 @@ class BridgeNode(Node):
         self._last_obs = np.asarray(res.observation, dtype=np.float64)
         if res.info and not info:
             self.get_logger().warning(f"episode {sid.episode} truncated: {res.info}")
-        done = res.terminated or res.truncated
         executed = action if res.executed_action is None else res.executed_action
         rew = Reward(
             sid.episode, sid.step, float(res.reward), bool(res.terminated), bool(res.truncated),
             fallback, self.backend.sim_time(), np.asarray(executed, dtype=np.float64), dict(res.metrics),
         )
-        self._rew_msg = codecs.encode_reward(rew, self.spec)
-        self._rew_pub.publish(self._rew_msg)
-        self._publish_clock()
-        nxt = Observation(sid.episode, sid.step + 1, self.backend.sim_time(), done, self._last_obs)
         self._return += rew.reward
-        if done:
+        if split:
+            self._unfinished, self._unfinished_at, self._unfinished_obs_sent = rew, self._now(), False
+            if not rew.done and not self._limit_reached():
+                self._ask(Observation(sid.episode, sid.step + 1, rew.sim_time, False, self._last_obs))
+                self._unfinished_obs_sent = True
+                return
+            if not self._finish_step():
+                return  # it ended the episode (and began the next, or finished the run)
+        else:
+            self._publish_reward(rew)
+        self._after_step(rew)
+
+    def _limit_reached(self) -> bool:
+        """The run's step or episode limit is reached."""
+        return bool((self.cfg.max_steps and self.total_steps >= self.cfg.max_steps) or (
+            self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes))
+
+    def _after_step(self, rew: Reward, final_obs: bool = True) -> None:
+        """Episode and run bookkeeping once the reward of a step is out; the next observation
+        (``final_obs``: the episode's closing observation, unless one was already sent)."""
+        if rew.done:
             self.episodes += 1
-            self.last_return, self._return = self._return, 0.0
-            self._obs_pub.publish(codecs.encode_observation(nxt))
-        limit = (self.cfg.max_steps and self.total_steps >= self.cfg.max_steps) or (
-            self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes
-        )
-        if limit:
+            if final_obs:
+                self._obs_pub.publish(codecs.encode_observation(
+                    Observation(rew.episode, rew.step + 1, rew.sim_time, True, self._last_obs)))
+        if self._limit_reached():
             self.finished = True
             self.publish_stats()
             self.get_logger().info(f"done: {self.total_steps} steps, {self.episodes} episodes")
             return
-        if done:
+        if rew.done:
             self._begin_episode()
         else:
-            self._ask(nxt)
+            self._ask(Observation(rew.episode, rew.step + 1, rew.sim_time, False, self._last_obs))
+
+    def _finish_step(self) -> bool:
+        """Publish the pending reward of a split step (no-op without one); True when it went as
+        planned, False when the simulator failed finishing it: the reward then goes out truncated,
+        the episode ends here (an observation already sent for it is void: its action is stale)
+        and the next episode begins (or the run finishes)."""
+        rew, self._unfinished = self._unfinished, None
+        if rew is None:
+            return True
+        try:
+            metrics = self.backend.finish_step()  # type: ignore[attr-defined]
+        except BackendError as exc:
+            self.sim_faults += 1
+            self.get_logger().error(f"simulator fault after {rew.id}: {exc}; episode ends as truncated, restarting")
+            rew = replace(rew, truncated=True, metrics={})
+            void = self._unfinished_obs_sent  # its next observation went out already
+            self._expected = None
+            self._publish_reward(rew)
+            self._after_step(rew, final_obs=not void)
+            return False
+        self._publish_reward(replace(rew, metrics=metrics))
+        return True
+
+    def _publish_reward(self, rew: Reward) -> None:
+        self._last_reward = rew
+        self._rew_msg = codecs.encode_reward(rew, self.spec)
+        self._rew_pub.publish(self._rew_msg)
+        self._publish_clock()
+        if rew.done:
+            self._end_return()
+
+    def _end_return(self) -> None:
+        self.last_return, self._return = self._return, 0.0
 
     def _publish_clock(self) -> None:
         self._clock_pub.publish(codecs.encode_clock(self._clock_s))
@@ -265,6 +345,8 @@ class BridgeNode(Node):
     def _on_tick(self) -> None:
         if self.finished:
             return
+        if self._unfinished is not None and self._now() - self._unfinished_at >= self._tick_s:
+            self._finish_step()  # no action came soon: publish the reward now (an agent may wait for it)
         if not self.started:
             waited = self._now() - self._created_at
             if self._agent_present() or waited >= self.cfg.wait_for_agent_s:
@@ -328,6 +410,13 @@ class BridgeNode(Node):
         """Publish the stats topic now."""
         self._stats_pub.publish(codecs.encode_stats("bridge", self.stats(), self.get_clock().now().to_msg()))
 
+    def finish_pending(self) -> None:
+        """Publish the reward of the last step if it is still pending (before a shutdown)."""
+        try:
+            self._finish_step()
+        except Exception as exc:  # the context may be going down: the reward is lost, say so
+            self.get_logger().warning(f"could not publish the last reward: {exc}")
+
     def destroy_node(self) -> None:
         """Close the simulator, then the node."""
         try:
@@ -340,6 +429,7 @@ def main(args: list[str] | None = None) -> int:
     """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished."""
     def on_exit(node: BridgeNode, spin_until: Any) -> None:
         if not node.finished:  # tell the trainer, which then takes its final checkpoint
+            node.finish_pending()
             node.stopped = True
             node.publish_stats()
             spin_until(lambda: False, 0.5)

@@ -66,3 +66,31 @@ class SimBackend(Protocol):
     def close(self) -> None:
         """Free the simulator. Safe to call twice."""
         ...
+
+
+@runtime_checkable
+class SplitStepBackend(SimBackend, Protocol):
+    """A backend whose step comes in parts, so that the bridge can hand over the next action and
+    publish an observation while the simulator still does its per-step bookkeeping (SUMO's
+    traffic metrics, computed after the observation was sent).
+
+    ``start_step(a); r = step_result(); m = finish_step()`` is ``step(a)`` with ``r.metrics = m``.
+    The calls may interleave across steps: ``start_step(a2)`` may come before the ``finish_step()``
+    of the step before it (that finish must then come before ``step_result()``).
+    """
+
+    def start_step(self, action: np.ndarray) -> None:
+        """Hand ``action`` over; returns at once. Raises :class:`BackendError` when the simulator is gone."""
+        ...
+
+    def step_result(self) -> StepResult:
+        """The observation, reward and flags of the step started last (its ``metrics`` are empty).
+
+        Raises :class:`BackendError` when the simulator fails.
+        """
+        ...
+
+    def finish_step(self) -> dict[str, float]:
+        """The metrics of the step whose result came last. Raises :class:`BackendError` when the
+        simulator failed meanwhile (the episode is then over)."""
+        ...

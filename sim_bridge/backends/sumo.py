@@ -60,7 +60,7 @@ import tempfile
 import time
 import weakref
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -386,6 +386,7 @@ class _EpisodeSession:
         self.slots: tuple[int, ...] = ()
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
         self.closed = False
+        self._truncated = False
 
     def _count_second(self) -> None:
         sim = self.env.sumo.simulation
@@ -485,21 +486,26 @@ class _EpisodeSession:
         }
 
     def step(self, action: int) -> dict[str, Any]:
+        """The first part of a step's reply: what the agent needs (see :meth:`step_metrics`)."""
         self.departed = self.arrived = 0
         obs, reward, _terminated, truncated, _ = self.env.step(int(action))
+        self._truncated = bool(truncated)
+        return {"obs": self._observation(obs), "reward": float(reward), "truncated": bool(truncated),
+                "program": self._program(), "time": float(self.env.sim_step)}
+
+    def step_metrics(self) -> dict[str, Any]:
+        """The second part: the traffic metrics of the step just taken (and at the episode's end
+        the trip delay, which needs SUMO closed). Computed after the first part was sent, while
+        the parent publishes the observation and the agent decides."""
         metrics = self._metrics()
-        observation = self._observation(obs)
-        program = self._program()
-        time = float(self.env.sim_step)
-        if truncated:
+        if self._truncated:
             self.close()  # SUMO writes the tripinfo of unfinished/undeparted vehicles at close
             metrics["trip_delay"], _ = trip_delay(self.tripinfo)
             try:
                 os.unlink(self.tripinfo)
             except OSError:
                 pass
-        return {"obs": observation, "reward": float(reward), "truncated": bool(truncated),
-                "metrics": metrics, "program": program, "time": time}
+        return {"metrics": metrics}
 
     def close(self) -> None:
         if not self.closed:
@@ -527,8 +533,9 @@ def _worker_main(conn: Connection, payload: dict[str, Any]) -> None:
             try:
                 if request[0] == "reset":
                     reply = session.reset(request[1])
-                elif request[0] == "step":
-                    reply = session.step(request[1])
+                elif request[0] == "step":  # two replies: the observation first, then the metrics
+                    conn.send(("ok", session.step(request[1])))
+                    reply = session.step_metrics()
                 else:
                     raise ValueError(f"unknown request {request[0]!r}")
             except BaseException as exc:
@@ -724,7 +731,8 @@ class _Worker:
         errors = [ln.strip() for ln in lines if ln.strip().startswith("Error:")]
         return " ".join(errors[:2])
 
-    def _receive(self, timeout_s: float, doing: str) -> Any:
+    def receive(self, timeout_s: float, doing: str) -> Any:
+        """The payload of the worker's next reply; BackendError on any failure."""
         try:
             if not self.conn.poll(timeout_s):
                 self.kill()
@@ -748,17 +756,21 @@ class _Worker:
     def wait_ready(self, timeout_s: float) -> None:
         """Block until the worker has loaded the net."""
         if not self.ready:
-            self._receive(timeout_s, "while loading the scenario")
+            self.receive(timeout_s, "while loading the scenario")
             self.ready = True
 
-    def request(self, message: tuple[Any, ...], timeout_s: float, doing: str) -> Any:
-        """Send one request and return the reply's payload; BackendError on any failure."""
+    def send(self, message: tuple[Any, ...], doing: str) -> None:
+        """Send one request; BackendError when the worker is gone."""
         try:
             self.conn.send(message)
         except OSError as exc:
             self.gone = True
             raise BackendError(f"SUMO worker (pid {self.pid}) is gone {doing}: {exc}") from None
-        return self._receive(timeout_s, doing)
+
+    def request(self, message: tuple[Any, ...], timeout_s: float, doing: str) -> Any:
+        """Send one request and return the reply's payload; BackendError on any failure."""
+        self.send(message, doing)
+        return self.receive(timeout_s, doing)
 
     def kill(self) -> None:
         """Kill the process (it holds only one finished or broken episode)."""
@@ -807,6 +819,8 @@ class SumoBackend:
         self._current: _Worker | None = None
         self._spare: _Worker | None = None
         self._done = True
+        self._result_due = False  # start_step() ran, step_result() not yet
+        self._metrics_due = False  # step_result() ran, finish_step() not yet
         self._time = float(config.begin)
         self._program = 0
         try:
@@ -920,6 +934,7 @@ class SumoBackend:
         if self.config.prestart:
             self._spare = self._spawn()
         self._done = False
+        self._metrics_due = self._result_due = False
         self._time = float(reply["time"])
         self._program = int(reply["program"])
         return np.asarray(reply["obs"], dtype=np.float64)
@@ -936,25 +951,40 @@ class SumoBackend:
 
     def step(self, action: np.ndarray) -> StepResult:
         """One decision: ``delta_time`` simulated seconds with green phase ``action[0]``."""
+        if self._metrics_due:
+            raise BackendError("finish_step() is due before step()")
+        self.start_step(action)
+        res = self.step_result()
+        return replace(res, metrics=self.finish_step())
+
+    def start_step(self, action: np.ndarray) -> None:
+        """Send the action of the next decision to the worker (which reads it once it has sent the
+        metrics of the step before); then :meth:`finish_step` if due, then :meth:`step_result`."""
         a = int(np.asarray(action).reshape(-1)[0])
         if not 0 <= a < self._spec.action_n:
             raise ValueError(f"action {a} is outside [0, {self._spec.action_n})")
         if self._current is None or self._done:
             raise BackendError("no episode is running (it ended or failed); call reset(seed)")
+        if self._result_due:
+            raise BackendError("step_result() was not called after the previous start_step()")
         try:
-            reply = self._current.request(("step", a), self.config.timeout_s, f"at t={self._time:.0f} s")
+            self._current.send(("step", a), f"at t={self._time:.0f} s")
         except BackendError:
-            self._done = True
-            self._current.stop()
-            self._current = None
+            self._lose_worker()
             raise
+        self._result_due = True
+
+    def step_result(self) -> StepResult:
+        """Observation, reward and flags of the decision :meth:`start_step` began (no metrics)."""
+        if not self._result_due or self._metrics_due:
+            raise BackendError("step_result() needs a start_step() before it and no finish_step() due")
+        self._result_due = False
+        reply = self._receive_worker(f"at t={self._time:.0f} s")
+        self._metrics_due = True
         self._time = float(reply["time"])
         self._program = int(reply["program"])
         truncated = bool(reply["truncated"])
-        if truncated:
-            self._done = True
-            self._current.stop()
-            self._current = None
+        self._done = truncated
         obs = np.asarray(reply["obs"], dtype=np.float64)
         n = self._spec.action_n
         return StepResult(
@@ -962,11 +992,38 @@ class SumoBackend:
             reward=float(reply["reward"]),
             terminated=False,
             truncated=truncated,
-            metrics=dict(reply["metrics"]),
             # The green shown now (the phase one-hot leads the observation): the asked-for phase,
             # or the old one when sumo-rl held it because min green had not passed.
             executed_action=np.array([float(np.argmax(obs[:n]))]),
         )
+
+    def finish_step(self) -> dict[str, float]:
+        """The metrics of the decision whose result came last (at the episode's end with the trip
+        delay); the worker of a finished episode is stopped here."""
+        if not self._metrics_due:
+            raise BackendError("finish_step() without a step_result() before it")
+        self._metrics_due = False
+        reply = self._receive_worker(f"at t={self._time:.0f} s (metrics)")
+        if self._done and self._current is not None:
+            self._current.stop()
+            self._current = None
+        return dict(reply["metrics"])
+
+    def _receive_worker(self, doing: str) -> Any:
+        if self._current is None:
+            raise BackendError(f"the SUMO worker is gone {doing}")
+        try:
+            return self._current.receive(self.config.timeout_s, doing)
+        except BackendError:
+            self._lose_worker()
+            raise
+
+    def _lose_worker(self) -> None:
+        self._done = True
+        self._metrics_due = self._result_due = False
+        if self._current is not None:
+            self._current.stop()
+            self._current = None
 
     def fallback_action(self) -> np.ndarray:
         """The phase the signal's own program shows now (see the module docstring)."""

@@ -18,6 +18,7 @@ from cea_ros.nodes.trainer_node import TrainerNode
 from msgs_py import codecs, runtime
 from msgs_py.codecs import Action
 from msgs_py.topics import HOT_QOS, REWARD_QOS, STATS_QOS, Topics
+from sim_bridge.backends.base import BackendError, SplitStepBackend, StepResult
 from sim_bridge.backends.fake import FakeBackend
 from sim_bridge.node import BridgeNode
 from tests.conftest import spin_for, spin_until
@@ -233,6 +234,101 @@ def test_simulator_fault_truncates_the_episode_and_the_run_continues(ros_context
         teardown(ex, bridge, agent, trainer)
     assert bridge.sim_faults == 1 and bridge.total_steps == 25
     assert [r["length"] for r in trainer.rows] == [4, 10, 10]  # the faulty episode ended at its 4th step
+
+
+class SplitFakeBackend(FakeBackend):
+    """Test stand-in: the fake env stepping in parts like SUMO (metrics in ``finish_step``).
+
+    Records, at every ``finish_step``, the step number and the step the bridge then waited for
+    and whether the next action had already been handed over; can fail in ``finish_step`` once
+    (``fail_finish_at_step``), like a SUMO worker dying after sending its observation.
+    """
+
+    def __init__(self, episode_steps: int, fail_finish_at_step: int = 0) -> None:
+        super().__init__(episode_steps=episode_steps)
+        self.fail_finish_at_step = fail_finish_at_step
+        self.bridge: BridgeNode | None = None
+        self.finishes: list[tuple[int, object, bool]] = []
+        self._action: np.ndarray | None = None
+        self._metrics: dict[str, float] | None = None
+        self._metrics_t = 0
+
+    def reset(self, seed: int) -> np.ndarray:
+        self._action = self._metrics = None  # a new episode forgets a step in flight (as SUMO's)
+        return super().reset(seed)
+
+    def start_step(self, action: np.ndarray) -> None:
+        assert self._action is None, "start_step twice without step_result"
+        self._action = action
+
+    def step_result(self) -> StepResult:
+        assert self._action is not None and self._metrics is None, "step_result out of order"
+        res = super().step(self._action)
+        self._action = None
+        self._metrics, self._metrics_t = res.metrics, self._t
+        return StepResult(res.observation, res.reward, res.terminated, res.truncated, {})
+
+    def finish_step(self) -> dict[str, float]:
+        assert self._metrics is not None, "finish_step without step_result"
+        metrics, self._metrics = self._metrics, None
+        assert self.bridge is not None
+        self.finishes.append((self._metrics_t, self.bridge._expected, self._action is not None))
+        if self._metrics_t == self.fail_finish_at_step:
+            self.fail_finish_at_step = 0
+            raise BackendError(f"fake fault while computing the metrics of step {self._metrics_t}")
+        return metrics
+
+
+def test_split_backend_publishes_the_observation_before_the_reward_and_loses_none(ros_context, tmp_path) -> None:
+    backend = SplitFakeBackend(episode_steps=10)
+    assert isinstance(backend, SplitStepBackend) and not isinstance(FakeBackend(), SplitStepBackend)
+    bridge = BridgeNode(backend, {"ns": NS, "max_steps": 30, "seed": 3, "min_reward_readers": 3}, context=ros_context)
+    backend.bridge = bridge
+    agents: list[GreedyL1Agent] = []
+    agent = AgentNode(lambda space, seed: agents.append(GreedyL1Agent(space, seed)) or agents[-1], {"ns": NS},
+                      context=ros_context)
+    trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
+    probe = Probe(ros_context)
+    ex = make_executor(ros_context, bridge, agent, trainer, probe.node, kind="events")
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 20)
+        assert spin_until(ex, lambda: trainer.episodes == 3 and len(probe.rewards) == 30, 5)
+    finally:
+        teardown(ex, bridge, agent, trainer, probe.node)
+    assert bridge.total_steps == 30 and bridge.episodes == 3 and sum(bridge.drops.values()) == 0
+    # Mid-episode, the metrics were collected once the agent had answered the next observation
+    # and its action was handed to the simulator; at an episode's last step, right away.
+    assert len(backend.finishes) == 30
+    for t, expected, next_action_given in backend.finishes:
+        assert expected is None, t  # no step awaited an action: it was being applied
+        assert next_action_given == (t % 10 != 0), t
+    # Every reward arrived once, with its metrics (l1 = 1 - reward for the fake env).
+    ids = sorted((int(r[0]), int(r[1])) for r in probe.rewards)
+    assert ids == [(e, t) for e in range(3) for t in range(10)]
+    for r in probe.rewards:
+        assert r[-1] == pytest.approx(1.0 - r[2])
+    obs_by_id = {(int(o[0]), int(o[1])): np.array(o[4:]) for o in probe.obs}
+    for r in probe.rewards:
+        assert r[7] == GreedyL1Agent.policy(obs_by_id[(int(r[0]), int(r[1]))])
+    assert len(agents[0].transitions) >= 29
+    assert [r["length"] for r in trainer.rows] == [10, 10, 10]
+
+
+def test_split_backend_fault_after_the_observation_ends_the_episode(ros_context, tmp_path) -> None:
+    backend = SplitFakeBackend(episode_steps=10, fail_finish_at_step=4)
+    bridge = BridgeNode(backend, {"ns": NS, "max_steps": 24, "min_reward_readers": 2}, context=ros_context)
+    backend.bridge = bridge
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
+    trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
+    ex = make_executor(ros_context, bridge, agent, trainer, kind="events")
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 20)
+        spin_until(ex, lambda: trainer.steps == 24, 3)
+    finally:
+        teardown(ex, bridge, agent, trainer)
+    assert bridge.sim_faults == 1 and bridge.total_steps == 24 and bridge.episodes == 3
+    assert [r["length"] for r in trainer.rows] == [4, 10, 10]  # ended, truncated, at its 4th step
+    assert bridge.drops["stale"] <= 1  # the answer to the void observation, if it came
 
 
 def test_use_sim_time_follows_the_bridge_clock(ros_context) -> None:

@@ -282,6 +282,44 @@ def test_killed_simulation_raises_and_the_next_reset_works(scenario_dir: str) ->
         b.close()
 
 
+def test_overlapped_steps_equal_plain_steps_and_a_fault_between_parts_is_reported(scenario_dir: str) -> None:
+    """The bridge's order (next action handed over before the metrics of the step before are read)
+    gives the same episode as step(); a worker killed after sending an observation fails the
+    metrics with BackendError and the next reset works."""
+    b = make_backend("sumo", _options(scenario_dir, seconds=100))
+    try:
+        plain = _episode(b, 3, _pattern)
+        obs = b.reset(3)
+        rows = [(hashlib.sha1(obs.tobytes()).hexdigest(), 0.0, ())]
+        b.start_step(np.array([float(_pattern(0, obs))]))
+        res = b.step_result()
+        t = 1
+        while True:
+            done = res.truncated
+            if not done:
+                b.start_step(np.array([float(_pattern(t, res.observation))]))  # before the metrics
+            metrics = b.finish_step()
+            rows.append((hashlib.sha1(res.observation.tobytes()).hexdigest(), res.reward,
+                         tuple(metrics[m] for m in b.spec.metric_names)))
+            if done:
+                break
+            res, t = b.step_result(), t + 1
+        assert rows == plain
+        with pytest.raises(BackendError, match="call reset"):
+            b.start_step(np.array([0.0]))
+        b.reset(3)
+        b.start_step(np.array([0.0]))
+        b.step_result()
+        os.kill(b.worker_pid, signal.SIGKILL)
+        with pytest.raises(BackendError, match="killed by signal 9"):
+            b.finish_step()  # unless the metrics were in the pipe before the kill: then the next step
+            b.start_step(np.array([0.0]))
+            b.step_result()
+        assert _episode(b, 3, _pattern) == plain
+    finally:
+        b.close()
+
+
 # --- other nets and bad input ----------------------------------------------------------------------
 
 
