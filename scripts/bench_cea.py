@@ -138,9 +138,7 @@ def _filled_buffer(case: Case, capacity: int, seed: int) -> Any:
 
 def _reset(buf: Any, fill: int) -> None:
     """Forget the counterfactual rows and the used flags of a bench buffer (bench only)."""
-    buf.size = fill
-    buf.ptr = fill
-    buf.is_cf[:] = False
+    buf.truncate(fill)
     buf.used_for_aug[:] = False
 
 

@@ -55,10 +55,10 @@ class _L2Blocks:
     is invalid (``[0, +inf]``, distance inf) when ``valid`` says so or its row holds NaN/inf.
     """
 
-    def __init__(self, queries: torch.Tensor) -> None:
+    def __init__(self, queries: torch.Tensor, center: torch.Tensor | None = None) -> None:
         self.o = queries.shape[1]
-        self.k = ((self.o + 1 + 7) // 8) * 8
-        self.center = queries.mean(0)
+        self.k = padded_width(self.o)
+        self.center = queries.mean(0) if center is None else center
         qc = queries - self.center
         self.q2 = (qc * qc).sum(1)
         self.qa = torch.zeros(queries.shape[0], self.k, dtype=torch.float32)
@@ -90,6 +90,61 @@ class _L2Blocks:
     @staticmethod
     def nbytes(prepared: torch.Tensor) -> int:
         return prepared.numel() * 4
+
+
+def padded_width(obs_size: int) -> int:
+    """Columns of a prepared L2 row: the state, one for ``|t|^2``, zeros up to a multiple of 8."""
+    return ((obs_size + 1 + 7) // 8) * 8
+
+
+class TargetCache:
+    """A buffer's next states prepared for the L2 distance product, kept between rounds.
+
+    Row ``i`` holds ``[-2 (t_i - c), |t_i - c|^2, 0 ..]`` for slot ``i`` of the buffer, or
+    ``[0 .., +inf, 0 ..]`` when the row may not be matched (counterfactual, or not finite), for the
+    slots ``[0, n)``. It stays valid while the buffer only appends (the same buffer and
+    ``generation``, never wrapped). The centre ``c`` is the queries' mean when the cache is built
+    (as each round without a cache centres on its own queries: the expansion loses precision far
+    from its centre); it is rebuilt when a round's queries' mean is further from ``c`` than the
+    rows' RMS distance from ``c``. At most ``max_bytes`` of rows; later slots are prepared by each
+    round as without a cache.
+    """
+
+    def __init__(self, obs_size: int, max_bytes: int) -> None:
+        self.obs_size = obs_size
+        self.k = padded_width(obs_size)
+        self.max_rows = max(0, int(max_bytes) // (self.k * 4))
+        self.rows = torch.empty(0, self.k)
+        self.n = 0
+        self.center: torch.Tensor | None = None
+        self.spread = 0.0
+        self.rebuilds = 0
+        self._key: tuple[int, int, int] | None = None
+
+    def update(self, buffer: ReplayBuffer, query_mean: torch.Tensor) -> None:
+        """Bring the cache up to date with ``buffer`` (prepares the rows appended since)."""
+        key = (id(buffer), buffer.generation, buffer.capacity)
+        stale = key != self._key or buffer.n_added > buffer.capacity or buffer.size < self.n
+        if not stale and self.center is not None:
+            stale = float(torch.linalg.vector_norm(query_mean - self.center)) > self.spread
+        if stale:
+            self._key, self.n, self.center = key, 0, None
+            self.rebuilds += 1
+            if self.rows.shape[0] < min(self.max_rows, buffer.capacity):
+                self.rows = torch.empty(min(self.max_rows, buffer.capacity), self.k)
+        upto = min(buffer.size, self.rows.shape[0])
+        if upto <= self.n:
+            return
+        if self.center is None:  # centred on the queries, as a round without a cache is
+            t = torch.from_numpy(buffer.next_obs[:upto]).to(torch.float64)
+            t = t[torch.isfinite(t).all(1)]
+            self.center = query_mean.to(torch.float32).clone()
+            rms = float((t - self.center.double()).square().sum(1).mean().sqrt()) if len(t) else 0.0
+            self.spread = max(rms, 1e-6)
+        blocks = _L2Blocks(torch.zeros(1, self.obs_size), self.center)
+        valid = torch.from_numpy(~buffer.is_cf[self.n: upto])
+        self.rows[self.n: upto] = blocks.prepare(torch.from_numpy(buffer.next_obs[self.n: upto]), valid)
+        self.n = upto
 
 
 class _L1Blocks:
@@ -124,6 +179,7 @@ def nearest_real(
     keep: int | None = None,
     block_elems: int = 1 << 19,
     cache_bytes: int = 32 << 20,
+    prepared: TargetCache | None = None,
 ) -> Matches:
     """Exact nearest target row of every query, or only of the ``keep`` closest queries.
 
@@ -133,6 +189,8 @@ def nearest_real(
     valid); ``keep=k`` returns the ``k`` pairs with the smallest distance, closest first.
     Memory: about ``block_elems`` distances at a time plus ``O(Q)``, plus at most ``cache_bytes``
     of prepared target blocks kept between the two passes; independent of ``N``.
+    ``prepared`` (L2 only): a :class:`TargetCache` up to date for these ``targets``, whose baked-in
+    validity is ``valid``; the rows it holds are not prepared again.
     """
     if metric not in ("l2", "l1"):
         raise ValueError(f"metric must be 'l2' or 'l1', got {metric!r}")
@@ -145,7 +203,12 @@ def nearest_real(
     empty = torch.zeros(0, dtype=torch.long)
     if n_q == 0 or (keep is not None and keep <= 0):
         return Matches(empty, empty.clone(), torch.zeros(0))
-    blocks = _L2Blocks(queries) if metric == "l2" else _L1Blocks(queries)
+    if prepared is not None and (metric != "l2" or prepared.center is None):
+        prepared = None
+    if metric == "l2":
+        blocks: Any = _L2Blocks(queries, None if prepared is None else prepared.center)
+    else:
+        blocks = _L1Blocks(queries)
     qb = min(n_q, 512)
     tb = max(256, block_elems // qb)
     n_tb = (n_t + tb - 1) // tb
@@ -159,13 +222,15 @@ def nearest_real(
         if jb in cache:
             return cache[jb]
         j = jb * tb
+        if prepared is not None and min(j + tb, n_t) <= prepared.n:
+            return prepared.rows[j: min(j + tb, n_t)]
         block_valid = None if tgt_valid is None else tgt_valid[j: j + tb]
-        prepared = blocks.prepare(tgt[j: j + tb].to(torch.float32), block_valid)
+        block = blocks.prepare(tgt[j: j + tb].to(torch.float32), block_valid)
         nonlocal cached
-        if cached + blocks.nbytes(prepared) <= cache_bytes:
-            cache[jb] = prepared
-            cached += blocks.nbytes(prepared)
-        return prepared
+        if cached + blocks.nbytes(block) <= cache_bytes:
+            cache[jb] = block
+            cached += blocks.nbytes(block)
+        return block
 
     # pass 1: per query, the smallest (shifted) distance and the target block that holds it.
     # Block minima go to a (target blocks x queries) table, at most 8 Mi entries at a time.
@@ -174,11 +239,11 @@ def nearest_real(
         s1 = min(n_q, s0 + span)
         table = torch.empty(n_tb, s1 - s0)
         for jb in range(n_tb):
-            prepared = prepared_block(jb)
+            block = prepared_block(jb)
             nt = min(tb, n_t - jb * tb)
             for i in range(s0, s1, qb):
                 nq = min(qb, s1 - i)
-                d = blocks.dist(slice(i, i + nq), prepared, out=buf[: nq * nt].view(nq, nt))
+                d = blocks.dist(slice(i, i + nq), block, out=buf[: nq * nt].view(nq, nt))
                 torch.amin(d, 1, out=table[jb, i - s0: i - s0 + nq])
         torch.min(table, 0, out=(best[s0:s1], best_blk[s0:s1]))
     approx = best + blocks.q2
@@ -256,6 +321,8 @@ class CounterfactualAugmenter:
         self.cf_added_total = 0
         self.nan_rejected = 0
         self.last_sta_loss = 0.0
+        self.target_cache = (TargetCache(space.obs_size, config.nn_cache_mb << 20)
+                             if config.distance == "l2" and config.nn_cache_mb else None)
         self._low = torch.as_tensor(space.action_low, dtype=torch.float32)
         self._high = torch.as_tensor(space.action_high, dtype=torch.float32)
 
@@ -394,7 +461,11 @@ class CounterfactualAugmenter:
         finite = torch.isfinite(cf_next).all(1)
         qrows = torch.nonzero(finite).reshape(-1)
         n = len(b)
-        m = nearest_real(cf_next[qrows], b.next_obs[:n], ~b.is_cf[:n], c.distance, keep, c.nn_block_elems)
+        queries = cf_next[qrows]
+        if self.target_cache is not None and len(queries):
+            self.target_cache.update(b, queries.mean(0))
+        m = nearest_real(queries, b.next_obs[:n], ~b.is_cf[:n], c.distance, keep, c.nn_block_elems,
+                         prepared=self.target_cache)
         kept = qrows[m.query].numpy()
         tgt = m.target.numpy()
         b.used_for_aug[src] = True

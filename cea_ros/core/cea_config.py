@@ -94,6 +94,10 @@ class CEAConfig:
     nn_block_elems: int = 1 << 19
     """Distance-matrix elements computed at once by the nearest-neighbour search (4 bytes each);
     bounds its working memory independently of the buffer size."""
+    nn_cache_mb: int = 64
+    """L2 search: megabytes of prepared target rows (the next states in the form the distance
+    product needs) kept between rounds, so each round prepares only the rows added since; rows
+    beyond it are prepared per round as without a cache. 0 = no cache."""
     pretrain_transitions: int = 2000
     """Real transitions to collect before the STA is pre-trained on them, when no pre-trained STA
     was loaded. Augmentation starts after pre-training."""
@@ -123,7 +127,7 @@ class CEAConfig:
                      "nn_block_elems"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("rows_per_round", "grid_points", "pretrain_transitions", "pretrain_updates",
+        for name in ("rows_per_round", "grid_points", "nn_cache_mb", "pretrain_transitions", "pretrain_updates",
                      "entropy_steps", "finetune_every", "finetune_updates"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (sizes cannot be negative), got {getattr(self, name)}")

@@ -14,6 +14,7 @@ from cea_ros.core.agent import Transition
 from cea_ros.core.augmenter import (
     DIAGNOSTIC_KEYS,
     CounterfactualAugmenter,
+    TargetCache,
     build_augmenter,
     nearest_real,
 )
@@ -219,6 +220,80 @@ def test_chunked_nearest_neighbour_equals_brute_force(metric: str, p: float) -> 
         top = torch.topk(bd, 40, largest=False)
         assert set(k.query.tolist()) == set(top.indices.tolist())
         assert torch.allclose(k.dist, top.values, atol=1e-4) and bool((k.dist[1:] >= k.dist[:-1]).all())
+
+
+def _brute_nearest(q: torch.Tensor, buf: ReplayBuffer) -> torch.Tensor:
+    n = len(buf)
+    t = torch.from_numpy(buf.next_obs[:n])
+    ok = torch.from_numpy(~buf.is_cf[:n]) & torch.isfinite(t).all(1)
+    d = (q[:, None, :] - torch.nan_to_num(t)[None]).square().sum(-1)
+    d[:, ~ok] = math.inf
+    return d.argmin(1)
+
+
+@pytest.mark.parametrize("max_bytes", [1 << 20, 24 * 40 * 4])  # all rows cached; only the first 40
+def test_target_cache_across_rounds_equals_brute_force(max_bytes: int) -> None:
+    """Rounds with rows appended in between (real, counterfactual, NaN), a truncate, a restore
+    and drifting queries: the cached search finds the brute-force neighbours every time, the
+    cache only prepares appended rows and rebuilds exactly when it must."""
+    rng = np.random.default_rng(1)
+    buf = ReplayBuffer(2000, 21, 1)
+    cache = TargetCache(21, max_bytes)
+
+    def append(k: int, cf: bool = False, offset: float = 3.0) -> None:
+        x = (rng.standard_normal((k, 21)) + offset).astype(np.float32)
+        buf.add_batch(x, np.zeros((k, 1)), np.zeros(k), x + 0.1, np.zeros(k), is_cf=cf)
+
+    def check(shift: float = 3.0) -> None:
+        q = torch.from_numpy(rng.standard_normal((97, 21)).astype(np.float32)) + shift
+        n = len(buf)
+        cache.update(buf, q.mean(0))
+        assert cache.n == min(n, cache.rows.shape[0])
+        m = nearest_real(q, buf.next_obs[:n], ~buf.is_cf[:n], "l2", None, block_elems=97 * 256, prepared=cache)
+        assert torch.equal(m.target, _brute_nearest(q, buf))
+
+    append(300)
+    check()
+    append(50, cf=True)
+    append(400)
+    buf.next_obs[700, 3] = np.nan  # a row that is appended after the last round: never matched
+    check()
+    assert cache.rebuilds == 1  # two rounds, one build: the second prepared only the new rows
+    buf.truncate(500)  # rows replaced, not appended: the cache must notice
+    append(200, cf=False)
+    check()
+    assert cache.rebuilds == 2
+    state = buf.state_dict()
+    buf.load_state_dict(state)
+    check()
+    assert cache.rebuilds == 3
+    check(shift=40.0)  # queries far from the centre: rebuilt around them, still exact
+    assert cache.rebuilds == 4
+    append(100, offset=40.0)
+    check(shift=40.0)
+    assert cache.rebuilds == 4
+
+
+def test_augmenter_uses_its_target_cache_and_gives_the_same_pairs() -> None:
+    space = SpaceSpec(obs_size=9, action_kind="discrete", action_n=4)
+    pairs = []
+    for mb in (0, 64):
+        rng = np.random.default_rng(3)
+        buf = ReplayBuffer(5000, 9, 1, seed=0)
+        aug = build_augmenter(space, buf, seed=0, overrides={"pretrain_transitions": 0, "nn_cache_mb": mb})
+        stored = []
+        for _ in range(4):  # rounds with real rows appended between them
+            k = 300
+            x = rng.random((k, 9), dtype=np.float32)
+            buf.add_batch(x, rng.integers(0, 4, (k, 1)).astype(np.float32), rng.random(k, dtype=np.float32),
+                          np.clip(x + 0.1 * rng.standard_normal((k, 9), dtype=np.float32), 0, 1), np.zeros(k))
+            start = len(buf)
+            aug.augment()
+            stored.append(np.concatenate([buf.obs[start:len(buf)], buf.reward[start:len(buf), None]], 1))
+        pairs.append(stored)
+        assert (aug.target_cache is None) == (mb == 0)
+    for a, b in zip(*pairs):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_nearest_neighbour_with_no_valid_row() -> None:

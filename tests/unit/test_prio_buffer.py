@@ -156,3 +156,17 @@ def test_add_batch_checks_shapes():
         buf.add_batch(np.zeros((2, 1)), np.zeros((2, 1)), np.zeros(2), np.zeros((2, 3)), np.zeros(2))
     with pytest.raises(ValueError, match="first dimension"):
         buf.add_batch(np.zeros((2, 3)), np.zeros((1, 1)), np.zeros(2), np.zeros((2, 3)), np.zeros(2))
+
+
+def test_truncate_forgets_rows_and_their_priorities():
+    b = PrioritizedReplayBuffer(8, 2, 1, alpha=1.0)
+    _fill(b, 6)
+    b.update_priorities(np.arange(6), np.array([1.0, 2.0, 3.0, 4.0, 50.0, 60.0]))
+    g = b.generation
+    b.truncate(4)
+    assert len(b) == 4 and b.ptr == 4 and b.n_added == 4 and b.generation == g + 1
+    np.testing.assert_allclose(b.probabilities(), np.array([1, 2, 3, 4]) / 10, rtol=1e-5)  # 50, 60 gone
+    idx = b.sample(200).indices
+    assert idx.max() < 4
+    with pytest.raises(ValueError, match="truncate"):
+        b.truncate(5)

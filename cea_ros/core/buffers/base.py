@@ -50,6 +50,9 @@ class ReplayBuffer:
         self.n_added = 0
         """Rows ever written (real and counterfactual); the row written ``w``-th lives in slot
         ``w % capacity`` until ``n_added`` exceeds ``w + capacity``."""
+        self.generation = 0
+        """Bumped whenever stored rows change other than by appending (:meth:`load_state_dict`,
+        :meth:`truncate`): caches of row contents compare it."""
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
@@ -126,6 +129,15 @@ class ReplayBuffer:
         self.n_added += k
         return idx
 
+    def truncate(self, n: int) -> None:
+        """Forget every row from slot ``n`` on (only before the ring wrapped: ``n_added <= capacity``)."""
+        if not 0 <= n <= self.size or self.n_added > self.capacity:
+            raise ValueError(f"truncate({n}) needs 0 <= n <= size ({self.size}) on a buffer that never wrapped")
+        self.is_cf[n:] = False
+        self.used_for_aug[n:] = False
+        self.size = self.ptr = self.n_added = n
+        self.generation += 1
+
     def _on_added(self, idx: np.ndarray) -> None:
         """Hook for subclasses (priorities) called with the slots just written."""
 
@@ -195,6 +207,7 @@ class ReplayBuffer:
         self.size = n
         self.n_added = int(state.get("n_added", n))
         self.rng.bit_generator.state = state["rng"]
+        self.generation += 1
 
 
 def to_tensor(arr: np.ndarray) -> torch.Tensor:

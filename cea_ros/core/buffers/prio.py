@@ -55,6 +55,18 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         self.sum_tree[idx] = p
         self.min_tree[idx] = p
 
+    def truncate(self, n: int) -> None:
+        """Forget every row from slot ``n`` on (their priorities too)."""
+        old = self.size
+        super().truncate(n)
+        if old > n:
+            leaves = self.sum_tree.leaves()[:n].copy()
+            self.sum_tree.reset()
+            self.min_tree.reset()
+            idx = np.arange(n)
+            self.sum_tree[idx] = leaves
+            self.min_tree[idx] = leaves
+
     def probabilities(self, indices: np.ndarray | None = None) -> np.ndarray:
         """Sampling probabilities ``P(i)`` of the given slots (default: every filled slot)."""
         idx = np.arange(self.size) if indices is None else np.asarray(indices, dtype=np.int64)
