@@ -6,6 +6,7 @@ errors with exit code 2.
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 import time
@@ -38,6 +39,15 @@ def make_executor(kind: str = "events", context: Context | None = None) -> Execu
 
 SpinUntil = Callable[[Callable[[], bool], float], bool]
 """``spin_until(condition, timeout_s) -> condition()``: keeps the node working during shutdown."""
+
+
+def freeze_startup_objects() -> None:
+    """Exempt every object alive now (modules, nodes, networks: ~200k with torch) from the cyclic
+    garbage collector's later passes. Call once the nodes are built: a full collection otherwise
+    walks them all, tens of ms in the middle of a lockstep step (measured: 3 full passes, 156 ms,
+    in a 400-step SUMO stack run)."""
+    gc.collect()
+    gc.freeze()
 
 
 def run_node_main(
@@ -80,6 +90,7 @@ def run_node_main(
             print(f"{prog}: {exc}", file=sys.stderr)
             return 2
         ex.add_node(node)
+        freeze_startup_objects()
         while rclpy.ok() and not stop and not (finished and finished(node)):
             ex.spin_once(timeout_sec=0.1)
         if finished and not stop:

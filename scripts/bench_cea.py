@@ -9,7 +9,10 @@ on the same data, the same STA weights and the same random stream. Times are the
 ``--repeats`` calls (after one untimed warm-up call of each). ``peak_mb`` is the rise of the
 process's peak resident set (Linux ``VmHWM``, reset through ``/proc/self/clear_refs``, over the
 resident size just before the call, after ``malloc_trim``) during one call of ours that follows a
-warm-up call; it sees torch's allocations, unlike tracemalloc, and excludes the buffer itself.
+warm-up call; it sees torch's allocations, unlike tracemalloc, and excludes the buffer itself
+and the augmenter's persistent cache of prepared target rows (``target_cache_mb``, at most
+``nn_cache_mb``, filled by the warm-up; each later call prepares only the rows appended since,
+as in training, except "all rows", which truncates the buffer and so rebuilds it every call).
 ``naive_peak_mb`` is the same for the naive call.
 
 The naive method at "all rows, 20k" needs a ``Q x N`` distance matrix of several GB, so by default
@@ -200,6 +203,7 @@ def run_discrete(case: Case, repeats: int, naive_full: bool) -> dict[str, Any]:
         "naive_peak_mb": round(naive_peak, 1), "naive_extrapolated": fraction < 1.0,
         "n_queries": int(res_ours["n_queries"]), "n_cf_added": int(res_ours["n_cf_added"]),
         "buffer_fill": case.fill, "same_pairs_as_naive": same, "peak_method": method,
+        "target_cache_mb": round(0.0 if aug.target_cache is None else aug.target_cache.rows.numel() * 4 / 2**20, 1),
     }
     if fraction < 1.0:  # the naive peak above is that of the fraction; its distance matrix scales linearly
         out["naive_fraction"] = fraction

@@ -24,7 +24,7 @@ from typing import Any, Callable, Sequence
 if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from msgs_py.runtime import EXECUTORS, make_executor  # noqa: E402
+from msgs_py.runtime import EXECUTORS, freeze_startup_objects, make_executor  # noqa: E402
 from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options  # noqa: E402
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, check_backend  # noqa: E402
 
@@ -209,6 +209,7 @@ def run_in_process(
         ex = make_executor(cfg.executor)
         for n in (trainer, agent, bridge):
             ex.add_node(n)
+        freeze_startup_objects()
         try:
             while not bridge.finished and not stop:
                 ex.spin_once(timeout_sec=0.05)
