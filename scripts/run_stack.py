@@ -16,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,10 @@ if __package__ in (None, ""):  # run as a file: make the project importable
 from msgs_py.runtime import EXECUTORS, freeze_startup_objects, make_executor  # noqa: E402
 from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options  # noqa: E402
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, check_backend  # noqa: E402
+
+SWITCH_INTERVAL_S = 0.0005
+"""GIL switch interval while the stack runs in one process: the bridge thread, woken by an action,
+gets the interpreter within this long even while the agent thread runs Python (default 5 ms)."""
 
 DEFAULT_STEPS = 2000
 
@@ -207,14 +212,36 @@ def run_in_process(
             return _run_live(cfg, trainer, agent, bar, stop, run_dir)
         bridge = BridgeNode(config=_bridge_config(cfg, trainer.next_episode), backend_options=cfg.backend)
         ex = make_executor(cfg.executor)
-        for n in (trainer, agent, bridge):
+        for n in (trainer, agent):
             ex.add_node(n)
+        # The bridge spins on a thread of its own: while it waits for the simulator (the GIL is
+        # released then), the agent learns and the trainer records on this one.
+        bridge_ex = make_executor(cfg.executor)
+        bridge_ex.add_node(bridge)
+        halt = threading.Event()
+        bridge_errors: list[BaseException] = []
+
+        def spin_bridge() -> None:
+            try:
+                while not halt.is_set() and not bridge.finished:
+                    bridge_ex.spin_once(timeout_sec=0.05)
+            except BaseException as exc:  # re-raised on the main thread
+                bridge_errors.append(exc)
+
         freeze_startup_objects()
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        bridge_thread = threading.Thread(target=spin_bridge, name="bridge", daemon=True)
+        bridge_thread.start()
         try:
-            while not bridge.finished and not stop:
+            while not bridge.finished and not stop and bridge_thread.is_alive():
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(bridge.total_steps, bridge.episodes,
                            trainer.returns[-1] if trainer.returns else None, _extra(trainer, agent))
+            halt.set()
+            bridge_thread.join()
+            if bridge_errors:
+                raise bridge_errors[0]
             bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
             deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
             while trainer.steps < bridge.total_steps and time.monotonic() < deadline:
@@ -235,7 +262,11 @@ def run_in_process(
                 "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
                 "bridge": bridge.stats(), "agent": agent.stats(), "episodes_rows": trainer.rows,
             })
+            halt.set()
+            bridge_thread.join()
+            sys.setswitchinterval(switch)
             ex.shutdown()
+            bridge_ex.shutdown()
             for n in (bridge, agent, trainer):
                 n.destroy_node()
     finally:

@@ -125,6 +125,8 @@ class TrainerNode(Node):
         self.next_episode = 0  # episode id the bridge starts at (after a resume: the checkpoint's + 1)
         self._awaiting_state = False
         self._awaiting_final = False
+        self._final_queued = False  # a final checkpoint was asked for while another was in flight
+        self._asked_meta: dict[str, int] = {}
         self._final_requested = False
         self._next_checkpoint = self.cfg.checkpoint_every or 0
         self._save = self.create_client(Trigger, self.topics.agent_save)
@@ -209,6 +211,8 @@ class TrainerNode(Node):
     def request_checkpoint(self, final: bool = False) -> bool:
         """Ask the agent for its state; the file is written when it arrives. False if not possible now."""
         if self._awaiting_state:
+            if final:  # asked for once the checkpoint in flight is settled
+                self._final_queued = True
             return False
         if not self._save.service_is_ready():
             self.get_logger().warning(f"no agent answers {self.topics.agent_save}; checkpoint skipped")
@@ -219,6 +223,10 @@ class TrainerNode(Node):
         self._awaiting_state = True
         self._awaiting_final = final
         self._asked_at = time.monotonic()
+        # The counters when asked, not when the state arrives: the bridge may have moved on meanwhile
+        # (it runs on its own thread or process), and the checkpoint is named and resumed by them.
+        self._asked_meta = {"steps": self.steps, "episodes": self.episodes,
+                            "next_episode": (self._last.episode + 1) if self._last else self.next_episode}
         fut = self._save.call_async(Trigger.Request())
         fut.add_done_callback(self._on_save_answer)
         return True
@@ -229,18 +237,23 @@ class TrainerNode(Node):
             self.get_logger().error(
                 f"no agent state on {self.topics.agent_state} {self.cfg.checkpoint_timeout_s} s after asking; "
                 "checkpoint skipped (is the agent alive?)")
-            self._awaiting_state = False
-            if self._awaiting_final:
-                self.done = True
+            self._settled()
+
+    def _settled(self) -> None:
+        """The checkpoint asked for is written or given up; a final one queued meanwhile is asked for."""
+        self._awaiting_state = False
+        if self._awaiting_final:
+            self.done = True
+        elif self._final_queued:
+            self._final_queued = False
+            self.request_checkpoint(final=True)
 
     def _on_save_answer(self, fut: Any) -> None:
         res = fut.result()
         if res is None or not res.success:
             self.checkpoint_errors += 1
             self.get_logger().error(f"the agent could not save: {getattr(res, 'message', 'no answer')}")
-            self._awaiting_state = False
-            if self._awaiting_final:
-                self.done = True
+            self._settled()
 
     def _on_state(self, msg: UInt8MultiArray) -> None:
         if not self._awaiting_state:
@@ -249,12 +262,11 @@ class TrainerNode(Node):
         try:
             state = unpack_state(data)
             # The trainer's own counters ride in the checkpoint, so that resume restores them too.
-            meta = {"steps": self.steps, "episodes": self.episodes,
-                    "next_episode": (self._last.episode + 1) if self._last else self.next_episode}
+            meta = dict(self._asked_meta)
             state["trainer"] = meta
             data = pack_state(state)
             metric = self._best_value()
-            self.store.save(self.steps, data, {**meta, "algo": state.get("algo"), "env": self.spec.env if self.spec else None,
+            self.store.save(meta["steps"], data, {**meta, "algo": state.get("algo"), "env": self.spec.env if self.spec else None,
                                                "versions": package_versions(),
                                                "trainer_config": dataclasses.asdict(self.cfg)},
                             metric=metric, higher_is_better=self.cfg.best_mode == "max")
@@ -263,9 +275,7 @@ class TrainerNode(Node):
             self.checkpoint_errors += 1
             self.get_logger().error(f"checkpoint not written: {exc}")
         finally:
-            self._awaiting_state = False
-            if self._awaiting_final:
-                self.done = True
+            self._settled()
 
     def _best_value(self) -> float | None:
         """Mean of the best_metric column over the last (up to) 10 episodes."""
