@@ -214,9 +214,12 @@ def run_in_process(
         ex = make_executor(cfg.executor)
         for n in (trainer, agent):
             ex.add_node(n)
-        # The bridge spins on a thread of its own: while it waits for the simulator (the GIL is
-        # released then), the agent learns and the trainer records on this one.
-        bridge_ex = make_executor(cfg.executor)
+        # A simulator in another process (SUMO): the bridge spins on a thread of its own, so that
+        # while it waits for the simulator (the GIL is released then) the agent learns and the
+        # trainer records on this one. An in-process simulator would only contend for the GIL
+        # (measured: pendulum 1.39x slower threaded), so it shares this thread's executor.
+        threaded = bool(getattr(bridge.backend, "steps_out_of_process", False))
+        bridge_ex = make_executor(cfg.executor) if threaded else ex
         bridge_ex.add_node(bridge)
         halt = threading.Event()
         bridge_errors: list[BaseException] = []
@@ -230,16 +233,18 @@ def run_in_process(
 
         freeze_startup_objects()
         switch = sys.getswitchinterval()
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
         bridge_thread = threading.Thread(target=spin_bridge, name="bridge", daemon=True)
-        bridge_thread.start()
+        if threaded:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+            bridge_thread.start()
         try:
-            while not bridge.finished and not stop and bridge_thread.is_alive():
+            while not bridge.finished and not stop and (bridge_thread.is_alive() or not threaded):
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(bridge.total_steps, bridge.episodes,
                            trainer.returns[-1] if trainer.returns else None, _extra(trainer, agent))
             halt.set()
-            bridge_thread.join()
+            if threaded:
+                bridge_thread.join()
             if bridge_errors:
                 raise bridge_errors[0]
             bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
@@ -263,10 +268,11 @@ def run_in_process(
                 "bridge": bridge.stats(), "agent": agent.stats(), "episodes_rows": trainer.rows,
             })
             halt.set()
-            bridge_thread.join()
+            if threaded:
+                bridge_thread.join()
+                bridge_ex.shutdown()
             sys.setswitchinterval(switch)
             ex.shutdown()
-            bridge_ex.shutdown()
             for n in (bridge, agent, trainer):
                 n.destroy_node()
     finally:

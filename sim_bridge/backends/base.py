@@ -37,7 +37,11 @@ class BackendError(RuntimeError):
 
 @runtime_checkable
 class SimBackend(Protocol):
-    """A simulator the bridge can own. Only the bridge calls these methods."""
+    """A simulator the bridge can own. Only the bridge calls these methods.
+
+    Optional attribute ``steps_out_of_process = True``: the simulator computes in another process,
+    so waiting for a step releases the GIL (``run_stack.py`` then spins the bridge on its own thread).
+    """
 
     @property
     def spec(self) -> EnvSpec:

@@ -804,6 +804,10 @@ class _Worker:
 class SumoBackend:
     """A single SUMO traffic light behind the SimBackend protocol (see the module docstring)."""
 
+    steps_out_of_process = True
+    """SUMO runs in a worker process: waiting for it releases the GIL (run_stack gives the bridge
+    its own thread then)."""
+
     def __init__(self, config: SumoConfig) -> None:
         resolve_sumo_home()
         self.config = config
