@@ -245,6 +245,8 @@ def run_in_process(
             halt.set()
             if threaded:
                 bridge_thread.join()
+            else:
+                ex.remove_node(bridge)  # no more steps: the trainer's last counts must stay the last
             if bridge_errors:
                 raise bridge_errors[0]
             bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
