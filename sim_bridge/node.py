@@ -147,7 +147,6 @@ class BridgeNode(Node):
         self._unfinished: Reward | None = None  # split step: its reward is published by _finish_step
         self._unfinished_at = 0.0
         self._unfinished_obs_sent = False
-        self._last_reward: Reward | None = None
         self._last_obs = np.zeros(self.spec.obs_size)
         self._asked_at = 0.0
         self._sent_at = 0.0
@@ -312,15 +311,11 @@ class BridgeNode(Node):
         return True
 
     def _publish_reward(self, rew: Reward) -> None:
-        self._last_reward = rew
         self._rew_msg = codecs.encode_reward(rew, self.spec)
         self._rew_pub.publish(self._rew_msg)
         self._publish_clock()
         if rew.done:
-            self._end_return()
-
-    def _end_return(self) -> None:
-        self.last_return, self._return = self._return, 0.0
+            self.last_return, self._return = self._return, 0.0
 
     def _publish_clock(self) -> None:
         self._clock_pub.publish(codecs.encode_clock(self._clock_s))
