@@ -411,3 +411,20 @@ def test_live_sumo_without_agent_keeps_the_signal_program(ros_context) -> None:
     # The first executed phases follow the program (35 s / 15 s greens on the 5 s grid: 7, 3, 7, 3).
     phases = [int(r[7]) for r in rewards[:12]]
     assert phases[:7] == [phases[0]] * 7 and phases[7] != phases[0], phases
+
+
+def test_final_checkpoint_asked_while_a_periodic_one_is_in_flight_is_still_written(ros_context, tmp_path) -> None:
+    # The periodic checkpoint at step 40 is asked for as the run finishes at step 40: the final
+    # one, asked for while it is in flight, must follow it (it was once dropped: the run hung).
+    bridge = BridgeNode(FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 40, "min_reward_readers": 2},
+                        context=ros_context)
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
+    trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path), "checkpoint_every": 40}, context=ros_context)
+    ex = make_executor(ros_context, bridge, agent, trainer)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 20)
+        assert spin_until(ex, lambda: trainer.done, 5), "the final checkpoint was never written"
+    finally:
+        teardown(ex, bridge, agent, trainer)
+    assert trainer.checkpoints_written == 2 and trainer.checkpoint_errors == 0
+    assert (tmp_path / "checkpoints" / "step-000000040.ckpt").exists()
