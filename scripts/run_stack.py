@@ -246,7 +246,8 @@ def run_in_process(
             if threaded:
                 bridge_thread.join()
             else:
-                ex.remove_node(bridge)  # no more steps: the trainer's last counts must stay the last
+                ex.remove_node(bridge)
+            bridge.halt()  # no more steps (the executor may still hold an action for it)
             if bridge_errors:
                 raise bridge_errors[0]
             bridge.finish_pending()  # a stop (signal) can come between an observation and its reward

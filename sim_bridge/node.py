@@ -139,6 +139,7 @@ class BridgeNode(Node):
 
         self._episode = self.cfg.start_episode - 1
         self.stopped = False  # shut down before its limits (the stats say so)
+        self.halted = False  # halt(): no more steps, whatever arrives
         self._expected: StepId | None = None  # the step whose action we wait for
         self._previous: StepId | None = None  # the last step applied
         self._obs_msg: Float64MultiArray | None = None
@@ -323,6 +324,8 @@ class BridgeNode(Node):
     # ------------------------------------------------------------ callbacks
 
     def _on_action(self, msg: Float64MultiArray) -> None:
+        if self.halted:
+            return
         if self.finished or self._expected is None:
             self._drop("stale" if self._previous is not None else "ahead", "no action is awaited now")
             return
@@ -338,7 +341,7 @@ class BridgeNode(Node):
         self._apply(act.values, fallback=False)
 
     def _on_tick(self) -> None:
-        if self.finished:
+        if self.finished or self.halted:
             return
         if self._unfinished is not None and self._now() - self._unfinished_at >= self._tick_s:
             self._finish_step()  # no action came soon: publish the reward now (an agent may wait for it)
@@ -405,6 +408,11 @@ class BridgeNode(Node):
         """Publish the stats topic now."""
         self._stats_pub.publish(codecs.encode_stats("bridge", self.stats(), self.get_clock().now().to_msg()))
 
+    def halt(self) -> None:
+        """Take no more steps (before a shutdown): actions and ticks still queued are ignored, so
+        the counts the trainer's final checkpoint is taken at stay the last ones."""
+        self.halted = True
+
     def finish_pending(self) -> None:
         """Publish the reward of the last step if it is still pending (before a shutdown)."""
         try:
@@ -424,6 +432,7 @@ def main(args: list[str] | None = None) -> int:
     """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished."""
     def on_exit(node: BridgeNode, spin_until: Any) -> None:
         if not node.finished:  # tell the trainer, which then takes its final checkpoint
+            node.halt()
             node.finish_pending()
             node.stopped = True
             node.publish_stats()
