@@ -252,7 +252,7 @@ def run_in_process(
                 raise bridge_errors[0]
             bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
             deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
-            while trainer.steps < bridge.total_steps and time.monotonic() < deadline:
+            while trainer.run_steps < bridge.total_steps and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
             if not bridge.finished:
                 bridge.stopped = True

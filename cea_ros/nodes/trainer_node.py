@@ -37,6 +37,8 @@ from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 
 EARLY_LIMIT = 10_000
 """Rewards kept while the spec has not arrived yet (beyond that they are dropped and counted)."""
+FINAL_WAIT_S = 2.0
+"""Longest wait, once the bridge says it is done, for the rewards of the steps it reported."""
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,9 @@ class TrainerNode(Node):
         self._awaiting_final = False
         self._final_queued = False  # a final checkpoint was asked for while another was in flight
         self._asked_meta: dict[str, int] = {}
+        self.run_steps = 0  # rewards recorded in this run (steps also counts the resumed ones)
+        self._final_due_steps: int | None = None  # the bridge's step count when it said it is done
+        self._final_due_at = 0.0
         self._final_requested = False
         self._next_checkpoint = self.cfg.checkpoint_every or 0
         self._save = self.create_client(Trigger, self.topics.agent_save)
@@ -171,10 +176,25 @@ class TrainerNode(Node):
         bridge_state = self.node_stats.get("bridge", {}).get("state", "")
         if bridge_state in ("finished", "stopped") and not self._final_requested:
             self._final_requested = True
-            if self.cfg.final_checkpoint:
-                self.request_checkpoint(final=True)
-            else:
-                self.done = True
+            try:
+                self._final_due_steps = int(float(self.node_stats["bridge"].get("steps", "0")))
+            except ValueError:
+                self._final_due_steps = 0
+            self._final_due_at = time.monotonic()
+            self._maybe_final()
+
+    def _maybe_final(self) -> None:
+        """Take the final checkpoint once every step the bridge reported has been recorded (the
+        stats and the last rewards travel on different topics), or after FINAL_WAIT_S without them."""
+        if self._final_due_steps is None:
+            return
+        if self.run_steps < self._final_due_steps and time.monotonic() - self._final_due_at < FINAL_WAIT_S:
+            return
+        self._final_due_steps = None
+        if self.cfg.final_checkpoint:
+            self.request_checkpoint(final=True)
+        else:
+            self.done = True
 
     # ------------------------------------------------------------ checkpoints
 
@@ -232,6 +252,7 @@ class TrainerNode(Node):
         return True
 
     def _check_checkpoint_timeout(self) -> None:
+        self._maybe_final()
         if self._awaiting_state and time.monotonic() - self._asked_at > self.cfg.checkpoint_timeout_s:
             self.checkpoint_errors += 1
             self.get_logger().error(
@@ -310,6 +331,7 @@ class TrainerNode(Node):
         self._acc_eval = self._eval.is_eval(rew.episode)  # every step, as the agent does
         self._last = rew.id
         self.steps += 1
+        self.run_steps += 1
         if self._next_checkpoint and self.steps >= self._next_checkpoint:
             self._next_checkpoint += self.cfg.checkpoint_every
             self.request_checkpoint()
@@ -319,6 +341,7 @@ class TrainerNode(Node):
                 self._skip_partial(f"episode {rew.episode} was joined late")
             else:
                 self._write_episode(rew.metrics)
+        self._maybe_final()
 
     def _skip_partial(self, why: str) -> None:
         self.partial_episodes += 1
