@@ -6,8 +6,8 @@ process, forked from a *zygote*: a helper process (``python -m sim_bridge.backen
 --zygote``) that imports sumo-rl once (libsumo, or TraCI when ``use_libsumo`` is off) and never
 simulates. A forked worker starts in ~10 ms from a process in which no simulation ever ran; it
 builds sumo-rl's environment, runs one episode and exits. The parent talks to it over a socket
-pair (one pickled request and reply per decision). The next episode's worker is forked while
-the current episode runs (``prestart``). A killed or crashed worker surfaces as
+pair (per decision one pickled request and two replies: the observation, then the metrics). The
+next episode's worker is forked while the current episode runs (``prestart``). A killed or crashed worker surfaces as
 :class:`BackendError` and the next :meth:`SumoBackend.reset` uses a new one. Measured: the same
 seed gives the same episode, metric for metric, in consecutive episodes, across backends, and
 between libsumo and TraCI (tests/unit/test_sumo_backend.py).
