@@ -29,7 +29,13 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
 	touch $@
 
-install: $(VENV)/.installed
+# The optional AMX kernel of the nearest-neighbour search (cea_ros/core/nn_amx.py). A failed build
+# is not an error: the search then uses torch (the build prints why).
+NATIVE := cea_ros/core/_native/libnn_amx.so
+$(NATIVE): cea_ros/core/_native/nn_amx.c scripts/build_native.py | $(VENV)/.installed
+	-$(PY) scripts/build_native.py
+
+install: $(VENV)/.installed $(NATIVE)
 
 run: install
 	$(PY) scripts/run_stack.py --env $(ENV) $(ARGS)

@@ -22,8 +22,9 @@ import torch
 
 from cea_ros.core.agent import Transition
 from cea_ros.core.buffers.base import ReplayBuffer
-from cea_ros.core.cea_config import CEAConfig, cea_config_from_overrides, config_to_dict
+from cea_ros.core.cea_config import NN_BACKENDS, CEAConfig, cea_config_from_overrides, config_to_dict
 from cea_ros.core.counterfactual import discrete_counterfactuals, max_entropy_actions
+from cea_ros.core import nn_amx
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.sta import ActionDeterminedMap, StateTransitionAutoencoder
 
@@ -97,10 +98,31 @@ def padded_width(obs_size: int) -> int:
     return ((obs_size + 1 + 7) // 8) * 8
 
 
+def resolve_backend(backend: str, metric: str) -> str:
+    """The backend ``backend`` means here: ``torch`` or ``amx`` (ValueError if ``amx`` cannot run).
+
+    ``torch``: float32 matrix products; ``amx``: the certified bf16 tile scan of
+    :mod:`cea_ros.core.nn_amx` (L2 only); ``auto``: amx where it runs, else torch."""
+    if backend not in NN_BACKENDS:
+        raise ValueError(f"nn_backend must be one of {NN_BACKENDS}, got {backend!r}")
+    if backend == "amx":
+        if metric != "l2":
+            raise ValueError("nn_backend 'amx' searches L2 only; use 'torch' or 'auto' with distance 'l1'")
+        if not nn_amx.available():
+            raise ValueError(f"nn_backend 'amx' is unavailable: {nn_amx.unavailable_reason()}; use 'auto' or 'torch'")
+        return "amx"
+    if backend == "auto" and metric == "l2" and nn_amx.available():
+        return "amx"
+    return "torch"
+
+
 class TargetCache:
     """A buffer's next states prepared for the L2 distance product, kept between rounds.
 
-    Row ``i`` holds ``[-2 (t_i - c), |t_i - c|^2, 0 ..]`` for slot ``i`` of the buffer, or
+    ``kind="torch"`` holds float32 rows for :class:`_L2Blocks`, ``kind="amx"`` the bf16 rows of
+    :func:`cea_ros.core.nn_amx.prepare_targets` (and the largest row norm, for the error bound).
+
+    A torch row ``i`` holds ``[-2 (t_i - c), |t_i - c|^2, 0 ..]`` for slot ``i`` of the buffer, or
     ``[0 .., +inf, 0 ..]`` when the row may not be matched (counterfactual, or not finite), for the
     slots ``[0, n)``. It stays valid while the buffer only appends (the same buffer and
     ``generation``, never wrapped). The centre ``c`` is the queries' mean when the cache is built
@@ -110,16 +132,26 @@ class TargetCache:
     round as without a cache.
     """
 
-    def __init__(self, obs_size: int, max_bytes: int) -> None:
+    def __init__(self, obs_size: int, max_bytes: int, kind: str = "torch") -> None:
+        if kind not in NN_BACKENDS[1:]:
+            raise ValueError(f"TargetCache kind must be 'torch' or 'amx', got {kind!r}")
         self.obs_size = obs_size
-        self.k = padded_width(obs_size)
-        self.max_rows = max(0, int(max_bytes) // (self.k * 4))
-        self.rows = torch.empty(0, self.k)
+        self.kind = kind
+        self.k = padded_width(obs_size) if kind == "torch" else 32 * nn_amx.steps_for(obs_size)
+        self.dtype = torch.float32 if kind == "torch" else torch.bfloat16
+        self.max_rows = max(0, int(max_bytes) // (self.k * self.dtype.itemsize))
+        self.rows = torch.empty(0, self.k, dtype=self.dtype)
         self.n = 0
         self.center: torch.Tensor | None = None
         self.spread = 0.0
+        self.tmax = 0.0
         self.rebuilds = 0
         self._key: tuple[int, int, int] | None = None
+
+    def amx_targets(self) -> nn_amx.AmxTargets:
+        """The cached rows as the AMX search takes them (``kind="amx"``)."""
+        assert self.center is not None and self.kind == "amx"
+        return nn_amx.AmxTargets(self.rows, self.n, self.center, self.tmax)
 
     def update(self, buffer: ReplayBuffer, query_mean: torch.Tensor) -> None:
         """Bring the cache up to date with ``buffer`` (prepares the rows appended since)."""
@@ -128,10 +160,13 @@ class TargetCache:
         if not stale and self.center is not None:
             stale = float(torch.linalg.vector_norm(query_mean - self.center)) > self.spread
         if stale:
-            self._key, self.n, self.center = key, 0, None
+            self._key, self.n, self.center, self.tmax = key, 0, None, 0.0
             self.rebuilds += 1
-            if self.rows.shape[0] < min(self.max_rows, buffer.capacity):
-                self.rows = torch.empty(min(self.max_rows, buffer.capacity), self.k)
+            want = min(self.max_rows, buffer.capacity) + (nn_amx.BLOCK if self.kind == "amx" else 0)
+            if self.rows.shape[0] < want:  # amx: a spare block, so the last one can be scanned whole
+                self.rows = torch.empty(want, self.k, dtype=self.dtype)
+            if self.kind == "amx":  # rows past n must never match (the scan reads whole blocks)
+                nn_amx.fill_invalid(self.rows, self.obs_size)
         upto = min(buffer.size, self.rows.shape[0])
         if upto <= self.n:
             return
@@ -141,9 +176,14 @@ class TargetCache:
             self.center = query_mean.to(torch.float32).clone()
             rms = float((t - self.center.double()).square().sum(1).mean().sqrt()) if len(t) else 0.0
             self.spread = max(rms, 1e-6)
-        blocks = _L2Blocks(torch.zeros(1, self.obs_size), self.center)
         valid = torch.from_numpy(~buffer.is_cf[self.n: upto])
-        self.rows[self.n: upto] = blocks.prepare(torch.from_numpy(buffer.next_obs[self.n: upto]), valid)
+        block = torch.from_numpy(buffer.next_obs[self.n: upto])
+        if self.kind == "amx":
+            _, tmax = nn_amx.prepare_targets(block, self.center, valid, out=self.rows[self.n: upto])
+            self.tmax = max(self.tmax, tmax)
+        else:
+            blocks = _L2Blocks(torch.zeros(1, self.obs_size), self.center)
+            self.rows[self.n: upto] = blocks.prepare(block, valid)
         self.n = upto
 
 
@@ -180,6 +220,7 @@ def nearest_real(
     block_elems: int = 1 << 19,
     cache_bytes: int = 32 << 20,
     prepared: TargetCache | None = None,
+    backend: str = "torch",
 ) -> Matches:
     """Exact nearest target row of every query, or only of the ``keep`` closest queries.
 
@@ -190,7 +231,9 @@ def nearest_real(
     Memory: about ``block_elems`` distances at a time plus ``O(Q)``, plus at most ``cache_bytes``
     of prepared target blocks kept between the two passes; independent of ``N``.
     ``prepared`` (L2 only): a :class:`TargetCache` up to date for these ``targets``, whose baked-in
-    validity is ``valid``; the rows it holds are not prepared again.
+    validity is ``valid``; the rows it holds are not prepared again; its ``kind`` picks the backend.
+    ``backend``: ``torch``, ``amx`` or ``auto`` (see :data:`NN_BACKENDS`; both give the float32
+    nearest row, :mod:`cea_ros.core.nn_amx` says how).
     """
     if metric not in ("l2", "l1"):
         raise ValueError(f"metric must be 'l2' or 'l1', got {metric!r}")
@@ -205,6 +248,10 @@ def nearest_real(
         return Matches(empty, empty.clone(), torch.zeros(0))
     if prepared is not None and (metric != "l2" or prepared.center is None):
         prepared = None
+    if prepared is not None:
+        backend = prepared.kind
+    if resolve_backend(backend, metric) == "amx":
+        return _nearest_amx(queries, tgt, tgt_valid, keep, prepared, block_elems)
     if metric == "l2":
         blocks: Any = _L2Blocks(queries, None if prepared is None else prepared.center)
     else:
@@ -276,6 +323,49 @@ def nearest_real(
     return Matches(sel[order], target[order], dist[order])
 
 
+def _nearest_direct(queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor | None,
+                    block_elems: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(target, dist2)``: the nearest valid row by direct float32 ``|q - t|^2`` (no expansion, so
+    exact to float32 even for near duplicates), in blocks of about ``block_elems`` differences."""
+    n_q, o = queries.shape
+    best = torch.full((n_q,), math.inf)
+    arg = torch.full((n_q,), -1, dtype=torch.long)
+    tb = max(1, block_elems // max(1, n_q * o))
+    for j in range(0, tgt.shape[0], tb):
+        blk = tgt[j: j + tb]
+        d2 = torch.cdist(queries, blk, compute_mode="donot_use_mm_for_euclid_dist").square_()
+        bad = ~torch.isfinite(blk).all(1)
+        if valid is not None:
+            bad |= ~valid[j: j + tb]
+        d2.masked_fill_(bad[None, :], math.inf)
+        v, i = d2.min(1)
+        better = v < best
+        best = torch.where(better, v, best)
+        arg = torch.where(better, i + j, arg)
+    return arg, best
+
+
+def _nearest_amx(queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor | None, keep: int | None,
+                 prepared: TargetCache | None, block_elems: int) -> Matches:
+    """:func:`nearest_real` by the AMX scan; queries it cannot certify go to the torch path."""
+    tgt = tgt if tgt.dtype == torch.float32 else tgt.to(torch.float32)
+    amx_rows = prepared.amx_targets() if prepared is not None else None
+    target, dist2, certified = nn_amx.nearest_real_amx(queries, tgt, valid, prepared=amx_rows)
+    redo = torch.nonzero(~certified).reshape(-1)
+    if redo.numel():
+        target[redo], dist2[redo] = _nearest_direct(queries[redo], tgt, valid, block_elems)
+    dist = dist2.sqrt()
+    n_q = queries.shape[0]
+    if keep is None:
+        return Matches(torch.arange(n_q), target, dist)
+    found = torch.nonzero(target >= 0).reshape(-1)
+    k = min(int(keep), found.numel())
+    sel = found[torch.topk(dist[found], k, largest=False).indices]
+    order = torch.argsort(dist[sel], stable=True)
+    sel = sel[order]
+    return Matches(sel, target[sel], dist[sel])
+
+
 def _finite_rows(*arrays: np.ndarray) -> np.ndarray:
     ok = np.ones(len(arrays[0]), dtype=bool)
     for a in arrays:
@@ -321,7 +411,8 @@ class CounterfactualAugmenter:
         self.cf_added_total = 0
         self.nan_rejected = 0
         self.last_sta_loss = 0.0
-        self.target_cache = (TargetCache(space.obs_size, config.nn_cache_mb << 20)
+        self.nn_backend = resolve_backend(config.nn_backend, config.distance)
+        self.target_cache = (TargetCache(space.obs_size, config.nn_cache_mb << 20, self.nn_backend)
                              if config.distance == "l2" and config.nn_cache_mb else None)
         self._low = torch.as_tensor(space.action_low, dtype=torch.float32)
         self._high = torch.as_tensor(space.action_high, dtype=torch.float32)
@@ -458,14 +549,14 @@ class CounterfactualAugmenter:
                 q_obs[i: i + STA_CHUNK], cf_act[i: i + STA_CHUNK], self.generator)
         if self.ad_map is not None:
             self.ad_map.apply(cf_next, cf_act)
-        finite = torch.isfinite(cf_next).all(1)
-        qrows = torch.nonzero(finite).reshape(-1)
+        finite = np.isfinite(cf_next.numpy()).all(1)  # numpy: ~10x faster than torch here
+        qrows = torch.from_numpy(np.flatnonzero(finite))
         n = len(b)
         queries = cf_next[qrows]
         if self.target_cache is not None and len(queries):
             self.target_cache.update(b, queries.mean(0))
         m = nearest_real(queries, b.next_obs[:n], ~b.is_cf[:n], c.distance, keep, c.nn_block_elems,
-                         prepared=self.target_cache)
+                         prepared=self.target_cache, backend=self.nn_backend)
         kept = qrows[m.query].numpy()
         tgt = m.target.numpy()
         b.used_for_aug[src] = True

@@ -15,6 +15,8 @@ from typing import Any
 DISTANCES = ("l2", "l1")
 ESTIMATORS = ("auto", "grid", "mc")
 INITS = ("uniform", "stratified")
+NN_BACKENDS = ("auto", "torch", "amx")
+"""Nearest-neighbour search backends (CEAConfig.nn_backend)."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,10 @@ class CEAConfig:
     """L2 search: megabytes of prepared target rows (the next states in the form the distance
     product needs) kept between rounds, so each round prepares only the rows added since; rows
     beyond it are prepared per round as without a cache. 0 = no cache."""
+    nn_backend: str = "auto"
+    """Nearest-neighbour search: ``torch`` (float32 matrix products), ``amx`` (Intel AMX bf16 tiles,
+    certified exact, L2 only; needs ``scripts/build_native.py``), or ``auto`` = amx where it runs.
+    Both return the float32 nearest real row."""
     pretrain_transitions: int = 2000
     """Real transitions to collect before the STA is pre-trained on them, when no pre-trained STA
     was loaded. Augmentation starts after pre-training."""
@@ -117,6 +123,8 @@ class CEAConfig:
             )
         if self.distance not in DISTANCES:
             raise ValueError(f"distance must be one of {DISTANCES}, got {self.distance!r}")
+        if self.nn_backend not in NN_BACKENDS:
+            raise ValueError(f"nn_backend must be one of {NN_BACKENDS}, got {self.nn_backend!r}")
         if self.entropy_init not in INITS:
             raise ValueError(f"entropy_init must be one of {INITS}, got {self.entropy_init!r}")
         if self.entropy_estimator not in ESTIMATORS:

@@ -27,6 +27,7 @@ hypercube instead of independent uniform draws.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -50,14 +51,18 @@ def discrete_counterfactuals(actions: torch.Tensor, n_actions: int) -> tuple[tor
     if n_actions < 2 or k == 0:
         empty = torch.zeros(0, dtype=torch.long, device=actions.device)
         return empty, empty.clone()
-    all_a = torch.arange(n_actions, device=actions.device).expand(k, n_actions)
-    mask = all_a != actions[:, None]
-    bad = mask.sum(1) != n_actions - 1  # an out-of-range action leaves n untaken actions
+    bad = (actions < 0) | (actions >= n_actions)
     if bool(bad.any()):
         raise ValueError(f"discrete actions must be integers in [0, {n_actions}); got {actions[bad][:5].tolist()}")
-    cf = all_a[mask].view(k, n_actions - 1)
-    rows = torch.arange(k, device=actions.device)[:, None].expand(k, n_actions - 1)
-    return rows.reshape(-1), cf.reshape(-1)
+    cf = _untaken_table(n_actions).to(actions.device)[actions]
+    rows = torch.arange(k, device=actions.device).repeat_interleave(n_actions - 1)
+    return rows, cf.reshape(-1)
+
+
+@functools.lru_cache(maxsize=32)
+def _untaken_table(n_actions: int) -> torch.Tensor:
+    """Row ``a``: the actions other than ``a``, in increasing order (``(n, n - 1)`` long)."""
+    return torch.tensor([[b for b in range(n_actions) if b != a] for a in range(n_actions)], dtype=torch.long)
 
 
 def auto_grid_points(dim: int, bandwidth: float, width: float = 2.0) -> int:

@@ -54,6 +54,18 @@ def _mlp(sizes: list[int], generator: torch.Generator) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _forward_nograd(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``seq(x)`` without autograd, ReLUs in place (fewer temporaries; sampling is called every round)."""
+    for layer in seq:
+        if isinstance(layer, nn.Linear):
+            x = torch.addmm(layer.bias, x, layer.weight.t()) if layer.bias is not None else x @ layer.weight.t()
+        elif isinstance(layer, nn.ReLU):
+            x = x.relu_()
+        else:
+            x = layer(x)
+    return x
+
+
 class StateTransitionAutoencoder(nn.Module):
     """Conditional VAE over ``d = s' - s`` given the action (and optionally the state).
 
@@ -165,10 +177,11 @@ class StateTransitionAutoencoder(nn.Module):
     @torch.no_grad()
     def sample(self, obs: torch.Tensor, action: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """Counterfactual state changes ``d̂`` for ``(obs, action)`` rows, ``z ~ N(0, I)``."""
-        self.eval()
+        if self.training:  # eval() walks every submodule: skip it when already set
+            self.eval()
         cond = self.condition(obs, action)
         z = torch.randn(obs.shape[0], self.latent, generator=generator, device=cond.device)
-        return self._unstandardize(self.decode(z, cond))
+        return self._unstandardize(_forward_nograd(self.decoder, torch.cat([z, cond], dim=1)))
 
     @torch.no_grad()
     def reconstruct(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
