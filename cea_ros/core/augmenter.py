@@ -144,14 +144,14 @@ class TargetCache:
         self.n = 0
         self.center: torch.Tensor | None = None
         self.spread = 0.0
-        self.tmax = 0.0
+        self.block_tmax = torch.zeros(0)
         self.rebuilds = 0
         self._key: tuple[int, int, int] | None = None
 
     def amx_targets(self) -> nn_amx.AmxTargets:
         """The cached rows as the AMX search takes them (``kind="amx"``)."""
         assert self.center is not None and self.kind == "amx"
-        return nn_amx.AmxTargets(self.rows, self.n, self.center, self.tmax)
+        return nn_amx.AmxTargets(self.rows, self.n, self.center, self.block_tmax)
 
     def update(self, buffer: ReplayBuffer, query_mean: torch.Tensor) -> None:
         """Bring the cache up to date with ``buffer`` (prepares the rows appended since)."""
@@ -160,13 +160,14 @@ class TargetCache:
         if not stale and self.center is not None:
             stale = float(torch.linalg.vector_norm(query_mean - self.center)) > self.spread
         if stale:
-            self._key, self.n, self.center, self.tmax = key, 0, None, 0.0
+            self._key, self.n, self.center = key, 0, None
             self.rebuilds += 1
             want = min(self.max_rows, buffer.capacity) + (nn_amx.BLOCK if self.kind == "amx" else 0)
             if self.rows.shape[0] < want:  # amx: a spare block, so the last one can be scanned whole
                 self.rows = torch.empty(want, self.k, dtype=self.dtype)
             if self.kind == "amx":  # rows past n must never match (the scan reads whole blocks)
                 nn_amx.fill_invalid(self.rows, self.obs_size)
+                self.block_tmax = torch.zeros((self.rows.shape[0] + nn_amx.BLOCK - 1) // nn_amx.BLOCK)
         upto = min(buffer.size, self.rows.shape[0])
         if upto <= self.n:
             return
@@ -176,12 +177,15 @@ class TargetCache:
             self.center = query_mean.to(torch.float32).clone()
             rms = float((t - self.center.double()).square().sum(1).mean().sqrt()) if len(t) else 0.0
             self.spread = max(rms, 1e-6)
-        valid = torch.from_numpy(~buffer.is_cf[self.n: upto])
-        block = torch.from_numpy(buffer.next_obs[self.n: upto])
-        if self.kind == "amx":
-            _, tmax = nn_amx.prepare_targets(block, self.center, valid, out=self.rows[self.n: upto])
-            self.tmax = max(self.tmax, tmax)
+        if self.kind == "amx":  # from the start of n's block, so the block norms stay aligned
+            a0 = self.n // nn_amx.BLOCK * nn_amx.BLOCK
+            valid = torch.from_numpy(~buffer.is_cf[a0: upto])
+            _, bt = nn_amx.prepare_targets(torch.from_numpy(buffer.next_obs[a0: upto]), self.center, valid,
+                                           out=self.rows[a0: upto])
+            self.block_tmax[a0 // nn_amx.BLOCK: a0 // nn_amx.BLOCK + len(bt)] = bt
         else:
+            valid = torch.from_numpy(~buffer.is_cf[self.n: upto])
+            block = torch.from_numpy(buffer.next_obs[self.n: upto])
             blocks = _L2Blocks(torch.zeros(1, self.obs_size), self.center)
             self.rows[self.n: upto] = blocks.prepare(block, valid)
         self.n = upto
@@ -323,37 +327,12 @@ def nearest_real(
     return Matches(sel[order], target[order], dist[order])
 
 
-def _nearest_direct(queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor | None,
-                    block_elems: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(target, dist2)``: the nearest valid row by direct float32 ``|q - t|^2`` (no expansion, so
-    exact to float32 even for near duplicates), in blocks of about ``block_elems`` differences."""
-    n_q, o = queries.shape
-    best = torch.full((n_q,), math.inf)
-    arg = torch.full((n_q,), -1, dtype=torch.long)
-    tb = max(1, block_elems // max(1, n_q * o))
-    for j in range(0, tgt.shape[0], tb):
-        blk = tgt[j: j + tb]
-        d2 = torch.cdist(queries, blk, compute_mode="donot_use_mm_for_euclid_dist").square_()
-        bad = ~torch.isfinite(blk).all(1)
-        if valid is not None:
-            bad |= ~valid[j: j + tb]
-        d2.masked_fill_(bad[None, :], math.inf)
-        v, i = d2.min(1)
-        better = v < best
-        best = torch.where(better, v, best)
-        arg = torch.where(better, i + j, arg)
-    return arg, best
-
-
 def _nearest_amx(queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor | None, keep: int | None,
                  prepared: TargetCache | None, block_elems: int) -> Matches:
-    """:func:`nearest_real` by the AMX scan; queries it cannot certify go to the torch path."""
+    """:func:`nearest_real` by :func:`cea_ros.core.nn_amx.nearest_real_amx` (exact float32 result)."""
     tgt = tgt if tgt.dtype == torch.float32 else tgt.to(torch.float32)
     amx_rows = prepared.amx_targets() if prepared is not None else None
-    target, dist2, certified = nn_amx.nearest_real_amx(queries, tgt, valid, prepared=amx_rows)
-    redo = torch.nonzero(~certified).reshape(-1)
-    if redo.numel():
-        target[redo], dist2[redo] = _nearest_direct(queries[redo], tgt, valid, block_elems)
+    target, dist2, _ = nn_amx.nearest_real_amx(queries, tgt, valid, prepared=amx_rows)
     dist = dist2.sqrt()
     n_q = queries.shape[0]
     if keep is None:

@@ -1,21 +1,21 @@
-"""Exact L2 nearest neighbours on Intel AMX: a bf16 tile scan, certified, with an fp32 fallback.
+"""Exact L2 nearest neighbours with an Intel AMX filter (bf16 tiles) and a float32 finish.
 
 The torch search (:func:`cea_ros.core.augmenter.nearest_real`) is a float32 matrix product that
-runs at the core's float32 peak; the naive method does the same product, so it cannot be much
-faster than the naive one. AMX multiplies bf16 tiles about 8x faster. This module keeps the
-result exact:
+runs at the core's float32 peak, and the naive method does the same product, so it cannot be much
+faster than the naive one. AMX multiplies bf16 tiles about 16x faster; this module uses them as a
+filter and keeps the result exact:
 
-1. Each value ``x`` (targets and queries centred on ``center``) is split into two bf16 parts
-   ``x = h + l + r`` with ``|r| <= u^2 |x|`` (``u = 2^-8``, bf16's unit roundoff), and
-   ``|t|^2 - 2 q.t`` is computed as ``th.qh + tl.qh + th.ql`` plus ``|t|^2`` in three bf16 parts,
-   accumulated in float32 by the tiles (``_native/nn_amx.c``). Its error is at most
-   :func:`error_bound` (``~3.1 u^2 |q| |t|`` plus float32 accumulation), a few 1e-5 of the
-   squared distances.
-2. The scan keeps, per query, the block of 32 targets holding the smallest approximation (``m1``)
-   and the smallest approximation in any other block (``m2``). When ``m2 - m1 > 2 E`` no target
-   outside that block can be nearer than its best, so the exact nearest row is found among its 32
-   rows in float32 (``|q - t|^2`` directly). Queries that fail the test (near ties, duplicated
-   rows) are searched again by the float32 path: the result is the float32 nearest row either way.
+1. Targets and queries are centred on ``center`` and rounded to bf16; the tiles compute
+   ``|t|^2 - 2 q.t`` (``|t|^2`` in two bf16 parts) for every pair and keep the smallest value of
+   every block of 32 targets per query (``_native/nn_amx.c``, ``nn_amx_scan``).
+2. :func:`error_bound` bounds the error of that value for a query norm and the largest target norm
+   of the block (bf16 rounding ``2 (2u + u^2) |q| |t|`` with ``u = 2^-8``, float32 accumulation,
+   and the float32 rounding of the direct distance it is compared with).
+3. ``nn_amx_select`` keeps the blocks whose minimum minus the bound is not above the smallest
+   (minimum plus bound) and finds the nearest row among their rows by direct float32
+   ``|q - t|^2`` (first index on ties). No block that may hold the nearest row is dropped, so the
+   result is the float32 nearest row, as an exhaustive direct search gives; on near-duplicate
+   data more blocks pass the filter and the search only gets slower.
 
 Built by ``scripts/build_native.py`` (``make install``); :func:`available` is False when the
 library is missing, the CPU has no AMX or the kernel refuses the AMX state, and callers then use
@@ -73,97 +73,94 @@ def _load() -> str:
     if lib.nn_amx_init() != 0:
         return "the kernel refused the AMX tile state (arch_prctl ARCH_REQ_XCOMP_PERM)"
     p, i64 = ctypes.c_void_p, ctypes.c_int64
-    lib.nn_amx_scan.argtypes = [p, i64, i64, i64, p, i64, p, p, p]
+    lib.nn_amx_scan.argtypes = [p, i64, i64, p, i64, p]
     lib.nn_amx_scan.restype = None
     lib.nn_amx_queries.argtypes = [p, i64, i64, p, i64, i64, p, p]
     lib.nn_amx_queries.restype = None
     lib.nn_amx_bound.argtypes = [ctypes.c_double, ctypes.c_double, i64, i64]
     lib.nn_amx_bound.restype = ctypes.c_double
-    lib.nn_amx_finish.argtypes = [p, p, i64, i64, p, p, ctypes.c_double, i64, p, p, p, i64, p, p]
-    lib.nn_amx_finish.restype = i64
+    lib.nn_amx_select.argtypes = [p, i64, i64, p, p, i64, i64, i64, p, p, i64, p, p, p, p]
+    lib.nn_amx_select.restype = i64
     _lib = lib
     return ""
 
 
 def steps_for(obs_size: int) -> int:
-    """K steps of 32 bf16 per prepared row: three copies of the state and three ``|t|^2`` parts."""
-    return (3 * obs_size + 3 + 31) // 32
-
-
-def _split(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    hi = x.to(torch.bfloat16)
-    return hi, (x - hi.to(torch.float32)).to(torch.bfloat16)
+    """K steps of 32 bf16 per prepared row: the state and two ``|t|^2`` parts."""
+    return (obs_size + 2 + 31) // 32
 
 
 def prepare_targets(block: torch.Tensor, center: torch.Tensor, valid: torch.Tensor | None,
-                    out: torch.Tensor | None = None) -> tuple[torch.Tensor, float]:
-    """``(rows, max |t - c|)``: the AMX rows of ``block`` (``(n, 32 * steps)`` bf16) and the largest
-    norm among its valid rows. Invalid or non-finite rows get ``|t|^2 = +inf`` and zeros."""
+                    out: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(rows, block_tmax)``: the AMX rows of ``block`` (``(n, 32 * steps)`` bf16) and, per block of
+    :data:`BLOCK` rows (counted from the first), the largest ``|t - c|`` among its valid rows.
+    Invalid or non-finite rows never match (zeros and ``|t|^2 = +inf``)."""
     n, o = block.shape
     kp = 32 * steps_for(o)
-    rows = torch.zeros(n, kp, dtype=torch.bfloat16) if out is None else out
+    rows = torch.empty(n, kp, dtype=torch.bfloat16) if out is None else out
+    nb = (n + BLOCK - 1) // BLOCK
     if valid is not None and not bool(valid.any()):  # e.g. a round's counterfactual rows
         fill_invalid(rows, o)
-        return rows, 0.0
-    if out is not None:
-        rows[:, 3 * o + 3:] = 0
+        return rows, torch.zeros(nb)
     t = block.to(torch.float32) - center
     t2 = (t * t).sum(1)
     ok = torch.isfinite(t2)
     if valid is not None:
         ok &= valid
-    if not bool(ok.all()):
+    all_ok = bool(ok.all())
+    if not all_ok:
         t = t.masked_fill(~ok[:, None], 0.0)
         t2 = t2.masked_fill(~ok, 0.0)
-    th, tl = _split(t)
-    rows[:, :o] = th
-    rows[:, o: 2 * o] = tl
-    rows[:, 2 * o: 3 * o] = th
-    h, m = _split(t2)
-    rows[:, 3 * o] = h
-    rows[:, 3 * o + 1] = m
-    rows[:, 3 * o + 2] = (t2 - h.to(torch.float32) - m.to(torch.float32)).to(torch.bfloat16)
-    if not bool(ok.all()):
-        rows[~ok, 3 * o] = math.inf
-    tmax = float(t2.max().sqrt()) if n else 0.0
-    return rows, tmax
+    rows[:, :o] = t
+    hi = t2.to(torch.bfloat16)
+    rows[:, o] = hi
+    rows[:, o + 1] = t2 - hi.to(torch.float32)
+    rows[:, o + 2:] = 0
+    if not all_ok:
+        rows[~ok, o] = math.inf
+    pad = torch.zeros(nb * BLOCK)
+    pad[:n] = t2
+    return rows, pad.view(nb, BLOCK).amax(1).sqrt()
 
 
 def fill_invalid(rows: torch.Tensor, obs_size: int) -> None:
     """Make prepared ``rows`` rows that never match (zeros and ``|t|^2 = +inf``)."""
     rows.zero_()
-    rows[:, 3 * obs_size] = math.inf
+    rows[:, obs_size] = math.inf
 
 
 def error_bound(qnorm: float, tmax: float, obs_size: int) -> float:
-    """Upper bound of ``|approx - (|t|^2 - 2 q.t)|`` for a centred query norm ``qnorm`` and target
-    norms up to ``tmax`` (``nn_amx_bound`` in _native/nn_amx.c): the bf16 split (``3.1 u^2 |q| |t|`` on the
-    dot product, doubled), float32 accumulation over ``2 K`` roundings, float32 ``|t|^2``, and a
-    relative slack of 1e-6 for the float32 rounding of the centring and of the direct distances."""
+    """Upper bound of the filter's error on ``|t|^2 - 2 q.t`` (plus the float32 rounding of a direct
+    distance, twice) for a centred query norm ``qnorm`` and target norms up to ``tmax``; its terms
+    are derived in ``nn_amx_bound`` (_native/nn_amx.c)."""
     if not available():
         raise RuntimeError(f"the AMX nearest-neighbour kernel is unavailable: {unavailable_reason()}")
     return float(_lib.nn_amx_bound(float(qnorm), float(tmax), obs_size, steps_for(obs_size)))
 
 
 class AmxTargets:
-    """Prepared AMX rows of a target array: ``rows[:n]`` hold targets ``[0, n)``, centred on
-    ``center``; the rows after ``n`` up to the next multiple of :data:`BLOCK` (when ``rows`` has
-    them) never match (:func:`fill_invalid`)."""
+    """Prepared AMX rows of a target array: ``rows[:n]`` hold targets ``[0, n)`` centred on
+    ``center``, ``block_tmax[b]`` the largest norm of block ``b``; the rows after ``n`` up to the
+    next multiple of :data:`BLOCK` (when ``rows`` has them) never match (:func:`fill_invalid`)."""
 
-    def __init__(self, rows: torch.Tensor, n: int, center: torch.Tensor, tmax: float) -> None:
-        self.rows, self.n, self.center, self.tmax = rows, n, center, tmax
+    def __init__(self, rows: torch.Tensor, n: int, center: torch.Tensor, block_tmax: torch.Tensor) -> None:
+        self.rows, self.n, self.center, self.block_tmax = rows, n, center, block_tmax
+
+
+QUERY_CHUNK_BYTES = 16 << 20
+"""Bound of the per-block minima table (queries x target blocks x 4 bytes) of one scan."""
 
 
 def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor | None,
                      center: torch.Tensor | None = None, prepared: AmxTargets | None = None,
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(target, dist2, certified)`` per query: the float32 nearest valid target row (``-1`` where
-    none), its squared distance, and whether the scan certified it. Uncertified queries are
-    returned with ``target = -1`` for the caller to search by float32 (their ``dist2`` is inf).
+                     ) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """``(target, dist2, evaluations)``: per query the float32 nearest valid target row (``-1``
+    where none) and its squared distance, plus how many (query, block of 32) pairs the exact
+    finish evaluated.
 
     ``targets``: ``(N, O)`` float32; ``valid``: ``(N,)`` bool or None. ``prepared``: rows already
-    prepared for ``targets[:prepared.n]`` with the same validity (its centre is used); the
-    remaining rows are prepared ``TAIL_ROWS`` at a time.
+    prepared for ``targets[:prepared.n]`` with the same validity (its centre is used); the other
+    rows are prepared here, ``TAIL_ROWS`` at a time.
     """
     if not available():
         raise RuntimeError(f"the AMX nearest-neighbour kernel is unavailable: {unavailable_reason()}")
@@ -176,51 +173,49 @@ def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.
     steps = steps_for(o)
     queries = queries.contiguous()
     center = center.to(torch.float32).contiguous()
-    nq = (n_q + BLOCK - 1) // BLOCK * BLOCK
-    qtiles = torch.empty(nq * 32 * steps, dtype=torch.bfloat16)
-    qnorm = torch.empty(n_q)
-    _lib.nn_amx_queries(queries.data_ptr(), n_q, o, center.data_ptr(), steps, nq, qtiles.data_ptr(),
-                        qnorm.data_ptr())
-    m1 = torch.full((nq,), math.inf)
-    m2 = torch.full((nq,), math.inf)
-    bi = torch.zeros(nq, dtype=torch.int32)
-    args = (qtiles.data_ptr(), nq, m1.data_ptr(), bi.data_ptr(), m2.data_ptr())
-    tmax = 0.0
-    start = 0
-    if prepared is not None and prepared.n:
-        # whole blocks from the cache; the rest as a tail. Rows past prepared.n are kept invalid
-        # by the cache (AmxTargets), so when it holds every target its last block is scanned too.
-        full = prepared.n // BLOCK * BLOCK
-        if prepared.n == n_t and prepared.rows.shape[0] >= (n_t + BLOCK - 1) // BLOCK * BLOCK:
-            full = (n_t + BLOCK - 1) // BLOCK * BLOCK
-        if full:
-            _lib.nn_amx_scan(prepared.rows.data_ptr(), full, steps, 0, *args)
-        tmax, start = prepared.tmax, min(full, n_t)
-    if start < n_t:
-        tail = torch.empty(min(TAIL_ROWS, (n_t - start + BLOCK - 1) // BLOCK * BLOCK), 32 * steps,
-                           dtype=torch.bfloat16)
-        for j in range(start, n_t, TAIL_ROWS):
-            k = min(TAIL_ROWS, n_t - j)
-            kb = (k + BLOCK - 1) // BLOCK * BLOCK
-            v = None if valid is None else valid[j: j + k]
-            _, tm = prepare_targets(targets[j: j + k], center, v, out=tail[:k])
-            fill_invalid(tail[k:kb], o)
-            tmax = max(tmax, tm)
-            _lib.nn_amx_scan(tail.data_ptr(), kb, steps, j, *args)
     tgt = targets.contiguous()
     vmask = None if valid is None else valid.to(torch.bool).contiguous()
-    target = torch.empty(n_q, dtype=torch.long)
-    dist2 = torch.empty(n_q)
-    redo = _lib.nn_amx_finish(tgt.data_ptr(), None if vmask is None else vmask.data_ptr(), n_t, o,
-                              queries.data_ptr(), qnorm.data_ptr(), tmax, steps, m1.data_ptr(),
-                              m2.data_ptr(), bi.data_ptr(), n_q, target.data_ptr(), dist2.data_ptr())
-    if redo == 0:
-        return target, dist2, torch.ones(n_q, dtype=torch.bool)
-    none = (m1[:n_q] == math.inf) & (m2[:n_q] == math.inf)  # every block empty: no valid target
-    return target, dist2, (target >= 0) | none
-
-
-def as_tensor(a: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """A float32 tensor view of ``a`` (no copy for a float32 numpy array)."""
-    t = torch.from_numpy(a) if isinstance(a, np.ndarray) else a
-    return t if t.dtype == torch.float32 else t.to(torch.float32)
+    n_blocks = (n_t + BLOCK - 1) // BLOCK
+    # the prepared target segments: (rows, first block, blocks)
+    segments: list[tuple[torch.Tensor, int, int]] = []
+    btmax = torch.zeros(max(1, n_blocks))
+    start = 0
+    if prepared is not None and prepared.n:
+        full = min(prepared.n, n_t) // BLOCK  # whole blocks from the cache
+        if prepared.n == n_t and prepared.rows.shape[0] >= n_blocks * BLOCK:
+            full = n_blocks  # its last block is padded with rows that never match
+        if full:
+            segments.append((prepared.rows, 0, full))
+            btmax[:full] = prepared.block_tmax[:full]
+        start = full * BLOCK
+    for j in range(start, n_t, TAIL_ROWS):
+        k = min(TAIL_ROWS, n_t - j)
+        kb = (k + BLOCK - 1) // BLOCK
+        rows = torch.empty(kb * BLOCK, 32 * steps, dtype=torch.bfloat16)
+        v = None if vmask is None else vmask[j: j + k]
+        _, bt = prepare_targets(tgt[j: j + k], center, v, out=rows[:k])
+        fill_invalid(rows[k:], o)
+        btmax[j // BLOCK: j // BLOCK + kb] = bt
+        segments.append((rows, j // BLOCK, kb))
+    target = torch.full((n_q,), -1, dtype=torch.long)
+    dist2 = torch.full((n_q,), math.inf)
+    chunk = max(BLOCK, QUERY_CHUNK_BYTES // (4 * max(1, n_blocks)) // BLOCK * BLOCK)
+    evals = 0
+    for q0 in range(0, n_q, chunk):
+        q = queries[q0: q0 + chunk]
+        nq = q.shape[0]
+        n_pad = (nq + BLOCK - 1) // BLOCK * BLOCK
+        qtiles = torch.empty(n_pad * 32 * steps, dtype=torch.bfloat16)
+        qnorm = torch.empty(nq)
+        _lib.nn_amx_queries(q.data_ptr(), nq, o, center.data_ptr(), steps, n_pad, qtiles.data_ptr(),
+                            qnorm.data_ptr())
+        bmin = torch.empty(max(1, n_blocks), n_pad)
+        for rows, b0, nb in segments:
+            _lib.nn_amx_scan(rows.data_ptr(), nb * BLOCK, steps, qtiles.data_ptr(), n_pad,
+                             bmin[b0].data_ptr())
+        work = torch.empty(2 * nq)
+        evals += _lib.nn_amx_select(
+            bmin.data_ptr(), n_blocks, n_pad, btmax.data_ptr(), qnorm.data_ptr(), nq, o, steps,
+            tgt.data_ptr(), None if vmask is None else vmask.data_ptr(), n_t, q.data_ptr(),
+            target[q0:].data_ptr(), dist2[q0:].data_ptr(), work.data_ptr())
+    return target, dist2, int(evals)
