@@ -145,7 +145,7 @@ def _reset(buf: Any, fill: int) -> None:
     buf.used_for_aug[:] = False
 
 
-def run_discrete(case: Case, repeats: int, naive_full: bool) -> dict[str, Any]:
+def run_discrete(case: Case, repeats: int, naive_full: bool, nn_backend: str = "auto") -> dict[str, Any]:
     import numpy as np
     import torch
 
@@ -158,7 +158,7 @@ def run_discrete(case: Case, repeats: int, naive_full: bool) -> dict[str, Any]:
     room = case.fill * case.n_actions if all_rows else 128 * (case.n_actions - 1) * (repeats + 2)
     ours_buf = _filled_buffer(case, case.fill + room, seed=1)
     naive_buf = _filled_buffer(case, case.fill + room, seed=1)
-    aug = build_augmenter(space, ours_buf, seed=0, overrides={"pretrain_transitions": 0})
+    aug = build_augmenter(space, ours_buf, seed=0, overrides={"pretrain_transitions": 0, "nn_backend": nn_backend})
 
     def sources(r: int) -> np.ndarray:
         if all_rows:
@@ -203,7 +203,9 @@ def run_discrete(case: Case, repeats: int, naive_full: bool) -> dict[str, Any]:
         "naive_peak_mb": round(naive_peak, 1), "naive_extrapolated": fraction < 1.0,
         "n_queries": int(res_ours["n_queries"]), "n_cf_added": int(res_ours["n_cf_added"]),
         "buffer_fill": case.fill, "same_pairs_as_naive": same, "peak_method": method,
-        "target_cache_mb": round(0.0 if aug.target_cache is None else aug.target_cache.rows.numel() * 4 / 2**20, 1),
+        "target_cache_mb": round(0.0 if aug.target_cache is None else
+                                 aug.target_cache.rows.numel() * aug.target_cache.rows.element_size() / 2**20, 1),
+        "nn_backend": aug.nn_backend,
     }
     if fraction < 1.0:  # the naive peak above is that of the fraction; its distance matrix scales linearly
         out["naive_fraction"] = fraction
@@ -242,13 +244,13 @@ def run_continuous(case: Case, repeats: int, naive_full: bool) -> dict[str, Any]
     }
 
 
-def run_case(case: Case, repeats: int, naive_full: bool) -> dict[str, Any]:
+def run_case(case: Case, repeats: int, naive_full: bool, nn_backend: str = "auto") -> dict[str, Any]:
     """Run one case in this process."""
     import torch
 
     torch.set_num_threads(1)
     if case.kind == "discrete":
-        return run_discrete(case, repeats, naive_full)
+        return run_discrete(case, repeats, naive_full, nn_backend)
     return run_continuous(case, repeats, naive_full)
 
 
@@ -260,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", default="", help="comma-separated case names (default: the standard set)")
     p.add_argument("--repeats", type=int, default=7, help="timed calls per case (median)")
     p.add_argument("--naive-full", action="store_true", help="never extrapolate the naive method")
+    p.add_argument("--nn-backend", default="auto", choices=("auto", "torch", "amx"),
+                   help="our nearest-neighbour search (CEAConfig.nn_backend; default auto = amx where it runs)")
     p.add_argument("--case", default="", help=argparse.SUPPRESS)  # internal: run one case here
     args = p.parse_args(argv)
     if args.repeats < 1:
@@ -269,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.case not in all_cases:
             print(f"bench_cea: unknown case {args.case!r}", file=sys.stderr)
             return 2
-        print(json.dumps(run_case(all_cases[args.case], args.repeats, args.naive_full)), flush=True)
+        print(json.dumps(run_case(all_cases[args.case], args.repeats, args.naive_full, args.nn_backend)), flush=True)
         return 0
     names = [n for n in args.cases.split(",") if n] or [c.name for c in CASES]
     bad = [n for n in names if n not in all_cases]
@@ -278,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rc = 0
     for name in names:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--case", name, "--repeats", str(args.repeats)]
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--case", name, "--repeats", str(args.repeats),
+               "--nn-backend", args.nn_backend]
         if args.naive_full:
             cmd.append("--naive-full")
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=str(ROOT))

@@ -18,6 +18,7 @@ from cea_ros.core.augmenter import (
     build_augmenter,
     nearest_real,
 )
+from cea_ros.core import nn_amx
 from cea_ros.core.buffers.base import ReplayBuffer
 from cea_ros.core.cea_config import CEAConfig, STAConfig, cea_config_from_overrides
 from cea_ros.core.spaces import SpaceSpec
@@ -199,8 +200,14 @@ def test_cap_on_the_counterfactual_share_and_annealing() -> None:
 
 
 # --- the nearest-neighbour search --------------------------------------------------------------
-@pytest.mark.parametrize("metric,p", [("l2", 2.0), ("l1", 1.0)])
-def test_chunked_nearest_neighbour_equals_brute_force(metric: str, p: float) -> None:
+NEEDS_AMX = pytest.mark.skipif(not nn_amx.available(), reason=nn_amx.unavailable_reason() or "-")
+"""The AMX backend runs where the CPU and the built kernel allow (this project's machines); else skipped."""
+AMX = pytest.param("amx", marks=NEEDS_AMX)
+
+
+@pytest.mark.parametrize("metric,p,backend", [("l2", 2.0, "torch"), ("l1", 1.0, "torch"),
+                                             pytest.param("l2", 2.0, "amx", marks=NEEDS_AMX)])
+def test_chunked_nearest_neighbour_equals_brute_force(metric: str, p: float, backend: str) -> None:
     g = torch.Generator().manual_seed(0)
     q = torch.randn(333, 7, generator=g)
     t = torch.randn(1001, 7, generator=g).numpy() + 5.0  # an offset, as real observations have
@@ -214,9 +221,9 @@ def test_chunked_nearest_neighbour_equals_brute_force(metric: str, p: float) -> 
     brute[:, ~ok] = math.inf
     bd, bi = brute.min(1)
     for block in (64, 5000, 1 << 20):  # many tiny blocks, a few, one
-        m = nearest_real(q, t, valid, metric, None, block_elems=block)
+        m = nearest_real(q, t, valid, metric, None, block_elems=block, backend=backend)
         assert torch.equal(m.target, bi) and torch.allclose(m.dist, bd, atol=1e-4)
-        k = nearest_real(q, t, valid, metric, 40, block_elems=block)
+        k = nearest_real(q, t, valid, metric, 40, block_elems=block, backend=backend)
         top = torch.topk(bd, 40, largest=False)
         assert set(k.query.tolist()) == set(top.indices.tolist())
         assert torch.allclose(k.dist, top.values, atol=1e-4) and bool((k.dist[1:] >= k.dist[:-1]).all())
@@ -231,14 +238,16 @@ def _brute_nearest(q: torch.Tensor, buf: ReplayBuffer) -> torch.Tensor:
     return d.argmin(1)
 
 
-@pytest.mark.parametrize("max_bytes", [1 << 20, 24 * 40 * 4])  # all rows cached; only the first 40
-def test_target_cache_across_rounds_equals_brute_force(max_bytes: int) -> None:
+@pytest.mark.parametrize("kind,max_bytes", [  # all rows cached; only the first 40
+    ("torch", 1 << 20), ("torch", 24 * 40 * 4),
+    pytest.param("amx", 1 << 20, marks=NEEDS_AMX), pytest.param("amx", 32 * 2 * 40, marks=NEEDS_AMX)])
+def test_target_cache_across_rounds_equals_brute_force(kind: str, max_bytes: int) -> None:
     """Rounds with rows appended in between (real, counterfactual, NaN), a truncate, a restore
     and drifting queries: the cached search finds the brute-force neighbours every time, the
     cache only prepares appended rows and rebuilds exactly when it must."""
     rng = np.random.default_rng(1)
     buf = ReplayBuffer(2000, 21, 1)
-    cache = TargetCache(21, max_bytes)
+    cache = TargetCache(21, max_bytes, kind)
 
     def append(k: int, cf: bool = False, offset: float = 3.0) -> None:
         x = (rng.standard_normal((k, 21)) + offset).astype(np.float32)
@@ -248,7 +257,7 @@ def test_target_cache_across_rounds_equals_brute_force(max_bytes: int) -> None:
         q = torch.from_numpy(rng.standard_normal((97, 21)).astype(np.float32)) + shift
         n = len(buf)
         cache.update(buf, q.mean(0))
-        assert cache.n == min(n, cache.rows.shape[0])
+        assert cache.n == min(n, cache.rows.shape[0]) and (cache.n < n) == (max_bytes < 1 << 20)
         m = nearest_real(q, buf.next_obs[:n], ~buf.is_cf[:n], "l2", None, block_elems=97 * 256, prepared=cache)
         assert torch.equal(m.target, _brute_nearest(q, buf))
 
@@ -274,13 +283,17 @@ def test_target_cache_across_rounds_equals_brute_force(max_bytes: int) -> None:
     assert cache.rebuilds == 4
 
 
-def test_augmenter_uses_its_target_cache_and_gives_the_same_pairs() -> None:
+@pytest.mark.parametrize("backend", ["torch", AMX])
+def test_augmenter_uses_its_target_cache_and_gives_the_same_pairs(backend: str) -> None:
+    """With and without the cache, and (for amx) as the torch backend: the same stored pairs."""
     space = SpaceSpec(obs_size=9, action_kind="discrete", action_n=4)
     pairs = []
-    for mb in (0, 64):
+    for mb, be in ((0, "torch"), (0, backend), (64, backend)):
         rng = np.random.default_rng(3)
         buf = ReplayBuffer(5000, 9, 1, seed=0)
-        aug = build_augmenter(space, buf, seed=0, overrides={"pretrain_transitions": 0, "nn_cache_mb": mb})
+        aug = build_augmenter(space, buf, seed=0,
+                              overrides={"pretrain_transitions": 0, "nn_cache_mb": mb, "nn_backend": be})
+        assert aug.nn_backend == be
         stored = []
         for _ in range(4):  # rounds with real rows appended between them
             k = 300
@@ -292,15 +305,18 @@ def test_augmenter_uses_its_target_cache_and_gives_the_same_pairs() -> None:
             stored.append(np.concatenate([buf.obs[start:len(buf)], buf.reward[start:len(buf), None]], 1))
         pairs.append(stored)
         assert (aug.target_cache is None) == (mb == 0)
-    for a, b in zip(*pairs):
+        assert sum(len(x) for x in stored) > 100
+    for a, b, c in zip(*pairs):
         np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
 
 
-def test_nearest_neighbour_with_no_valid_row() -> None:
+@pytest.mark.parametrize("backend", ["torch", AMX])
+def test_nearest_neighbour_with_no_valid_row(backend: str) -> None:
     q = torch.zeros(3, 2)
-    m = nearest_real(q, np.ones((4, 2), np.float32), np.zeros(4, bool))
+    m = nearest_real(q, np.ones((4, 2), np.float32), np.zeros(4, bool), backend=backend)
     assert m.target.tolist() == [-1, -1, -1] and bool(torch.isinf(m.dist).all())
-    assert nearest_real(q, np.ones((4, 2), np.float32), np.zeros(4, bool), keep=2).query.numel() == 0
+    assert nearest_real(q, np.ones((4, 2), np.float32), np.zeros(4, bool), keep=2, backend=backend).query.numel() == 0
 
 
 # --- the per-step schedule -----------------------------------------------------------------------
