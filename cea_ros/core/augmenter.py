@@ -5,10 +5,12 @@ A round draws real transitions not yet used for augmentation, builds every count
 ``ŝ' = s + d̂`` with the STA, finds for each ``ŝ'`` the nearest real next state in the buffer
 (L2 or L1; counterfactual rows are never matched), keeps the closest ``threshold_ratio`` of the
 pairs, copies reward and done from the matched real transition and stores ``(s, â, r*, ŝ')``
-flagged counterfactual. The nearest-neighbour search is exact (brute force as blocked matrix
-products, so its working memory is ``O(block)`` whatever the buffer size; a first pass keeps only
-each query's smallest distance per block, a second finds the index for the kept queries), and
-selects the kept pairs with ``torch.topk`` instead of a full sort.
+flagged counterfactual. The nearest-neighbour search is exhaustive, with working memory
+independent of the buffer size, in one of two backends (``CEAConfig.nn_backend``): ``torch``,
+blocked float32 matrix products of the expanded distance (a first pass keeps each query's
+smallest distance per block, a second finds the index for the kept queries), or ``amx``
+(:mod:`cea_ros.core.nn_amx`), bf16 tiles as a filter and direct float32 distances for the rows
+that pass it. The kept pairs are selected with ``torch.topk`` instead of a full sort.
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ def padded_width(obs_size: int) -> int:
 def resolve_backend(backend: str, metric: str) -> str:
     """The backend ``backend`` means here: ``torch`` or ``amx`` (ValueError if ``amx`` cannot run).
 
-    ``torch``: float32 matrix products; ``amx``: the certified bf16 tile scan of
+    ``torch``: float32 matrix products; ``amx``: a bf16 tile filter with an exact float32 finish,
     :mod:`cea_ros.core.nn_amx` (L2 only); ``auto``: amx where it runs, else torch."""
     if backend not in NN_BACKENDS:
         raise ValueError(f"nn_backend must be one of {NN_BACKENDS}, got {backend!r}")

@@ -101,9 +101,10 @@ class CEAConfig:
     product needs) kept between rounds, so each round prepares only the rows added since; rows
     beyond it are prepared per round as without a cache. 0 = no cache."""
     nn_backend: str = "auto"
-    """Nearest-neighbour search: ``torch`` (float32 matrix products), ``amx`` (Intel AMX bf16 tiles,
-    certified exact, L2 only; needs ``scripts/build_native.py``), or ``auto`` = amx where it runs.
-    Both return the float32 nearest real row."""
+    """Nearest-neighbour search: ``torch`` (float32 matrix products of the expanded distance, whose
+    rounding, ~1e-7 of ``|q - c|^2 + |t - c|^2``, can pick a near-tie among rows that close), ``amx`` (Intel AMX bf16 tiles as a
+    filter, then direct float32 distances: the float32 nearest row; L2 only; needs
+    ``scripts/build_native.py``), or ``auto`` = amx where it runs, else torch."""
     pretrain_transitions: int = 2000
     """Real transitions to collect before the STA is pre-trained on them, when no pre-trained STA
     was loaded. Augmentation starts after pre-training."""

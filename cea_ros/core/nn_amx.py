@@ -160,7 +160,8 @@ def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.
 
     ``targets``: ``(N, O)`` float32; ``valid``: ``(N,)`` bool or None. ``prepared``: rows already
     prepared for ``targets[:prepared.n]`` with the same validity (its centre is used); the other
-    rows are prepared here, ``TAIL_ROWS`` at a time.
+    rows are prepared here, ``TAIL_ROWS`` at a time (again for every chunk of queries). Working
+    memory: a table of at most ``QUERY_CHUNK_BYTES`` plus ``TAIL_ROWS`` prepared rows.
     """
     if not available():
         raise RuntimeError(f"the AMX nearest-neighbour kernel is unavailable: {unavailable_reason()}")
@@ -176,27 +177,32 @@ def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.
     tgt = targets.contiguous()
     vmask = None if valid is None else valid.to(torch.bool).contiguous()
     n_blocks = (n_t + BLOCK - 1) // BLOCK
-    # the prepared target segments: (rows, first block, blocks)
-    segments: list[tuple[torch.Tensor, int, int]] = []
     btmax = torch.zeros(max(1, n_blocks))
-    start = 0
+    cached = 0  # whole blocks taken from the cache; the rows after them are prepared per scan
     if prepared is not None and prepared.n:
-        full = min(prepared.n, n_t) // BLOCK  # whole blocks from the cache
+        cached = min(prepared.n, n_t) // BLOCK
         if prepared.n == n_t and prepared.rows.shape[0] >= n_blocks * BLOCK:
-            full = n_blocks  # its last block is padded with rows that never match
-        if full:
-            segments.append((prepared.rows, 0, full))
-            btmax[:full] = prepared.block_tmax[:full]
-        start = full * BLOCK
-    for j in range(start, n_t, TAIL_ROWS):
-        k = min(TAIL_ROWS, n_t - j)
-        kb = (k + BLOCK - 1) // BLOCK
-        rows = torch.empty(kb * BLOCK, 32 * steps, dtype=torch.bfloat16)
-        v = None if vmask is None else vmask[j: j + k]
-        _, bt = prepare_targets(tgt[j: j + k], center, v, out=rows[:k])
-        fill_invalid(rows[k:], o)
-        btmax[j // BLOCK: j // BLOCK + kb] = bt
-        segments.append((rows, j // BLOCK, kb))
+            cached = n_blocks  # its last block is padded with rows that never match
+        btmax[:cached] = prepared.block_tmax[:cached]
+    tail = (torch.empty(min(TAIL_ROWS, (n_t - cached * BLOCK + BLOCK - 1) // BLOCK * BLOCK), 32 * steps,
+                        dtype=torch.bfloat16) if cached * BLOCK < n_t else None)
+
+    def scan(qtiles: torch.Tensor, n_pad: int, bmin: torch.Tensor) -> None:
+        """Every block's minimum for one chunk of queries; rows past the cache prepared in turn
+        into one reused ``tail`` buffer (memory independent of N)."""
+        if cached:
+            _lib.nn_amx_scan(prepared.rows.data_ptr(), cached * BLOCK, steps, qtiles.data_ptr(), n_pad,
+                             bmin.data_ptr())
+        for j in range(cached * BLOCK, n_t, TAIL_ROWS):
+            k = min(TAIL_ROWS, n_t - j)
+            kb = (k + BLOCK - 1) // BLOCK
+            v = None if vmask is None else vmask[j: j + k]
+            _, bt = prepare_targets(tgt[j: j + k], center, v, out=tail[:k])
+            fill_invalid(tail[k: kb * BLOCK], o)
+            btmax[j // BLOCK: j // BLOCK + kb] = bt
+            _lib.nn_amx_scan(tail.data_ptr(), kb * BLOCK, steps, qtiles.data_ptr(), n_pad,
+                             bmin[j // BLOCK].data_ptr())
+
     target = torch.full((n_q,), -1, dtype=torch.long)
     dist2 = torch.full((n_q,), math.inf)
     chunk = max(BLOCK, QUERY_CHUNK_BYTES // (4 * max(1, n_blocks)) // BLOCK * BLOCK)
@@ -210,9 +216,7 @@ def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.
         _lib.nn_amx_queries(q.data_ptr(), nq, o, center.data_ptr(), steps, n_pad, qtiles.data_ptr(),
                             qnorm.data_ptr())
         bmin = torch.empty(max(1, n_blocks), n_pad)
-        for rows, b0, nb in segments:
-            _lib.nn_amx_scan(rows.data_ptr(), nb * BLOCK, steps, qtiles.data_ptr(), n_pad,
-                             bmin[b0].data_ptr())
+        scan(qtiles, n_pad, bmin)
         work = torch.empty(2 * nq)
         evals += _lib.nn_amx_select(
             bmin.data_ptr(), n_blocks, n_pad, btmax.data_ptr(), qnorm.data_ptr(), nq, o, steps,
