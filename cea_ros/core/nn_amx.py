@@ -40,6 +40,8 @@ BF16_U = 2.0 ** -8
 """Unit roundoff of bf16 (8 significant bits, round to nearest)."""
 F32_U = 2.0 ** -24
 """Unit roundoff of float32."""
+ABI = 2
+"""The interface version of ``_native/nn_amx.c`` this module calls (``nn_amx_abi``)."""
 TAIL_ROWS = 8192
 """Target rows prepared at once for rows not held by a cache."""
 
@@ -68,6 +70,9 @@ def _load() -> str:
         lib = ctypes.CDLL(str(LIBRARY))
     except OSError as e:
         return f"cannot load {LIBRARY}: {e}"
+    abi = lib.nn_amx_abi() if hasattr(lib, "nn_amx_abi") else 1
+    if abi != ABI:
+        return f"{LIBRARY.name} is out of date (interface {abi}, need {ABI}): rebuild it with `make install`"
     if not lib.nn_amx_supported():
         return "this CPU has no AMX-BF16 tiles or no AVX-512"
     if lib.nn_amx_init() != 0:

@@ -211,8 +211,10 @@ class AgentNode(Node):
         self.spec = spec
         self.agent = agent
         self.algo_name = resolve_algo(self.cfg.algo, spec) if self._factory is None else self.cfg.algo
+        backend = getattr(getattr(agent, "augmenter", None), "nn_backend", None)
+        search = f"; CEA nearest-neighbour search: {backend}" if backend else ""
         self.get_logger().info(
-            f"spec received: env {spec.env}, obs {spec.obs_size}, action {spec.action_kind}; agent ready"
+            f"spec received: env {spec.env}, obs {spec.obs_size}, action {spec.action_kind}; agent ready{search}"
         )
         if self._restore_bytes is not None:
             self._restore(self._restore_bytes)

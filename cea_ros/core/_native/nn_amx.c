@@ -28,6 +28,9 @@ typedef struct {
     uint8_t rows[16];
 } tilecfg_t;
 
+/* The interface version; cea_ros/core/nn_amx.py refuses a library with another one. */
+int nn_amx_abi(void) { return 2; }
+
 /* 1 when the CPU has AVX-512 F/BW, AMX-TILE and AMX-BF16 (CPUID leaf 7), else 0. */
 int nn_amx_supported(void) {
     unsigned int a, b, c, d;
