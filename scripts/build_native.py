@@ -18,7 +18,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = ROOT / "cea_ros" / "core" / "_native" / "nn_amx.c"
 TARGET = SOURCE.with_name("libnn_amx.so")
-FLAGS = ["-O3", "-std=c11", "-fPIC", "-shared", "-mavx512f", "-mavx512bw", "-mamx-tile", "-mamx-bf16"]
+FLAGS = ["-O3", "-std=c11", "-fPIC", "-shared", "-Wall"]
+"""No -m flags: the AVX-512/AMX functions carry their own target attribute (see nn_amx.c)."""
 
 
 def main() -> int:

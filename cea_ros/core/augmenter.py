@@ -122,7 +122,8 @@ class TargetCache:
     """A buffer's next states prepared for the L2 distance product, kept between rounds.
 
     ``kind="torch"`` holds float32 rows for :class:`_L2Blocks`, ``kind="amx"`` the bf16 rows of
-    :func:`cea_ros.core.nn_amx.prepare_targets` (and the largest row norm, for the error bound).
+    :func:`cea_ros.core.nn_amx.prepare_targets` (and each block's largest row norm, for the error
+    bound).
 
     A torch row ``i`` holds ``[-2 (t_i - c), |t_i - c|^2, 0 ..]`` for slot ``i`` of the buffer, or
     ``[0 .., +inf, 0 ..]`` when the row may not be matched (counterfactual, or not finite), for the
@@ -238,8 +239,9 @@ def nearest_real(
     of prepared target blocks kept between the two passes; independent of ``N``.
     ``prepared`` (L2 only): a :class:`TargetCache` up to date for these ``targets``, whose baked-in
     validity is ``valid``; the rows it holds are not prepared again; its ``kind`` picks the backend.
-    ``backend``: ``torch``, ``amx`` or ``auto`` (see :data:`NN_BACKENDS`; both give the float32
-    nearest row, :mod:`cea_ros.core.nn_amx` says how).
+    ``backend``: ``torch``, ``amx`` or ``auto`` (:func:`resolve_backend`): amx gives the float32
+    nearest row (:mod:`cea_ros.core.nn_amx` says how), torch the nearest up to the rounding of the
+    expanded distance (~1e-7 of ``|q - c|^2 + |t - c|^2``).
     """
     if metric not in ("l2", "l1"):
         raise ValueError(f"metric must be 'l2' or 'l1', got {metric!r}")
@@ -257,7 +259,7 @@ def nearest_real(
     if prepared is not None:
         backend = prepared.kind
     if resolve_backend(backend, metric) == "amx":
-        return _nearest_amx(queries, tgt, tgt_valid, keep, prepared, block_elems)
+        return _nearest_amx(queries, tgt, tgt_valid, keep, prepared)
     if metric == "l2":
         blocks: Any = _L2Blocks(queries, None if prepared is None else prepared.center)
     else:
@@ -330,7 +332,7 @@ def nearest_real(
 
 
 def _nearest_amx(queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor | None, keep: int | None,
-                 prepared: TargetCache | None, block_elems: int) -> Matches:
+                 prepared: TargetCache | None) -> Matches:
     """:func:`nearest_real` by :func:`cea_ros.core.nn_amx.nearest_real_amx` (exact float32 result)."""
     tgt = tgt if tgt.dtype == torch.float32 else tgt.to(torch.float32)
     amx_rows = prepared.amx_targets() if prepared is not None else None

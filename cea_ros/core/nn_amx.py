@@ -29,7 +29,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 LIBRARY = Path(__file__).parent / "_native" / "libnn_amx.so"
@@ -177,9 +176,9 @@ def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.
     elif center is None:
         center = queries.mean(0)
     steps = steps_for(o)
-    queries = queries.contiguous()
+    queries = queries.to(torch.float32).contiguous()
     center = center.to(torch.float32).contiguous()
-    tgt = targets.contiguous()
+    tgt = targets.to(torch.float32).contiguous()
     vmask = None if valid is None else valid.to(torch.bool).contiguous()
     n_blocks = (n_t + BLOCK - 1) // BLOCK
     btmax = torch.zeros(max(1, n_blocks))

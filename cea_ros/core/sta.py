@@ -117,7 +117,8 @@ class StateTransitionAutoencoder(nn.Module):
 
     def decode(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """Mean of ``p(d | z, c)``, in the standardised units the STA trains in."""
-        return self.decoder(torch.cat([z, cond], dim=1))
+        x = torch.cat([z, cond], dim=1)
+        return self.decoder(x) if torch.is_grad_enabled() else _forward_nograd(self.decoder, x)
 
     def _standardize(self, d: torch.Tensor) -> torch.Tensor:
         return (d - self.d_mean) / self.d_std
@@ -181,7 +182,7 @@ class StateTransitionAutoencoder(nn.Module):
             self.eval()
         cond = self.condition(obs, action)
         z = torch.randn(obs.shape[0], self.latent, generator=generator, device=cond.device)
-        return self._unstandardize(_forward_nograd(self.decoder, torch.cat([z, cond], dim=1)))
+        return self._unstandardize(self.decode(z, cond))
 
     @torch.no_grad()
     def reconstruct(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:

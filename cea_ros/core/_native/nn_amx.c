@@ -22,6 +22,10 @@
 #define ARCH_REQ_XCOMP_PERM 0x1023
 #define XFEATURE_XTILEDATA 18
 
+/* Only the functions that use AVX-512 or AMX are compiled for them, so that the probes below
+ * (nn_amx_abi, nn_amx_supported, nn_amx_init) are safe to call on any x86-64 CPU. */
+#define AMX_TARGET __attribute__((target("avx512f,avx512bw,amx-tile,amx-bf16")))
+
 typedef struct {
     uint8_t palette_id, start_row, reserved[14];
     uint16_t colsb[16];
@@ -44,7 +48,7 @@ int nn_amx_supported(void) {
 int nn_amx_init(void) { return syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 ? 0 : -1; }
 
 /* bf16 of a finite float32, round to nearest even. */
-static inline uint16_t bf16(float x) {
+AMX_TARGET static inline uint16_t bf16(float x) {
     uint32_t u;
     __builtin_memcpy(&u, &x, 4);
     u += 0x7fff + ((u >> 16) & 1);
@@ -54,7 +58,7 @@ static inline uint16_t bf16(float x) {
 /* The query operand: query q's K columns [-2 (q - c) (O), 1, 1, 0 ..] in bf16, packed as VNNI
  * tiles [block of 16 queries][step][pair k/2][query in block][k % 2]; n_pad rows (a multiple of 32),
  * those past n_q zero. qnorm[q] = |q - c| in float32. */
-void nn_amx_queries(const float *queries, int64_t n_q, int64_t o, const float *center, int64_t steps,
+AMX_TARGET void nn_amx_queries(const float *queries, int64_t n_q, int64_t o, const float *center, int64_t steps,
                     int64_t n_pad, uint16_t *out, float *qnorm) {
     __builtin_memset(out, 0, (size_t)(n_pad * steps * 32) * 2);
     for (int64_t q = 0; q < n_q; q++) {
@@ -95,7 +99,7 @@ double nn_amx_bound(double qnorm, double tmax, int64_t o, int64_t steps) {
 
 /* bmin[b * n_pad + q] = min over the 32 targets of block b of the approximation, for the n_t
  * targets of A (a multiple of 32) and the n_pad packed queries of B (a multiple of 32). */
-void nn_amx_scan(const uint16_t *A, int64_t n_t, int64_t steps, const uint16_t *B, int64_t n_pad,
+AMX_TARGET void nn_amx_scan(const uint16_t *A, int64_t n_t, int64_t steps, const uint16_t *B, int64_t n_pad,
                  float *bmin) {
     tilecfg_t cfg = {0};
     cfg.palette_id = 1;
@@ -139,7 +143,7 @@ void nn_amx_scan(const uint16_t *A, int64_t n_t, int64_t steps, const uint16_t *
     _tile_release();
 }
 
-static inline float direct(const float *q, const float *t, int64_t o, __mmask16 tail) {
+AMX_TARGET static inline float direct(const float *q, const float *t, int64_t o, __mmask16 tail) {
     __m512 acc = _mm512_setzero_ps();
     int64_t k = 0;
     for (; k + 16 <= o; k += 16) {
@@ -160,7 +164,7 @@ static inline float direct(const float *q, const float *t, int64_t o, __mmask16 
  * ties). idx = -1 and d2 = +inf when no target is valid. targets (n_t x o float32) are the raw
  * rows, valid (n_t bytes) or NULL; work holds 2 * n_q floats. Returns the number of (query, block)
  * evaluations, a measure of how well the filter worked. */
-int64_t nn_amx_select(const float *bmin, int64_t n_blocks, int64_t n_pad, const float *btmax,
+AMX_TARGET int64_t nn_amx_select(const float *bmin, int64_t n_blocks, int64_t n_pad, const float *btmax,
                       const float *qnorm, int64_t n_q, int64_t o, int64_t steps,
                       const float *targets, const uint8_t *valid, int64_t n_t,
                       const float *queries, int64_t *idx, float *d2, float *work) {
