@@ -67,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: sumo, highway, pendulum")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--repeats", type=int, default=1, help="best of R interleaved runs of each (default 1)")
+    p.add_argument("--repeats", type=int, default=5,
+                   help="best of R interleaved runs of each (default 5; SUMO's own speed varies by about 8 %% "
+                        "between identical runs, so fewer say little)")
     p.add_argument("--json", action="store_true", help="print JSON objects only")
     args = p.parse_args(argv)
     if args.steps < 10:
