@@ -35,10 +35,6 @@ LIBRARY = Path(__file__).parent / "_native" / "libnn_amx.so"
 """Where ``scripts/build_native.py`` puts the compiled kernel."""
 BLOCK = 32
 """Targets (and queries) per scan block."""
-BF16_U = 2.0 ** -8
-"""Unit roundoff of bf16 (8 significant bits, round to nearest)."""
-F32_U = 2.0 ** -24
-"""Unit roundoff of float32."""
 ABI = 2
 """The interface version of ``_native/nn_amx.c`` this module calls (``nn_amx_abi``)."""
 TAIL_ROWS = 8192
