@@ -46,7 +46,7 @@ _state: str | None = None  # None = not tried, "" = usable, else the reason it i
 
 def unavailable_reason() -> str:
     """Empty when the AMX kernel can be used, else why not (one line)."""
-    global _lib, _state
+    global _state
     if _state is None:
         _state = _load()
     return _state
