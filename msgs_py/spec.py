@@ -37,6 +37,11 @@ class EnvSpec:
     """Upper bounds of a ``box`` action (empty for ``discrete``)."""
     action_determined: tuple[int, ...] = ()
     """Observation indices that follow from the action by construction (e.g. a phase one-hot)."""
+    action_mask: tuple[int, ...] = ()
+    """Discrete only, optional: ``action_n`` observation indices whose value is 1.0 when that action
+    would execute now and 0.0 when the simulator would refuse it (e.g. a phase change before the
+    minimum phase); empty = every action is always feasible. Agents never send an infeasible
+    action and take none into their targets."""
     reward_name: str = "reward"
     """What the reward measures (``diff-waiting-time``, ``env``, ...)."""
     metric_names: tuple[str, ...] = ()
@@ -87,6 +92,16 @@ class EnvSpec:
                 raise ContractError(
                     "malformed", f"action_determined index {i} is outside the observation (size {n})"
                 )
+        if self.action_mask:
+            if self.action_kind != "discrete" or len(self.action_mask) != self.action_n:
+                raise ContractError(
+                    "malformed",
+                    f"action_mask needs one observation index per discrete action ({self.action_n}), "
+                    f"got {len(self.action_mask)}",
+                )
+            for i in self.action_mask:
+                if not 0 <= i < n:
+                    raise ContractError("malformed", f"action_mask index {i} is outside the observation (size {n})")
         unknown = set(self.episode_metrics) - set(self.metric_names)
         if unknown:
             raise ContractError(
@@ -119,6 +134,7 @@ class EnvSpec:
                     "size": self.obs_size,
                     "labels": list(self.obs_labels),
                     "action_determined": list(self.action_determined),
+                    "action_mask": list(self.action_mask),
                 },
                 "action": (
                     {"kind": "discrete", "n": self.action_n}
@@ -167,6 +183,7 @@ class EnvSpec:
                 action_low=tuple(float(x) for x in act.get("low", ())),
                 action_high=tuple(float(x) for x in act.get("high", ())),
                 action_determined=tuple(int(i) for i in obs.get("action_determined", ())),
+                action_mask=tuple(int(i) for i in obs.get("action_mask", ())),
                 reward_name=str(d.get("reward_name", "reward")),
                 metric_names=tuple(str(x) for x in d.get("metric_names", ())),
                 episode_metrics=tuple(str(x) for x in d.get("episode_metrics", ())),

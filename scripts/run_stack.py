@@ -64,6 +64,8 @@ class StackConfig:
     """Continue the run in run_dir from its newest usable checkpoint."""
     checkpoint_every: int = 0
     """Checkpoint every N steps (0: only the final one)."""
+    keep_last: int = 3
+    """Step checkpoints kept on disk (a learning curve evaluated afterwards needs them all)."""
     eval_every: int = 0
     """A greedy evaluation episode after every N training steps (logged to eval.csv); 0 = none."""
     live_checkpoint: str = ""
@@ -92,6 +94,8 @@ class StackConfig:
             raise ValueError(f"--eval-every must be >= 0, got {self.eval_every}")
         if self.checkpoint_every < 0:
             raise ValueError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
+        if self.keep_last < 1:
+            raise ValueError(f"--keep-last must be >= 1, got {self.keep_last}")
         if self.executor not in EXECUTORS:
             raise ValueError(f"executor {self.executor!r} is not valid; choose one of: {', '.join(EXECUTORS)}")
 
@@ -151,7 +155,7 @@ def _trainer_config(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
         return {"ns": cfg.namespace, "run_dir": str(run_dir), "checkpoint_file": cfg.live_checkpoint,
                 "final_checkpoint": False}
     return {"ns": cfg.namespace, "run_dir": str(run_dir), "resume": cfg.resume,
-            "checkpoint_every": cfg.checkpoint_every, "eval_every": cfg.eval_every}
+            "checkpoint_every": cfg.checkpoint_every, "eval_every": cfg.eval_every, "keep_last": cfg.keep_last}
 
 
 def _agent_config(cfg: StackConfig) -> dict[str, Any]:
@@ -488,6 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
     p.add_argument("--checkpoint-every", type=int, default=0, help="checkpoint every N steps (0: final only)")
+    p.add_argument("--keep-last", type=int, default=StackConfig.keep_last,
+                   help=f"step checkpoints kept (default {StackConfig.keep_last})")
     p.add_argument("--eval-every", type=int, default=0,
                    help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)")
     p.add_argument("--live", action="store_true",
@@ -531,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = StackConfig(
             env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
             ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
-            resume=bool(args.resume), checkpoint_every=args.checkpoint_every, overrides=parse_set(args.set),
+            resume=bool(args.resume), checkpoint_every=args.checkpoint_every, keep_last=args.keep_last, overrides=parse_set(args.set),
             live_checkpoint=args.checkpoint, sim_time=args.sim_time, eval_every=args.eval_every,
             backend={**({"episode_steps": args.episode_steps} if args.episode_steps else {}),
                      **(sumo_backend_options(args) if args.env == "sumo" else {})},

@@ -393,6 +393,8 @@ class CounterfactualAugmenter:
         self.rounds = 0
         self.cf_added_total = 0
         self.nan_rejected = 0
+        self.infeasible_dropped = 0
+        """Counterfactual actions not built because the source state marks them infeasible."""
         self.last_sta_loss = 0.0
         self.nn_backend = resolve_backend(config.nn_backend, config.distance)
         self.target_cache = (TargetCache(space.obs_size, config.nn_cache_mb << 20, self.nn_backend)
@@ -533,6 +535,10 @@ class CounterfactualAugmenter:
         if self.ad_map is not None:
             self.ad_map.apply(cf_next, cf_act)
         finite = np.isfinite(cf_next.numpy()).all(1)  # numpy: ~10x faster than torch here
+        if self.space.discrete and self.space.action_mask:  # an action the state refuses never ran
+            feasible = self.space.feasible(b.obs[src])[rows.numpy(), cf_act[:, 0].long().numpy()]
+            self.infeasible_dropped += int((~feasible).sum())
+            finite &= feasible
         qrows = torch.from_numpy(np.flatnonzero(finite))
         n = len(b)
         queries = cf_next[qrows]
@@ -566,6 +572,7 @@ class CounterfactualAugmenter:
             "rounds": self.rounds,
             "cf_added_total": self.cf_added_total,
             "nan_rejected": self.nan_rejected,
+            "infeasible_dropped": self.infeasible_dropped,
             "last_sta_loss": self.last_sta_loss,
             "ad_map": None if self.ad_map is None else self.ad_map.state_dict(),
         }
@@ -581,6 +588,7 @@ class CounterfactualAugmenter:
         self.rounds = int(state["rounds"])
         self.cf_added_total = int(state["cf_added_total"])
         self.nan_rejected = int(state["nan_rejected"])
+        self.infeasible_dropped = int(state.get("infeasible_dropped", 0))
         self.last_sta_loss = float(state["last_sta_loss"])
         if self.ad_map is not None and state.get("ad_map") is not None:
             self.ad_map.load_state_dict(state["ad_map"])

@@ -116,8 +116,13 @@ class RainbowAgent(OffPolicyAgent):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
-        """Greedy action of the noisy network (``explore``) or of its mean weights; shape ``(1,)``."""
+        """Greedy action of the noisy network (``explore``) or of its mean weights; shape ``(1,)``.
+
+        Only actions the space's ``action_mask`` marks feasible in ``obs`` are chosen."""
         q = self._q_values(self._obs_tensor(obs), noisy=explore)
+        if self.space.action_mask:
+            feasible = torch.as_tensor(self.space.feasible(np.asarray(obs, dtype=np.float32).reshape(1, -1)))
+            q = q.masked_fill(~feasible, -torch.inf)
         return np.array([float(q.argmax(dim=1).item())])
 
     def _on_rejected(self) -> None:
@@ -206,9 +211,13 @@ class RainbowAgent(OffPolicyAgent):
 
     @torch.no_grad()
     def _projected_target(self, rew: torch.Tensor, nxt: torch.Tensor, done: torch.Tensor, disc: torch.Tensor) -> torch.Tensor:
-        """Double-Q C51 target: next action by the online net, its distribution by the target net."""
+        """Double-Q C51 target: next action by the online net (among the actions feasible in the
+        next state), its distribution by the target net."""
         n = len(rew)
-        next_action = (self.online(nxt).exp() * self.support).sum(-1).argmax(dim=1)
+        q_next = (self.online(nxt).exp() * self.support).sum(-1)
+        if self.space.action_mask:  # the argmax ranges over the actions feasible in s' only
+            q_next = q_next.masked_fill(~torch.as_tensor(self.space.feasible(nxt.cpu().numpy())), -torch.inf)
+        next_action = q_next.argmax(dim=1)
         next_p = self.target(nxt).exp()[torch.arange(n, device=self.device), next_action]
         return project_distribution(next_p, rew, done, disc, self.config.v_min, self.config.v_max)
 

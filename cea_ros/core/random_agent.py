@@ -19,7 +19,10 @@ class RandomAgent:
         self.transitions_seen = 0
 
     def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
-        """A uniform random action (``explore`` is ignored)."""
+        """A uniform random action, among the feasible ones under an ``action_mask`` (``explore`` is ignored)."""
+        if self.space.discrete and self.space.action_mask:  # uniform over the feasible actions
+            choices = np.flatnonzero(self.space.feasible(np.asarray(obs, dtype=np.float64)))
+            return np.array([float(choices[self._rng.integers(len(choices))])])
         if self.space.discrete:
             return np.array([float(self._rng.integers(self.space.action_n))])
         low, high = self.space.low_array(), self.space.high_array()

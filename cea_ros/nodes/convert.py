@@ -17,6 +17,7 @@ def space_from_spec(spec: EnvSpec) -> SpaceSpec:
         action_low=spec.action_low,
         action_high=spec.action_high,
         action_determined=spec.action_determined,
+        action_mask=spec.action_mask,
         obs_labels=spec.obs_labels,
     )
 

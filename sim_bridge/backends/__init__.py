@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from sim_bridge.backends.base import BackendError, SimBackend, StepResult
+from sim_bridge.backends.sumo_features import OBSERVATIONS, REWARDS
 
 
 @dataclass(frozen=True)
@@ -26,7 +27,22 @@ class BackendOptions:
     seconds: int = 0
     """sumo: simulated seconds per episode, a multiple of 5; 0 = 2000 (or episode_steps x 5)."""
     reward: str = "diff-waiting-time"
-    """sumo: reward, one of diff-waiting-time, queue, pressure, average-speed."""
+    """sumo: reward, one of diff-waiting-time, queue, pressure, average-speed (sumo-rl's), halting,
+    wait (level rewards, see sim_bridge.backends.sumo_features)."""
+    observation: str = "default"
+    """sumo: observation, ``default`` (sumo-rl's) or ``traffic`` (time in phase; queue, approaching
+    vehicles and wait per lane within detection_m)."""
+    detection_m: float = 150.0
+    """sumo: metres before the stop line the ``traffic`` observation sees."""
+    action_mask: bool = False
+    """sumo: declare which phases are feasible (``mask:<k>`` components, the spec's action_mask)."""
+    min_phase: int = 0
+    """sumo: minimum seconds a phase is shown, its yellow included (0 = yellow 2 + min green 5)."""
+    demand_scale: float = 1.0
+    """sumo, the project's intersection: multiplies its 4000 vehicles (congested demand: > 1)."""
+    demand_per_episode: bool = False
+    """sumo, the project's intersection: each episode's demand is drawn from its seed (else one
+    demand, ``scenario_seed``, for every episode)."""
     use_libsumo: bool = True
     """sumo: libsumo in the worker process (fast); False: a sumo subprocess over TraCI."""
     controller_obs: bool = False
@@ -47,9 +63,16 @@ class BackendOptions:
             raise ValueError(f"begin must be >= 0 s (-1 = the scenario's default), got {self.begin}")
         if self.seconds < 0 or self.seconds % 5:
             raise ValueError(f"seconds must be a multiple of 5 s (0 = default 2000), got {self.seconds}")
-        rewards = ("diff-waiting-time", "queue", "pressure", "average-speed")
-        if self.reward not in rewards:
-            raise ValueError(f"reward {self.reward!r} is not one of {', '.join(rewards)}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward {self.reward!r} is not one of {', '.join(REWARDS)}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation {self.observation!r} is not one of {', '.join(OBSERVATIONS)}")
+        if not self.detection_m > 0:
+            raise ValueError(f"detection_m must be > 0 m, got {self.detection_m}")
+        if self.min_phase < 0:
+            raise ValueError(f"min_phase must be >= 0 s (0 = yellow + min green), got {self.min_phase}")
+        if not self.demand_scale > 0:
+            raise ValueError(f"demand_scale must be > 0, got {self.demand_scale}")
 
 
 def _fake(o: BackendOptions) -> SimBackend:
@@ -73,7 +96,10 @@ def _sumo(o: BackendOptions) -> SimBackend:
     return SumoBackend(scenario_config(
         net=o.net, route=o.route, begin=o.begin, seconds=o.seconds, episode_steps=o.episode_steps,
         scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed,
+        demand_scale=o.demand_scale, demand_per_episode=o.demand_per_episode,
         reward=o.reward, use_libsumo=o.use_libsumo, controller_obs=o.controller_obs,
+        observation=o.observation, detection_m=float(o.detection_m), action_mask=o.action_mask,
+        min_phase=o.min_phase,
     ))
 
 
@@ -115,7 +141,9 @@ def check_backend(env: str, options: BackendOptions | None = None) -> None:
         from sim_bridge.backends.sumo import check_scenario_files, scenario_config
 
         check_scenario_files(scenario_config(net=o.net, route=o.route, begin=o.begin, seconds=o.seconds,
-                                             scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed))
+                                             scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed,
+                                             demand_scale=o.demand_scale, demand_per_episode=o.demand_per_episode,
+                                             min_phase=o.min_phase))
 
 
 def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:

@@ -49,6 +49,7 @@ totals are in :data:`EPISODE_METRICS` (the episode value is the last step's).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -68,10 +69,21 @@ from typing import Any
 import numpy as np
 
 from msgs_py.spec import EnvSpec
+from sim_bridge.backends import sumo_features as features
 from sim_bridge.backends.base import BackendError, StepResult
 
-REWARDS = ("diff-waiting-time", "queue", "pressure", "average-speed")
-"""Reward functions of sumo-rl that the backend offers (the first is the paper's)."""
+SUMO_RL_REWARDS = features.SUMO_RL_REWARDS
+REWARDS = features.REWARDS
+
+VALUE_RANGES: dict[str, tuple[float, float]] = {
+    "diff-waiting-time": (-100.0, 100.0),
+    "halting": (-100.0, 0.0),
+    "wait": (-300.0, 0.0),
+}
+"""Span of discounted returns (gamma 0.99) per reward, from measured returns (docs/sumo_task.md);
+sets Rainbow's C51 support through ``spec.extra["value_range"]``. diff-waiting-time: max-pressure
+-18..30, random -620..600 on the project's intersection (the paper's 0..200 clips every negative
+return)."""
 
 METRIC_NAMES = (
     "mean_waiting_time",
@@ -93,11 +105,10 @@ CONTROLLER_LABELS = ("ctl:elapsed", "ctl:program", "ctl:queue:<k>", "ctl:pressur
 """Observation components appended with ``controller_obs`` (for classical controllers only):
 seconds since the current green was selected (its yellow included); the signal program's phase
 for now (= the fallback action); per green phase k, halting vehicles on the incoming lanes it
-serves, and its pressure: vehicles on the incoming lanes it serves minus vehicles on the
-outgoing lanes those movements feed."""
+serves, and its pressure: the sum over the movements it serves (incoming lane, outgoing lane) of
+the halting vehicles on the incoming lane minus those on the outgoing lane."""
 
-HALTING_SPEED = 0.1
-"""SUMO's halting threshold (m/s)."""
+HALTING_SPEED = features.HALTING_SPEED
 
 
 def resolve_sumo_home() -> str:
@@ -135,8 +146,21 @@ class SumoConfig:
     """Yellow seconds inserted on every phase change."""
     min_green: int = 5
     """Minimum green seconds after a change's yellow before the next change is accepted."""
+    min_phase: int = 0
+    """Minimum seconds a phase is shown (its yellow included) before a change is accepted; 0 =
+    ``yellow_time + min_green``. Must be >= ``yellow_time + min_green``."""
     reward: str = "diff-waiting-time"
-    """sumo-rl reward: one of :data:`REWARDS`."""
+    """Reward: one of :data:`REWARDS`."""
+    observation: str = "default"
+    """Observation: one of :data:`sumo_features.OBSERVATIONS`."""
+    detection_m: float = 150.0
+    """``traffic`` observation: metres before the stop line in which vehicles are counted."""
+    action_mask: bool = False
+    """Append ``mask:<k>`` (1 = phase k would be shown after this decision) and declare them as the
+    spec's ``action_mask``: agents then never ask for a change the minimum phase refuses."""
+    route_per_episode: str = ""
+    """JSON of an :class:`~sim_bridge.scenarios.intersection.IntersectionConfig`: each episode gets
+    its own demand, generated with the episode's seed (empty: the ``route`` file every episode)."""
     use_libsumo: bool = True
     """True: libsumo inside the worker process (fast). False: a ``sumo`` subprocess over TraCI."""
     controller_obs: bool = False
@@ -172,6 +196,15 @@ class SumoConfig:
             )
         if self.reward not in REWARDS:
             raise ValueError(f"reward {self.reward!r} is not one of {', '.join(REWARDS)}")
+        if self.observation not in features.OBSERVATIONS:
+            raise ValueError(f"observation {self.observation!r} is not one of {', '.join(features.OBSERVATIONS)}")
+        if not (isinstance(self.detection_m, (int, float)) and math.isfinite(self.detection_m) and self.detection_m > 0):
+            raise ValueError(f"detection_m must be > 0 m, got {self.detection_m!r}")
+        if self.min_phase and self.min_phase < self.yellow_time + self.min_green:
+            raise ValueError(
+                f"min_phase must be 0 (= yellow_time + min_green) or >= yellow_time + min_green "
+                f"({self.yellow_time} + {self.min_green} s), got {self.min_phase}"
+            )
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if any(c.isspace() for c in self.work_dir):
@@ -186,6 +219,11 @@ class SumoConfig:
     def episode_steps(self) -> int:
         """Decisions per episode."""
         return self.seconds // self.delta_time
+
+    @property
+    def sumo_rl_min_green(self) -> int:
+        """The ``min_green`` handed to sumo-rl: it accepts a change once yellow + that have passed."""
+        return max(self.min_green, self.min_phase - self.yellow_time)
 
 
 def _xml_root_tag(path: str, what: str, flag: str, valid: str) -> str:
@@ -302,6 +340,8 @@ def scenario_config(
     episode_steps: int = 0,
     scenario_dir: str = "",
     scenario_seed: int = 0,
+    demand_scale: float = 1.0,
+    demand_per_episode: bool = False,
     **options: Any,
 ) -> SumoConfig:
     """A :class:`SumoConfig` for a net given by path, or for the project's own intersection.
@@ -310,6 +350,8 @@ def scenario_config(
     :func:`sim_bridge.scenarios.default_cache_dir`) from ``scenario_seed``, episodes from
     1000 s for 2000 s. ``begin`` -1 and ``seconds`` 0 mean those defaults (begin 0 for a net
     given by path). ``episode_steps`` > 0 sets ``seconds = episode_steps * delta_time``.
+    ``demand_scale`` multiplies the intersection's vehicles; ``demand_per_episode`` draws each
+    episode's demand from its seed (both for the project's intersection only).
     ``options`` are the remaining :class:`SumoConfig` fields.
     """
     if bool(net) != bool(route):
@@ -330,10 +372,18 @@ def scenario_config(
             build_intersection,
         )
 
-        files = build_intersection(IntersectionConfig(seed=scenario_seed), scenario_dir or None)
+        if not (math.isfinite(demand_scale) and demand_scale > 0):
+            raise ValueError(f"demand_scale must be > 0, got {demand_scale}")
+        scenario = IntersectionConfig(seed=scenario_seed, vehicles=max(1, round(4000 * demand_scale)))
+        files = build_intersection(scenario, scenario_dir or None)
         net, route = str(files.net), str(files.route)
+        if demand_per_episode:
+            options["route_per_episode"] = json.dumps({k: v for k, v in asdict(scenario).items() if k != "seed"})
         default_begin, default_seconds = EPISODE_BEGIN_S, EPISODE_SECONDS
     else:
+        if demand_scale != 1.0 or demand_per_episode:
+            raise ValueError("demand_scale and demand_per_episode apply to the project's intersection only; "
+                             "for a net given by path, scale or vary its route file")
         net = str(Path(net).expanduser().resolve())
         route = ",".join(str(Path(r.strip()).expanduser().resolve()) for r in route.split(",") if r.strip())
         default_begin, default_seconds = 0, 2000
@@ -373,9 +423,9 @@ class _EpisodeSession:
             num_seconds=cfg.seconds,
             delta_time=cfg.delta_time,
             yellow_time=cfg.yellow_time,
-            min_green=cfg.min_green,
+            min_green=cfg.sumo_rl_min_green,
             single_agent=True,
-            reward_fn=cfg.reward,
+            reward_fn=cfg.reward if cfg.reward in SUMO_RL_REWARDS else "queue",
             add_system_info=False,
             add_per_agent_info=False,
             sumo_warnings=cfg.sumo_warnings,
@@ -429,12 +479,18 @@ class _EpisodeSession:
             out.append((list(ins), list(outs)))
         return out
 
-    def reset(self, seed: int) -> dict[str, Any]:
+    def reset(self, seed: int, route: str = "") -> dict[str, Any]:
+        if route:
+            self.env._route = route  # sumo-rl starts SUMO with this route file at reset
         obs, _ = self.env.reset(seed=int(seed))
-        self.slots = program_slots(self.program, self.cfg.delta_time, self.cfg.yellow_time, self.cfg.min_green)
+        self.slots = program_slots(self.program, self.cfg.delta_time, self.cfg.yellow_time, self.cfg.sumo_rl_min_green)
         if len(self.slots) != self.ts.num_green_phases:
             self.slots = ()  # program and sumo-rl disagree on the greens: the fallback holds
         self.phase_lanes = self._phase_lanes()
+        links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
+        self.movements = features.phase_movements(
+            [[(c[0], c[1]) for c in link] for link in links], [p.state for p in self.ts.green_phases])
+        self.lane_lengths = [float(self.env.sumo.lane.getLength(l)) for l in self.ts.lanes]
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
         return {"obs": self._observation(obs), "program": self._program(), "time": self.env.sim_step,
                 "describe": self.describe()}
@@ -445,16 +501,32 @@ class _EpisodeSession:
 
     def _observation(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float64)
-        if not self.cfg.controller_obs:
-            return obs
-        lane = self.env.sumo.lane
-        counts: dict[str, int] = {}
-        halting: dict[str, int] = {}
+        cfg, ts = self.cfg, self.ts
+        parts = [obs]
+        if cfg.observation == "traffic":  # the one-hot and min-green flag of sumo-rl, then ours
+            n = ts.num_green_phases
+            elapsed = min(1.0, float(ts.time_since_last_phase_change) / features.ELAPSED_SCALE_S)
+            parts = [obs[: n + 1], [elapsed],
+                     features.traffic_features(self.env.sumo, ts.lanes, self.lane_lengths, cfg.detection_m)]
+        if cfg.action_mask:
+            parts.append(self._feasible())
+        if cfg.controller_obs:
+            parts.append(self._controller_features())
+        return np.concatenate(parts) if len(parts) > 1 else obs
 
-        def n(l: str) -> int:
-            if l not in counts:
-                counts[l] = lane.getLastStepVehicleNumber(l)
-            return counts[l]
+    def _feasible(self) -> np.ndarray:
+        """1.0 for each phase that would be shown after the next decision if asked for."""
+        ts = self.ts
+        mask = np.zeros(ts.num_green_phases)
+        if ts.time_since_last_phase_change < self.cfg.yellow_time + self.cfg.sumo_rl_min_green:
+            mask[int(ts.green_phase)] = 1.0
+        else:
+            mask[:] = 1.0
+        return mask
+
+    def _controller_features(self) -> np.ndarray:
+        lane = self.env.sumo.lane
+        halting: dict[str, int] = {}
 
         def h(l: str) -> int:
             if l not in halting:
@@ -462,9 +534,9 @@ class _EpisodeSession:
             return halting[l]
 
         queues = [float(sum(h(l) for l in ins)) for ins, _ in self.phase_lanes]
-        pressures = [float(sum(n(l) for l in ins) - sum(n(l) for l in outs)) for ins, outs in self.phase_lanes]
+        pressures = features.movement_pressures(h, self.movements)
         extra = [float(self.ts.time_since_last_phase_change), float(self._program())]
-        return np.concatenate([obs, extra, queues, pressures])
+        return np.concatenate([extra, queues, pressures])
 
     def _metrics(self) -> dict[str, float]:
         sumo = self.env.sumo
@@ -490,6 +562,8 @@ class _EpisodeSession:
         self.departed = self.arrived = 0
         obs, reward, _terminated, truncated, _ = self.env.step(int(action))
         self._truncated = bool(truncated)
+        if self.cfg.reward in features.LEVEL_REWARDS:
+            reward = features.level_reward(self.cfg.reward, self.env.sumo, self.ts.lanes)
         return {"obs": self._observation(obs), "reward": float(reward), "truncated": bool(truncated),
                 "program": self._program(), "time": float(self.env.sim_step)}
 
@@ -532,7 +606,7 @@ def _worker_main(conn: Connection, payload: dict[str, Any]) -> None:
                 return
             try:
                 if request[0] == "reset":
-                    reply = session.reset(request[1])
+                    reply = session.reset(request[1], request[2] if len(request) > 2 else "")
                 elif request[0] == "step":  # two replies: the observation first, then the metrics
                     conn.send(("ok", session.step(request[1])))
                     reply = session.step_metrics()
@@ -861,9 +935,24 @@ class SumoBackend:
         finally:
             worker.stop()
         info = dict(reply["describe"])
-        if info["obs_size"] + (2 + 2 * len(info["green_states"]) if self.config.controller_obs else 0) != len(reply["obs"]):
+        if len(self._labels(info)) != len(reply["obs"]):
             raise ValueError(f"unexpected observation size {len(reply['obs'])} from sumo-rl for net {self.config.net!r}")
         return info
+
+    def _labels(self, info: dict[str, Any]) -> list[str]:
+        """The observation's labels, in order (see the module docstring and sumo_features)."""
+        n, lanes, cfg = len(info["green_states"]), info["lanes"], self.config
+        labels = [f"phase:{k}" for k in range(n)] + ["min_green"]
+        if cfg.observation == "traffic":
+            labels += ["elapsed"] + features.traffic_labels(lanes)
+        else:
+            labels += [f"density:{lane}" for lane in lanes] + [f"queue:{lane}" for lane in lanes]
+        if cfg.action_mask:
+            labels += [f"mask:{k}" for k in range(n)]
+        if cfg.controller_obs:
+            labels += ["ctl:elapsed", "ctl:program"]
+            labels += [f"ctl:queue:{k}" for k in range(n)] + [f"ctl:pressure:{k}" for k in range(n)]
+        return labels
 
     def _build_spec(self, info: dict[str, Any]) -> EnvSpec:
         n = len(info["green_states"])
@@ -871,18 +960,16 @@ class SumoBackend:
             raise ValueError(
                 f"traffic light {info['ts_id']!r} in {self.config.net!r} has {n} green phase(s); at least 2 are needed"
             )
-        labels = [f"phase:{k}" for k in range(n)] + ["min_green"]
-        labels += [f"density:{lane}" for lane in info["lanes"]] + [f"queue:{lane}" for lane in info["lanes"]]
-        if self.config.controller_obs:
-            labels += ["ctl:elapsed", "ctl:program"]
-            labels += [f"ctl:queue:{k}" for k in range(n)] + [f"ctl:pressure:{k}" for k in range(n)]
+        labels = self._labels(info)
         cfg = self.config
+        mask = tuple(labels.index(f"mask:{k}") for k in range(n)) if cfg.action_mask else ()
         return EnvSpec(
             env="sumo",
             obs_labels=tuple(labels),
             action_kind="discrete",
             action_n=n,
             action_determined=tuple(range(n)),
+            action_mask=mask,
             reward_name=cfg.reward,
             metric_names=METRIC_NAMES,
             episode_metrics=EPISODE_METRICS,
@@ -890,16 +977,17 @@ class SumoBackend:
             extra={
                 "namespace": info["ts_id"],
                 "ts_id": info["ts_id"],
-                # Discounted returns (gamma 0.99) of diff-waiting-time measured on the project's
-                # intersection: max-pressure -18..30, random -620..600; learning agents sit
-                # between. Sets Rainbow's C51 support (the paper's 0..200 clips every negative return).
-                "value_range": [-100.0, 100.0],
+                "value_range": list(VALUE_RANGES.get(cfg.reward, (-100.0, 100.0))),
                 "net": cfg.net,
                 "route": cfg.route,
                 "begin_s": cfg.begin,
                 "seconds": cfg.seconds,
                 "yellow_s": cfg.yellow_time,
                 "min_green_s": cfg.min_green,
+                "min_phase_s": cfg.yellow_time + cfg.sumo_rl_min_green,
+                "observation": cfg.observation,
+                "detection_m": cfg.detection_m,
+                "demand": "per episode (seed = episode seed)" if cfg.route_per_episode else "the route file",
                 "green_states": list(info["green_states"]),
                 "program_slots_s": list(info["slots"]),
                 "fallback": "the signal's own program (hold the green for its program slot, then the next)",
@@ -935,6 +1023,7 @@ class SumoBackend:
             reply = None
         if reply is None:
             reply = self._start(self._spawn(), seed)
+
         if self.config.prestart:
             self._spare = self._spawn()
         self._done = False
@@ -943,11 +1032,23 @@ class SumoBackend:
         self._program = int(reply["program"])
         return np.asarray(reply["obs"], dtype=np.float64)
 
+    def _episode_route(self, seed: int) -> str:
+        """With ``route_per_episode``: write this episode's demand (seeded ``seed``); else ''."""
+        if not self.config.route_per_episode:
+            return ""
+        from sim_bridge.scenarios.intersection import IntersectionConfig, write_routes
+
+        scenario = IntersectionConfig(**{**json.loads(self.config.route_per_episode), "seed": int(seed)})
+        return str(write_routes(scenario, self._work_dir / f"route-{self._next_index}-{int(seed)}.rou.xml"))
+
     def _start(self, worker: _Worker, seed: int) -> dict[str, Any]:
         self._current = worker
+        for old in self._work_dir.glob("route-*.rou.xml"):  # the previous episodes' demand
+            old.unlink(missing_ok=True)
+        route = self._episode_route(seed)
         try:
             worker.wait_ready(self.config.timeout_s)
-            return worker.request(("reset", int(seed)), self.config.timeout_s, "while resetting")  # type: ignore[no-any-return]
+            return worker.request(("reset", int(seed), route), self.config.timeout_s, "while resetting")  # type: ignore[no-any-return]
         except BackendError:
             worker.stop()
             self._current = None

@@ -243,6 +243,15 @@ def _routes_xml(cfg: IntersectionConfig) -> str:
     return "<routes>\n" + "\n".join(rows) + "\n</routes>\n"
 
 
+def write_routes(cfg: IntersectionConfig, path: Path | str) -> Path:
+    """Write the demand of ``cfg`` alone (the routes file) to ``path``, atomically; returns it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(_routes_xml(cfg), encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
 def write_descriptions(cfg: IntersectionConfig, folder: Path) -> dict[str, Path]:
     """Write the node, edge, connection, traffic-light and route descriptions into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,203 @@
+"""Evaluate signal controllers greedily on fixed demand seeds, read the way a traffic engineer would.
+
+    python scripts/evaluate.py --controller max-pressure --json
+    python scripts/evaluate.py --checkpoint runs/rdqn-s0 --observation traffic --action-mask --json
+
+Each controller (a classical one, a checkpoint file, or every ``checkpoints/step-*.ckpt`` of a run
+folder) drives the SUMO backend in a plain loop (no ROS; in lockstep the stack gives the same
+actions) for one episode per evaluation seed: the same demand and SUMO seed for every controller,
+so any two are compared on identical traffic. Learning agents act greedily (no exploration, no
+learning). Per episode: ``trip_delay`` (s), ``mean_waiting_time`` (s, per-step mean),
+``arrived_total`` / ``departed_total``, ``switches_per_hour`` and ``mean_green_s``; then the mean
+over the seeds. For a run folder, ``eval_curve.csv`` (one row per checkpoint) is written into it
+and ``best-delay.ckpt`` is a copy of the checkpoint with the lowest mean trip delay.
+Bad arguments, a checkpoint whose observation differs from the backend's: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S
+from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options
+
+EVAL_SEEDS = tuple(range(10_000, 10_005))
+"""Evaluation demand seeds: training runs seed episode k with ``seed + k`` for small seeds, so
+these are never trained on (with ``--demand-per-episode`` each seed is also its own demand)."""
+
+SUMMARY_KEYS = ("trip_delay", "mean_waiting_time", "arrived_total", "departed_total",
+                "switches_per_hour", "mean_green_s", "return")
+"""Per-episode figures, averaged over the seeds in the summary row."""
+
+
+def traffic_summary(phases: Sequence[int], seconds: float, yellow_s: float) -> dict[str, float]:
+    """Switches per hour and mean green time of an episode from the phase shown after each decision.
+
+    ``phases[0]`` is the phase at the episode start; a change between consecutive entries is one
+    switch (with ``yellow_s`` of yellow). Mean green = green seconds / green intervals."""
+    p = np.asarray(phases, dtype=np.int64)
+    switches = int((p[1:] != p[:-1]).sum()) if len(p) > 1 else 0
+    green = max(0.0, seconds - switches * yellow_s)
+    return {"switches_per_hour": switches * 3600.0 / seconds if seconds > 0 else 0.0,
+            "mean_green_s": green / (switches + 1)}
+
+
+def run_episode(backend: Any, act: Callable[[np.ndarray], np.ndarray], seed: int) -> dict[str, float]:
+    """One greedy episode seeded ``seed``; returns the figures of :data:`SUMMARY_KEYS`."""
+    spec = backend.spec
+    n = spec.action_n
+    obs = backend.reset(seed)
+    phases = [int(np.argmax(obs[:n]))]
+    ret, steps, wait_sum, done = 0.0, 0, 0.0, False
+    metrics: dict[str, float] = {}
+    while not done:
+        r = backend.step(act(obs))
+        obs, done = r.observation, r.terminated or r.truncated
+        ret += r.reward
+        steps += 1
+        metrics = r.metrics
+        wait_sum += metrics.get("mean_waiting_time", 0.0)
+        phases.append(int(np.asarray(r.executed_action).reshape(-1)[0]))
+    out = {"trip_delay": metrics["trip_delay"], "mean_waiting_time": wait_sum / max(1, steps),
+           "arrived_total": metrics["arrived_total"], "departed_total": metrics["departed_total"],
+           "return": ret}
+    out.update(traffic_summary(phases, steps * spec.decision_period_s, float(spec.extra.get("yellow_s", 2))))
+    return out
+
+
+def load_checkpoint_policy(path: Path, spec: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """The greedy policy of a checkpoint file; ValueError if it was trained on another observation."""
+    from cea_ros.core.checkpoint import unpack_state
+    from cea_ros.core.factory import build_agent
+    from cea_ros.nodes.convert import space_from_spec
+    from msgs_py.spec import EnvSpec
+
+    state = unpack_state(path.read_bytes())
+    theirs = EnvSpec.from_json(state["spec"])
+    if theirs.obs_labels != spec.obs_labels or theirs.action_mask != spec.action_mask:
+        raise ValueError(
+            f"{path} was trained on a {theirs.obs_size}-component observation "
+            f"({theirs.extra.get('observation', 'default')}, mask {bool(theirs.action_mask)}) and the backend "
+            f"gives {spec.obs_size} ({spec.extra.get('observation', 'default')}, mask {bool(spec.action_mask)}); "
+            "pass the training run's --observation/--action-mask/--net flags"
+        )
+    agent_state = state["agent"]
+    overrides = {k: v for k, v in agent_state["config"].items() if k != "per"}
+    if agent_state.get("augmenter") is not None:
+        overrides["cea"] = dict(agent_state["augmenter"]["config"])
+    agent = build_agent(str(state["algo"]), space_from_spec(spec), 0, overrides)
+    agent.load_state_dict(agent_state)
+    return lambda obs: agent.act(obs, explore=False)
+
+
+def checkpoints_of(target: Path) -> list[Path]:
+    """A checkpoint file, or a run folder's step checkpoints in step order."""
+    if target.is_file():
+        return [target]
+    files = sorted((target / "checkpoints").glob("step-*.ckpt"),
+                   key=lambda p: int(re.sub(r"\D", "", p.stem) or 0))
+    if not files:
+        raise ValueError(f"no checkpoint file or {target}/checkpoints/step-*.ckpt found")
+    return files
+
+
+def summarise(name: str, rows: list[dict[str, float]]) -> dict[str, Any]:
+    """Mean (and min/max of the trip delay) over the seeds."""
+    out: dict[str, Any] = {"controller": name, "episodes": len(rows)}
+    for k in SUMMARY_KEYS:
+        out[k] = float(np.mean([r[k] for r in rows]))
+    delays = [r["trip_delay"] for r in rows]
+    out["trip_delay_min"], out["trip_delay_max"] = float(min(delays)), float(max(delays))
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line."""
+    p = OneLineParser(prog="evaluate.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--controller", choices=CONTROLLER_NAMES, help="a classical controller")
+    who.add_argument("--checkpoint", help="a checkpoint file, or a run folder (every step checkpoint)")
+    p.add_argument("--controller-min-phase-s", type=float, default=DEFAULT_MIN_PHASE_S,
+                   help=f"max-pressure / longest-queue: seconds a phase is kept before reconsidering (default {DEFAULT_MIN_PHASE_S:g})")
+    p.add_argument("--seeds", default=",".join(map(str, EVAL_SEEDS)),
+                   help="comma-separated evaluation seeds (default the fixed evaluation seeds 10000-10004)")
+    add_sumo_args(p)
+    p.add_argument("--json", action="store_true", help="JSON lines: every episode, then the summary")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: 0 on success, 2 on bad arguments."""
+    args = build_parser().parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        print(f"evaluate.py: error: --seeds wants comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    if not seeds:
+        print("evaluate.py: error: --seeds is empty", file=sys.stderr)
+        return 2
+    from cea_ros.core.controllers import build_controller
+    from cea_ros.nodes.convert import space_from_spec
+    from sim_bridge.backends import BackendOptions, make_backend
+
+    try:
+        options = sumo_backend_options(args, controller_obs=args.controller is not None)
+        backend = make_backend("sumo", BackendOptions(**options))
+    except ValueError as exc:
+        print(f"evaluate.py: error: {exc}", file=sys.stderr)
+        return 2
+    summaries: list[tuple[Path | None, dict[str, Any]]] = []
+    try:
+        if args.controller:
+            agent = build_controller(args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s)
+            policies: list[tuple[str, Path | None, Callable[[np.ndarray], np.ndarray]]] = [
+                (args.controller, None, lambda o: agent.act(o, explore=False))]
+        else:
+            files = checkpoints_of(Path(args.checkpoint))
+            policies = [(str(f), f, load_checkpoint_policy(f, backend.spec)) for f in files]
+        for name, path, act in policies:
+            rows = []
+            for seed in seeds:
+                row = {"controller": name, "seed": seed, **run_episode(backend, act, seed)}
+                rows.append(row)
+                if args.json:
+                    print(json.dumps(row), flush=True)
+            summary = summarise(name, rows)
+            summaries.append((path, summary))
+            print(json.dumps({"summary": True, **summary}) if args.json else
+                  f"{name}: delay {summary['trip_delay']:.2f} s ({summary['trip_delay_min']:.1f}-"
+                  f"{summary['trip_delay_max']:.1f})  wait {summary['mean_waiting_time']:.2f} s  arrived "
+                  f"{summary['arrived_total']:.0f}/{summary['departed_total']:.0f}  switches/h "
+                  f"{summary['switches_per_hour']:.0f}  green {summary['mean_green_s']:.1f} s", flush=True)
+    except (ValueError, KeyError) as exc:
+        print(f"evaluate.py: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        backend.close()
+    if args.checkpoint and Path(args.checkpoint).is_dir():
+        run = Path(args.checkpoint)
+        with open(run / "eval_curve.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["checkpoint", "step", *SUMMARY_KEYS, "trip_delay_min", "trip_delay_max"])
+            w.writeheader()
+            for path, s in summaries:
+                assert path is not None
+                w.writerow({"checkpoint": path.name, "step": int(re.sub(r"\D", "", path.stem) or 0),
+                            **{k: s[k] for k in w.fieldnames if k in s}})
+        best = min(summaries, key=lambda ps: ps[1]["trip_delay"])[0]
+        assert best is not None
+        shutil.copyfile(best, run / "checkpoints" / "best-delay.ckpt")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""The SUMO worker's measurements on a hand-made traffic state (a stand-in for libsumo), and the
+evaluation's switch count."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from scripts.evaluate import traffic_summary
+from sim_bridge.backends import sumo_features as f
+
+# lane "a" (200 m): vehicles at 10 m (moving), 120 m (halting 30 s), 190 m (halting 12 s)
+# lane "b" (100 m): one halting vehicle at 95 m (waiting 5 s); outgoing lane "o" holds one halting
+VEHICLES = {"v1": ("a", 10.0, 10.0, 0.0), "v2": ("a", 120.0, 0.0, 30.0), "v3": ("a", 190.0, 0.05, 12.0),
+            "v4": ("b", 95.0, 0.0, 5.0), "v5": ("o", 50.0, 0.0, 8.0)}
+
+
+def fake_sumo() -> SimpleNamespace:
+    on = lambda lane: [v for v, d in VEHICLES.items() if d[0] == lane]  # noqa: E731
+    lane = SimpleNamespace(
+        getLastStepVehicleIDs=on,
+        getLastStepHaltingNumber=lambda l: sum(VEHICLES[v][2] < 0.1 for v in on(l)),
+        getWaitingTime=lambda l: sum(VEHICLES[v][3] for v in on(l)),
+    )
+    vehicle = SimpleNamespace(getLanePosition=lambda v: VEHICLES[v][1], getSpeed=lambda v: VEHICLES[v][2],
+                              getWaitingTime=lambda v: VEHICLES[v][3])
+    return SimpleNamespace(lane=lane, vehicle=vehicle)
+
+
+def test_traffic_features_count_within_the_detection_range() -> None:
+    got = f.traffic_features(fake_sumo(), ["a", "b"], [200.0, 100.0], detection_m=100.0)
+    cap = 100.0 / f.VEHICLE_SPACE_M  # both ranges are 100 m (lane b is just that long)
+    # lane a: v2 (80 m out) and v3 (10 m out) halt inside the range; v1 (190 m out) is outside
+    expect = [2 / cap, 1 / cap, 0 / cap, 0 / cap, 42 / cap / 100, 5 / cap / 100]
+    np.testing.assert_allclose(got, expect)
+    assert f.traffic_labels(["a", "b"]) == ["queue:a", "queue:b", "approach:a", "approach:b", "wait:a", "wait:b"]
+
+
+def test_level_rewards() -> None:
+    s = fake_sumo()
+    assert f.level_reward("halting", s, ["a", "b"]) == pytest.approx(-3 / 2 / 10)
+    assert f.level_reward("wait", s, ["a", "b"]) == pytest.approx(-47 / 2 / 100)
+    with pytest.raises(ValueError, match="valid: halting, wait"):
+        f.level_reward("speed", s, ["a"])
+
+
+def test_max_pressure_sums_queue_differences_per_movement() -> None:
+    links = [[("a", "o")], [("a", "p")], [("b", "o")]]
+    moves = f.phase_movements(links, ["GGr", "rrG"])
+    assert moves == [[("a", "o"), ("a", "p")], [("b", "o")]]
+    queue = {"a": 2, "b": 1, "o": 1, "p": 0}.__getitem__
+    assert f.movement_pressures(queue, moves) == [(2 - 1) + (2 - 0), 1 - 1]
+
+
+def test_switches_per_hour_and_mean_green() -> None:
+    # 10 decisions of 5 s = 50 s; phases 0 0 1 1 1 2 2 2 2 0 0: 3 switches, 3 x 2 s yellow
+    s = traffic_summary([0, 0, 1, 1, 1, 2, 2, 2, 2, 0, 0], 50.0, 2.0)
+    assert s["switches_per_hour"] == pytest.approx(3 * 3600 / 50)
+    assert s["mean_green_s"] == pytest.approx((50 - 6) / 4)
+    assert traffic_summary([1], 0.0, 2.0)["switches_per_hour"] == 0.0

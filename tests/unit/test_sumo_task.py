@@ -1,0 +1,111 @@
+"""The learnable SUMO task: traffic observation, level rewards, action mask, minimum phase, demand.
+
+Short episodes (300 s, 60 decisions) on the project's intersection.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterator
+
+import numpy as np
+import pytest
+
+from sim_bridge.backends import BackendOptions, make_backend
+from sim_bridge.backends.sumo import SumoBackend, SumoConfig, scenario_config
+
+SECONDS = 300
+
+
+@pytest.fixture(scope="module")
+def scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
+    return str(tmp_path_factory.mktemp("scenarios"))
+
+
+@pytest.fixture(scope="module")
+def task(scenario_dir: str) -> Iterator[SumoBackend]:
+    b = make_backend("sumo", BackendOptions(
+        scenario_dir=scenario_dir, seconds=SECONDS, observation="traffic", action_mask=True,
+        reward="halting", min_phase=15, demand_per_episode=True, controller_obs=True))
+    assert isinstance(b, SumoBackend)
+    yield b
+    b.close()
+
+
+def _run(b: SumoBackend, seed: int, policy: Any) -> tuple[list[np.ndarray], list[float], list[int]]:
+    obs = b.reset(seed)
+    observations, rewards, shown = [obs], [], []
+    done = False
+    while not done:
+        r = b.step(np.array([float(policy(obs, len(rewards)))]))
+        observations.append(r.observation)
+        rewards.append(r.reward)
+        shown.append(int(r.executed_action[0]))
+        obs, done = r.observation, r.truncated
+    return observations, rewards, shown
+
+
+def test_traffic_spec_labels_mask_and_value_range(task: SumoBackend) -> None:
+    s = task.spec
+    n = s.action_n
+    lanes = [lab.split(":", 1)[1] for lab in s.obs_labels if lab.startswith("queue:")]
+    assert len(lanes) == 16
+    assert list(s.obs_labels[: n + 2]) == [f"phase:{k}" for k in range(n)] + ["min_green", "elapsed"]
+    assert [s.obs_labels[i] for i in s.action_mask] == [f"mask:{k}" for k in range(n)]
+    for fam in ("queue", "approach", "wait"):
+        assert sum(lab.startswith(f"{fam}:") for lab in s.obs_labels) == 16
+    assert s.reward_name == "halting"
+    assert s.extra["value_range"] == [-100.0, 0.0]
+    assert s.extra["min_phase_s"] == 15
+
+
+def test_mask_tells_exactly_which_phase_sumo_shows(task: SumoBackend) -> None:
+    """Ask for a change at every decision: the mask says whether it is taken, the minimum phase
+    (15 s) spaces the switches, and the observation stays scaled."""
+    s = task.spec
+    n, mask = s.action_n, list(s.action_mask)
+    seen_blocked = seen_free = 0
+
+    def policy(obs: np.ndarray, t: int) -> int:
+        return (int(np.argmax(obs[:n])) + 1) % n
+
+    obs_list, rewards, shown = _run(task, 3, policy)
+    for t, phase in enumerate(shown):
+        before = obs_list[t]
+        current, asked = int(np.argmax(before[:n])), (int(np.argmax(before[:n])) + 1) % n
+        feasible = before[mask] >= 0.5
+        assert phase == (asked if feasible[asked] else current)
+        seen_blocked += int(not feasible[asked])
+        seen_free += int(feasible[asked])
+    assert seen_blocked > 0 and seen_free > 0
+    switch_steps = [t for t in range(1, len(shown)) if shown[t] != shown[t - 1]]
+    assert min(np.diff(switch_steps)) * 5 >= 15
+    feats = np.array(obs_list)[:, n + 1: n + 2 + 48]
+    assert feats.min() >= 0.0 and 0.0 < feats.max() < 5.0
+    assert max(rewards) <= 0.0 and min(rewards) < 0.0
+
+
+def test_demand_per_episode_repeats_by_seed_and_differs_across_seeds(task: SumoBackend) -> None:
+    def hold(obs: np.ndarray, t: int) -> int:
+        return 0
+
+    a = _run(task, 7, hold)[1]
+    b = _run(task, 7, hold)[1]
+    c = _run(task, 8, hold)[1]
+    assert a == b
+    assert a != c
+
+
+def test_bad_task_options_name_the_valid_values(scenario_dir: str) -> None:
+    with pytest.raises(ValueError, match="observation 'nope' is not one of default, traffic"):
+        BackendOptions(observation="nope")
+    with pytest.raises(ValueError, match="reward 'x' is not one of .*halting, wait"):
+        BackendOptions(reward="x")
+    with pytest.raises(ValueError, match="detection_m must be > 0"):
+        BackendOptions(detection_m=0.0)
+    cfg = scenario_config(scenario_dir=scenario_dir)
+    with pytest.raises(ValueError, match=r"min_phase must be 0 .* >= yellow_time \+ min_green \(2 \+ 5 s\), got 6"):
+        SumoConfig(net=cfg.net, route=cfg.route, min_phase=6)
+    with pytest.raises(ValueError, match="demand_scale must be > 0"):
+        scenario_config(scenario_dir=scenario_dir, demand_scale=0.0)
+    with pytest.raises(ValueError, match="project's intersection only"):
+        scenario_config(net=cfg.net, route=cfg.route, demand_scale=2.0)
