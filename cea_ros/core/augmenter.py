@@ -361,7 +361,8 @@ class CounterfactualAugmenter:
 
     Call :meth:`on_env_step` once per real environment step, after the real transition was
     stored in the buffer: it pre-trains the STA on the first ``pretrain_transitions`` real
-    transitions (unless a pre-trained STA was loaded with :meth:`load_sta`), fine-tunes it online
+    transitions (unless a pre-trained STA was loaded with :meth:`load_sta`; at most
+    ``pretrain_updates_per_step`` gradient steps per call, so acting is never held up long), fine-tunes it online
     when configured, and runs an augmentation round (:meth:`augment`) every ``interval_steps``
     steps until the buffer is full.
     """
@@ -394,6 +395,9 @@ class CounterfactualAugmenter:
         self.cf_added_total = 0
         self.nan_rejected = 0
         self.infeasible_dropped = 0
+        self._pretrain_rows: np.ndarray | None = None
+        """Rows of the pre-training in progress (spread over steps); None when none is."""
+        self._pretrain_left = 0
         """Counterfactual actions not built because the source state marks them infeasible."""
         self.last_sta_loss = 0.0
         self.nn_backend = resolve_backend(config.nn_backend, config.distance)
@@ -415,10 +419,12 @@ class CounterfactualAugmenter:
                 self.ad_map.update(torch.from_numpy(arrays[1]), torch.from_numpy(arrays[2])[None])
         else:
             self.nan_rejected += 1  # the buffer row is skipped by every round and by STA training
-        if not self.sta_ready and self.real_seen >= self.config.pretrain_transitions:
-            if len(self._real_finite()):  # else the caller stored nothing yet: try again next step
-                out["sta_loss"] = self.pretrain_from_buffer()
-                out["sta_pretrained"] = 1.0
+        if not self.sta_ready and (self._pretrain_rows is not None or self.real_seen >= self.config.pretrain_transitions):
+            if self._pretrain_rows is None and len(self._real_finite()):  # else nothing stored yet: next step
+                self._begin_pretraining()
+            if self._pretrain_rows is not None:
+                out["sta_loss"] = self._pretrain_slice()
+                out["sta_pretrained"] = float(self.sta_ready)
         elif self.sta_ready and self.config.finetune_every and self.steps % self.config.finetune_every == 0:
             out["sta_loss"] = self.finetune()
         if self.sta_ready and self.steps % self.config.interval_steps == 0 and not self.buffer.full:
@@ -433,6 +439,32 @@ class CounterfactualAugmenter:
         b = self.buffer
         idx = b.real_indices()
         return idx[_finite_rows(b.obs[idx], b.action[idx], b.next_obs[idx], b.reward[idx])]
+
+    def _begin_pretraining(self) -> None:
+        """Fix the pre-training rows (every real, finite row now) and the standardisation."""
+        idx = self._real_finite()
+        b = self.buffer
+        self.sta.fit_standardization(torch.from_numpy(b.obs[idx]), torch.from_numpy(b.next_obs[idx]))
+        self._pretrain_rows = idx
+        self._pretrain_left = self.config.pretrain_updates
+
+    def _pretrain_slice(self) -> float:
+        """The next ``pretrain_updates_per_step`` pre-training steps; the last one makes the STA ready."""
+        assert self._pretrain_rows is not None
+        b, idx, c = self.buffer, self._pretrain_rows, self.config
+        todo = self._pretrain_left if c.pretrain_updates_per_step == 0 else min(self._pretrain_left, c.pretrain_updates_per_step)
+        bs = min(c.sta.batch_size, len(idx))
+        for _ in range(todo):
+            rows = idx[torch.randint(0, len(idx), (bs,), generator=self.generator).numpy()]
+            self.last_sta_loss = self.sta.train_step(torch.from_numpy(b.obs[rows]), torch.from_numpy(b.action[rows]),
+                                                     torch.from_numpy(b.next_obs[rows]), self.generator)["sta_loss"]
+        self._pretrain_left -= todo
+        if self._pretrain_left == 0:
+            if self.ad_map is not None:
+                self.ad_map.update(torch.from_numpy(b.action[idx, 0]), torch.from_numpy(b.next_obs[idx]))
+            self.sta_ready = True
+            self._pretrain_rows = None
+        return self.last_sta_loss
 
     def pretrain_from_buffer(self) -> float:
         """Pre-train the STA (and learn the action-determined map) on every real, finite transition
@@ -573,6 +605,8 @@ class CounterfactualAugmenter:
             "cf_added_total": self.cf_added_total,
             "nan_rejected": self.nan_rejected,
             "infeasible_dropped": self.infeasible_dropped,
+            "pretrain_rows": None if self._pretrain_rows is None else torch.from_numpy(self._pretrain_rows.copy()),
+            "pretrain_left": self._pretrain_left,
             "last_sta_loss": self.last_sta_loss,
             "ad_map": None if self.ad_map is None else self.ad_map.state_dict(),
         }
@@ -589,6 +623,9 @@ class CounterfactualAugmenter:
         self.cf_added_total = int(state["cf_added_total"])
         self.nan_rejected = int(state["nan_rejected"])
         self.infeasible_dropped = int(state.get("infeasible_dropped", 0))
+        rows = state.get("pretrain_rows")
+        self._pretrain_rows = None if rows is None else np.asarray(rows, dtype=np.int64)
+        self._pretrain_left = int(state.get("pretrain_left", 0))
         self.last_sta_loss = float(state["last_sta_loss"])
         if self.ad_map is not None and state.get("ad_map") is not None:
             self.ad_map.load_state_dict(state["ad_map"])

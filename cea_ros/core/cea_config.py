@@ -110,6 +110,10 @@ class CEAConfig:
     was loaded. Augmentation starts after pre-training."""
     pretrain_updates: int = 2000
     """Gradient steps of that pre-training (minibatches of ``sta.batch_size``)."""
+    pretrain_updates_per_step: int = 100
+    """At most this many of those steps per environment step, so that pre-training never holds up
+    acting for long (2000 in one call blocked the agent for 3-10 s, and the lockstep bridge applied
+    fallbacks); 0 = all of them in the step that starts pre-training."""
     finetune_every: int = 0
     """Online fine-tuning of the STA: environment steps between fine-tuning bursts; 0 = off."""
     finetune_updates: int = 1
@@ -137,6 +141,7 @@ class CEAConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("rows_per_round", "grid_points", "nn_cache_mb", "pretrain_transitions", "pretrain_updates",
+                     "pretrain_updates_per_step",
                      "entropy_steps", "finetune_every", "finetune_updates"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (sizes cannot be negative), got {getattr(self, name)}")

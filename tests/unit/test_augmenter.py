@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -346,6 +347,44 @@ def test_schedule_pretrains_then_augments_every_k_steps() -> None:
     assert rounds == [48, 64, 80, 96, 112]
     assert buf.n_real == 120 and buf.n_cf > 0
     assert aug.state_dict()["rounds"] == 5
+
+
+def test_pretraining_is_spread_over_steps_and_survives_a_checkpoint() -> None:
+    """25 updates at 10 per step: steps 40, 41 train 10 each, step 42 the last 5 and the STA is ready;
+    a state saved between two slices resumes the same pre-training (same losses, same weights)."""
+    ov = {"pretrain_transitions": 40, "pretrain_updates": 25, "pretrain_updates_per_step": 10,
+          "interval_steps": 1000}
+
+    def make() -> tuple[ReplayBuffer, CounterfactualAugmenter]:
+        buf = ReplayBuffer(200, 2, 1, seed=0)
+        return buf, build_augmenter(GRID, buf, seed=0, overrides=ov)
+
+    def step(buf: ReplayBuffer, aug: CounterfactualAugmenter, i: int) -> dict[str, float]:
+        s = np.array([i % 5, i % 3], np.float32)
+        a = i % 4
+        s2 = s + MOVES[a].numpy()
+        buf.add(s, np.array([a], np.float32), 0.0, s2, False)
+        return aug.on_env_step(Transition(s, np.array([float(a)]), 0.0, s2, False, False))
+
+    buf, aug = make()
+    ups = []
+    for i in range(1, 44):
+        before = int(aug.sta.updates)
+        out = step(buf, aug, i)
+        ups.append((i, int(aug.sta.updates) - before, out["sta_pretrained"]))
+        if i == 41:
+            saved_state, saved_buf = copy.deepcopy((aug.state_dict(), buf.state_dict()))
+    assert [u for u in ups if u[1]] == [(40, 10, 0.0), (41, 10, 0.0), (42, 5, 1.0)]
+    assert aug.sta_ready
+    buf2, aug2 = make()
+    buf2.load_state_dict(saved_buf)
+    aug2.load_state_dict(saved_state)
+    assert not aug2.sta_ready
+    for i in range(42, 44):
+        step(buf2, aug2, i)
+    assert aug2.sta_ready and int(aug2.sta.updates) == int(aug.sta.updates) == 25
+    for a, b in zip(aug.sta.parameters(), aug2.sta.parameters()):
+        torch.testing.assert_close(a, b)
 
 
 def test_nan_transitions_are_reported_and_never_used() -> None:
