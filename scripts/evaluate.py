@@ -146,10 +146,13 @@ def main(argv: list[str] | None = None) -> int:
     if not seeds:
         print("evaluate.py: error: --seeds is empty", file=sys.stderr)
         return 2
+    import torch
+
     from cea_ros.core.controllers import build_controller
     from cea_ros.nodes.convert import space_from_spec
     from sim_bridge.backends import BackendOptions, make_backend
 
+    torch.set_num_threads(1)  # one decision at a time: more threads only spin beside the SUMO worker
     try:
         options = sumo_backend_options(args, controller_obs=args.controller is not None)
         backend = make_backend("sumo", BackendOptions(**options))

@@ -28,7 +28,7 @@ from typing import Any
 if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cea_ros.core.controllers import CONTROLLER_NAMES  # noqa: E402
+from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S  # noqa: E402
 from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options  # noqa: E402
 
 REPORT_KEYS = (
@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES)
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode k: seed + k)")
+    p.add_argument("--controller-min-phase-s", type=float, default=DEFAULT_MIN_PHASE_S,
+                   help=f"max-pressure / longest-queue: seconds a phase is kept before reconsidering "
+                        f"(default {DEFAULT_MIN_PHASE_S:g})")
     add_sumo_args(p)
     p.add_argument("--run-dir", default="", help="bridge run folder (default runs/baseline-<controller>-<time>)")
     p.add_argument("--direct", action="store_true", help="no ROS: the controller drives the backend in a loop")
@@ -63,7 +66,8 @@ def _row(controller: str, episode: int, seed: int, ret: float, length: int, fall
             "fallbacks": fallbacks, **{k: metrics.get(k, float("nan")) for k in REPORT_KEYS}}
 
 
-def run_direct(env: str, controller: str, episodes: int, seed: int, options: dict[str, Any]) -> list[dict[str, Any]]:
+def run_direct(env: str, controller: str, episodes: int, seed: int, options: dict[str, Any],
+               min_phase_s: float = DEFAULT_MIN_PHASE_S) -> list[dict[str, Any]]:
     """The controller against the backend in a plain loop (no ROS); one row per episode."""
     from cea_ros.core.controllers import build_controller
     from cea_ros.nodes.convert import space_from_spec
@@ -72,7 +76,7 @@ def run_direct(env: str, controller: str, episodes: int, seed: int, options: dic
     backend = make_backend(env, BackendOptions(**options))
     try:
         s = backend.spec
-        agent = build_controller(controller, space_from_spec(s), seed)
+        agent = build_controller(controller, space_from_spec(s), seed, min_phase_s=min_phase_s)
         rows = []
         for k in range(episodes):
             obs = backend.reset(seed + k)
@@ -91,13 +95,13 @@ def run_direct(env: str, controller: str, episodes: int, seed: int, options: dic
 
 
 def run_bridge(env: str, controller: str, episodes: int, seed: int, options: dict[str, Any],
-               run_dir: str) -> list[dict[str, Any]]:
+               run_dir: str, min_phase_s: float = DEFAULT_MIN_PHASE_S) -> list[dict[str, Any]]:
     """The controller as the agent of the ROS stack (bridge, agent, trainer in one process)."""
     from cea_ros.core.controllers import build_controller
     from scripts.run_stack import StackConfig, run_in_process
 
     cfg = StackConfig(env=env, steps=0, episodes=episodes, seed=seed, run_dir=run_dir, backend=options)
-    summary = run_in_process(cfg, lambda space, s: build_controller(controller, space, s), progress=False)
+    summary = run_in_process(cfg, lambda space, s: build_controller(controller, space, s, min_phase_s=min_phase_s), progress=False)
     if summary.get("interrupted"):
         raise KeyboardInterrupt(summary["interrupted"])
     return [
@@ -119,10 +123,12 @@ def main(argv: list[str] | None = None) -> int:
 
         check_backend(args.env, BackendOptions(**options))
         if args.direct:
-            rows = run_direct(args.env, args.controller, args.episodes, args.seed, options)
+            rows = run_direct(args.env, args.controller, args.episodes, args.seed, options,
+                              args.controller_min_phase_s)
         else:
             run_dir = args.run_dir or str(Path("runs") / f"baseline-{args.controller}-{time.strftime('%Y%m%d-%H%M%S')}")
-            rows = run_bridge(args.env, args.controller, args.episodes, args.seed, options, run_dir)
+            rows = run_bridge(args.env, args.controller, args.episodes, args.seed, options, run_dir,
+                              args.controller_min_phase_s)
     except ValueError as exc:
         print(f"run_baselines.py: error: {exc}", file=sys.stderr)
         return 2

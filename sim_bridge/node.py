@@ -130,6 +130,7 @@ class BridgeNode(Node):
         self.timeouts = 0
         self.fallbacks = 0
         self.clipped = 0
+        self.infeasible = 0  # actions the spec's action_mask marked infeasible (the simulator holds)
         self.sim_faults = 0
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.finished = False
@@ -335,6 +336,10 @@ class BridgeNode(Node):
             self._drop(exc.kind, exc.reason)
             return
         self.clipped += int(act.clipped)
+        if self.spec.action_mask and self._last_obs[self.spec.action_mask[int(act.values[0])]] < 0.5:
+            self.infeasible += 1  # taken as sent: the simulator holds the phase, as it always did
+            self.get_logger().warning(f"action {int(act.values[0])} for {self._expected} is infeasible "
+                                      "(the spec's action_mask): the simulator holds", throttle_duration_sec=1.0)
         if self.cfg.mode == "live" and self.cfg.realtime:
             self._pending_live = act  # applied at the decision tick; the newest wins
             return
@@ -398,6 +403,7 @@ class BridgeNode(Node):
             "timeouts": self.timeouts,
             "fallbacks": self.fallbacks,
             "clipped": self.clipped,
+            "infeasible": self.infeasible,
             "sim_faults": self.sim_faults,
             "run_s": round(max(self._t_last - self._t_first, 0.0), 6),
         }

@@ -9,7 +9,8 @@ with ``controller_obs`` on:
 - ``ctl:elapsed``: seconds since the current green was selected (its yellow included);
 - ``ctl:program``: the phase the signal's own program shows now (the bridge's fallback action);
 - ``ctl:queue:<k>``: halting vehicles on the incoming lanes green phase k serves;
-- ``ctl:pressure:<k>``: vehicles on those lanes minus vehicles on the outgoing lanes they feed.
+- ``ctl:pressure:<k>``: the sum over the movements phase k serves of the queue on the incoming lane
+  minus the queue on the outgoing lane.
 
 Every controller except ``program`` asks for a change only when ``min_green`` is 1 and otherwise
 answers with the current phase, so each action it sends is the phase that will actually be shown
@@ -37,10 +38,8 @@ DEFAULT_CYCLE_GREEN_S = 20.0
 """Seconds each phase keeps the signal in the fixed cycle (yellow included): 4 decisions of 5 s."""
 
 DEFAULT_MIN_PHASE_S = 20.0
-"""Seconds (yellow included) max-pressure and longest-queue keep a phase before they reconsider.
-Every change costs a yellow; re-deciding at the 10 s that min green allows cost the measured
-intersection 70-90 s of average trip delay against 44-46 s with 20 s (classic max-pressure
-also decides in fixed slots)."""
+"""Seconds (yellow included) max-pressure and longest-queue keep a phase before they reconsider:
+the best of 10-30 s on the project's intersection (docs/sumo_task.md has the sweep)."""
 
 
 def _index(space: SpaceSpec, label: str, who: str) -> int:
