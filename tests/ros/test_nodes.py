@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import array
+import dataclasses
 
 import numpy as np
 import pytest
@@ -186,6 +187,37 @@ def test_bad_actions_are_dropped_and_counted_and_the_run_goes_on(ros_context) ->
     assert bridge.drops["malformed"] == 4 and bridge.drops["duplicate"] == 1 and bridge.drops["ahead"] == 3
     assert probe.stats["bridge"]["dropped_malformed"] == "4"
     assert [r[7] for r in probe.rewards] == [2.0, 1.0]  # only the valid actions were executed
+
+
+class MaskedFake(FakeBackend):
+    """The fake env whose spec declares components 0..2 as its action mask (1.0 = feasible)."""
+
+    def __init__(self) -> None:
+        super().__init__(episode_steps=5)
+        self._spec = dataclasses.replace(self._spec, action_mask=(0, 1, 2))
+
+
+def test_an_infeasible_action_from_a_peer_is_counted_and_taken(ros_context) -> None:
+    bridge = BridgeNode(MaskedFake(), {"ns": NS, "wait_for_agent_s": 0.0, "resend_after_s": 5.0,
+                                        "fallback_after_s": 30.0}, context=ros_context)
+    probe = Probe(ros_context)
+    ex = make_executor(ros_context, bridge, probe.node)
+    try:
+        assert spin_until(ex, lambda: len(probe.obs) == 1 and probe.act_pub.get_subscription_count() > 0, 10)
+        first = probe.obs[0][4:]
+        bad = next(k for k in range(3) if first[k] < 0.5)  # the fake's start state has negative components
+        probe.send_action([0, 0, bad])
+        assert spin_until(ex, lambda: bridge.total_steps == 1 and len(probe.obs) == 2, 5)
+        assert bridge.infeasible == 1
+        s1 = probe.obs[-1][4:]
+        feasible = [k for k in range(3) if s1[k] >= 0.5]  # s' = 0.5 s + e_a: the taken action is feasible now
+        probe.send_action([0, 1, feasible[0]])
+        assert spin_until(ex, lambda: bridge.total_steps == 2, 5)
+        assert bridge.infeasible == 1
+        bridge.publish_stats()
+        assert spin_until(ex, lambda: probe.stats.get("bridge", {}).get("infeasible") == "1", 5)
+    finally:
+        teardown(ex, bridge, probe.node)
 
 
 def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(ros_context) -> None:
