@@ -395,10 +395,10 @@ class CounterfactualAugmenter:
         self.cf_added_total = 0
         self.nan_rejected = 0
         self.infeasible_dropped = 0
+        """Counterfactual actions not built because the source state marks them infeasible."""
         self._pretrain_rows: np.ndarray | None = None
         """Rows of the pre-training in progress (spread over steps); None when none is."""
         self._pretrain_left = 0
-        """Counterfactual actions not built because the source state marks them infeasible."""
         self.last_sta_loss = 0.0
         self.nn_backend = resolve_backend(config.nn_backend, config.distance)
         self.target_cache = (TargetCache(space.obs_size, config.nn_cache_mb << 20, self.nn_backend)

@@ -80,10 +80,9 @@ VALUE_RANGES: dict[str, tuple[float, float]] = {
     "halting": (-100.0, 0.0),
     "wait": (-300.0, 0.0),
 }
-"""Span of discounted returns (gamma 0.99) per reward, from measured returns (docs/sumo_task.md);
-sets Rainbow's C51 support through ``spec.extra["value_range"]``. diff-waiting-time: max-pressure
--18..30, random -620..600 on the project's intersection (the paper's 0..200 clips every negative
-return)."""
+"""Span of discounted returns (gamma 0.99) per reward; sets Rainbow's C51 support through
+``spec.extra["value_range"]``. diff-waiting-time and halting from measured returns on the project's
+intersection (docs/sumo_task.md); wait is an estimate, not yet measured."""
 
 METRIC_NAMES = (
     "mean_waiting_time",
