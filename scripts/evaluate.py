@@ -76,6 +76,13 @@ def run_episode(backend: Any, act: Callable[[np.ndarray], np.ndarray], seed: int
 
 def load_checkpoint_policy(path: Path, spec: Any) -> Callable[[np.ndarray], np.ndarray]:
     """The greedy policy of a checkpoint file; ValueError if it was trained on another observation."""
+    agent = load_checkpoint_agent(path, spec)
+    return lambda obs: agent.act(obs, explore=False)
+
+
+def load_checkpoint_agent(path: Path, spec: Any) -> Any:
+    """The agent of a checkpoint file, restored whole (buffer and CEA augmenter included);
+    ValueError if it was trained on another observation."""
     from cea_ros.core.checkpoint import unpack_state
     from cea_ros.core.factory import build_agent
     from cea_ros.nodes.convert import space_from_spec
@@ -92,11 +99,11 @@ def load_checkpoint_policy(path: Path, spec: Any) -> Callable[[np.ndarray], np.n
         )
     agent_state = state["agent"]
     overrides = {k: v for k, v in agent_state["config"].items() if k != "per"}
-    if agent_state.get("augmenter") is not None:
-        overrides["cea"] = dict(agent_state["augmenter"]["config"])
+    if agent_state.get("augmenter") is not None:  # the STA comes from the checkpoint, not its file
+        overrides["cea"] = {**agent_state["augmenter"]["config"], "sta_file": ""}
     agent = build_agent(str(state["algo"]), space_from_spec(spec), 0, overrides)
     agent.load_state_dict(agent_state)
-    return lambda obs: agent.act(obs, explore=False)
+    return agent
 
 
 def checkpoints_of(target: Path) -> list[Path]:
@@ -117,6 +124,33 @@ def summarise(name: str, rows: list[dict[str, float]]) -> dict[str, Any]:
         out[k] = float(np.mean([r[k] for r in rows]))
     delays = [r["trip_delay"] for r in rows]
     out["trip_delay_min"], out["trip_delay_max"] = float(min(delays)), float(max(delays))
+    return out
+
+
+def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: Sequence[int]) -> list[dict[str, Any]]:
+    """Greedy evaluation of a run's newest step checkpoint and of the signal's own program on the
+    same ``seeds``: their summaries (see :func:`summarise`), the checkpoint's first.
+    ``options``: the run's BackendOptions overrides."""
+    import torch
+
+    from cea_ros.core.controllers import build_controller
+    from cea_ros.nodes.convert import space_from_spec
+    from sim_bridge.backends import BackendOptions, make_backend
+
+    torch.set_num_threads(1)
+    newest = checkpoints_of(run_dir)[-1]
+    out = []
+    for controller_obs in (False, True):
+        backend = make_backend("sumo", BackendOptions(**{**options, "controller_obs": controller_obs}))
+        try:
+            if controller_obs:
+                program = build_controller("program", space_from_spec(backend.spec), 0)
+                name, act = "program", lambda o: program.act(o, explore=False)
+            else:
+                name, act = f"learned ({newest.name})", load_checkpoint_policy(newest, backend.spec)
+            out.append(summarise(name, [run_episode(backend, act, seed) for seed in seeds]))
+        finally:
+            backend.close()
     return out
 
 

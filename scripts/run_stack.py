@@ -496,6 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"step checkpoints kept (default {StackConfig.keep_last})")
     p.add_argument("--eval-every", type=int, default=0,
                    help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)")
+    p.add_argument("--final-eval", type=int, default=None, metavar="N",
+                   help="sumo: after training, evaluate the newest checkpoint greedily beside the signal's "
+                        "program on N evaluation seeds (default 2 with --env sumo, 0 otherwise)")
     p.add_argument("--live", action="store_true",
                    help="no bridge: an inference-only agent from --checkpoint on existing topics of --ns")
     p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
@@ -532,6 +535,8 @@ def main(argv: list[str] | None = None) -> int:
         print("run_stack.py: error: --live needs --ns (the namespace of the controller's topics)", file=sys.stderr)
         return 2
     try:
+        if args.final_eval is not None and args.final_eval < 0:
+            raise ValueError(f"--final-eval must be >= 0, got {args.final_eval}")
         if args.resume and args.run_dir and args.run_dir != args.resume:
             raise ValueError("--resume DIR continues DIR: leave --run-dir out")
         cfg = StackConfig(
@@ -573,6 +578,30 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"run_stack: node processes failed: {bad}", file=sys.stderr)
         return 1
+    n_eval = args.final_eval if args.final_eval is not None else (2 if cfg.env == "sumo" else 0)
+    if n_eval and not cfg.live_checkpoint and cfg.algo != "random":
+        return _final_evaluation(cfg, n_eval)
+    return 0
+
+
+def _final_evaluation(cfg: StackConfig, n: int) -> int:
+    """Print (and write to RUN_DIR/final_eval.json) the learned controller beside the program."""
+    from scripts.evaluate import EVAL_SEEDS, evaluate_run_beside_program
+
+    if cfg.env != "sumo":
+        print("run_stack: --final-eval evaluates SUMO controllers only; skipped", file=sys.stderr)
+        return 0
+    seeds = [EVAL_SEEDS[0] + i for i in range(n)]
+    print(f"run_stack: greedy evaluation on demand seeds {seeds[0]}..{seeds[-1]} (never trained on):", flush=True)
+    try:
+        rows = evaluate_run_beside_program(Path(cfg.run_dir), cfg.backend, seeds)
+    except (ValueError, RuntimeError) as exc:
+        print(f"run_stack: error: final evaluation failed: {exc}", file=sys.stderr)
+        return 1
+    for r in rows:
+        print(f"  {r['controller']:<32} trip delay {r['trip_delay']:7.1f} s   wait {r['mean_waiting_time']:6.1f} s   "
+              f"arrived {r['arrived_total']:.0f}/{r['departed_total']:.0f}")
+    (Path(cfg.run_dir) / "final_eval.json").write_text(json.dumps({"seeds": seeds, "controllers": rows}, indent=2) + "\n")
     return 0
 
 

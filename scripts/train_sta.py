@@ -2,34 +2,26 @@
 
     python scripts/train_sta.py --env pendulum --steps 20000 --out sta_pendulum.pt
 
-A random policy drives the backend for ``--steps`` transitions; 10% are held out. The STA is
+    python scripts/train_sta.py --env sumo --observation traffic --action-mask --steps 4000 \
+        --condition-on-state --standardize --out sta_sumo.pt
+
+A random policy (feasible actions only where the spec declares a mask) drives the backend for ``--steps`` transitions; 10% are held out. The STA is
 trained for ``--updates`` minibatch steps and evaluated on the held-out part (reconstruction
 error, silhouette of generated state changes grouped by action). The output is ``torch.save`` of
 a plain dict (tensors, numbers, strings; ``torch.load(weights_only=True)`` reads it) that
-``CounterfactualAugmenter.load_sta`` accepts. Prints one JSON line with the quality figures.
+``CounterfactualAugmenter.load_sta`` accepts; an agent loads it with ``--set cea.sta_file=FILE``
+(with the same ``cea.sta`` options). Prints one JSON line with the quality figures.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
-from typing import NoReturn
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error message (exit status 2)."""
-
-    def error(self, message: str) -> NoReturn:
-        print(f"train_sta: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options
 
 
 def _fail(message: str) -> int:
@@ -41,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     """Command line entry point; returns the exit status."""
     from sim_bridge.backends import ENV_NAMES
 
-    p = _Parser(description="Pre-train the CEA state transition autoencoder on random interaction.")
+    p = OneLineParser(prog="train_sta",
+                      description="Pre-train the CEA state transition autoencoder on random interaction.")
     p.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
     p.add_argument("--steps", type=int, required=True, help="random-interaction transitions to collect (>= 20)")
     p.add_argument("--out", required=True, help="output file (torch.save of a plain dict)")
@@ -52,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latent", type=int, default=0, help="STA latent size (0 = observation size)")
     p.add_argument("--condition-on-state", action="store_true", help="condition the STA on the state too")
     p.add_argument("--standardize", action="store_true", help="train on standardised state changes")
+    add_sumo_args(p)
     args = p.parse_args(argv)
     if args.env not in ENV_NAMES:
         return _fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
@@ -74,19 +68,19 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from cea_ros.core.random_agent import RandomAgent
-    from cea_ros.core.spaces import SpaceSpec
+    from cea_ros.nodes.convert import space_from_spec
     from cea_ros.core.sta import StateTransitionAutoencoder, sta_quality
     from sim_bridge.backends import BackendError, BackendOptions, make_backend
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    backend = make_backend(args.env, BackendOptions(episode_steps=args.episode_steps))
-    spec = backend.spec
-    space = SpaceSpec(
-        obs_size=spec.obs_size, action_kind=spec.action_kind, action_n=spec.action_n,
-        action_low=spec.action_low, action_high=spec.action_high,
-        action_determined=spec.action_determined, obs_labels=spec.obs_labels,
-    )
+    try:
+        options = BackendOptions(episode_steps=args.episode_steps,
+                                 **(sumo_backend_options(args) if args.env == "sumo" else {}))
+        backend = make_backend(args.env, options)
+    except (ValueError, BackendError) as exc:
+        return _fail(str(exc))
+    space = space_from_spec(backend.spec)
     agent = RandomAgent(space, seed=args.seed)
     obs_l, act_l, next_l = [], [], []
     episode = 0

@@ -32,7 +32,7 @@ from cea_ros.core.sta import ActionDeterminedMap, StateTransitionAutoencoder
 
 DIAGNOSTIC_KEYS = (
     "aug_ms", "n_cf_added", "n_sources", "n_queries", "sta_loss", "sta_pretrained",
-    "nan_rejected", "cf_fraction",
+    "nan_rejected", "cf_fraction", "infeasible_dropped", "self_match_kept", "self_match_excluded",
 )
 """Keys of the dict returned by :meth:`CounterfactualAugmenter.on_env_step` (always all of them)."""
 STA_CHUNK = 4096
@@ -349,6 +349,29 @@ def _nearest_amx(queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor |
     return Matches(sel, target[sel], dist[sel])
 
 
+def self_matches(buffer: ReplayBuffer, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Which pairs are trivial: the target is the source's own row, or its next state equals the
+    source state (the source's predecessor, or a state that did not change). ``targets`` < 0: no."""
+    ok = targets >= 0
+    t = np.where(ok, targets, 0)
+    same = (buffer.next_obs[t] == buffer.obs[sources]).all(1)
+    return ok & ((t == sources) | same)
+
+
+def _row_keys(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    return a.view(np.dtype((np.void, a.dtype.itemsize * a.shape[1]))).reshape(-1)
+
+
+def trivial_targets(buffer: ReplayBuffer, sources: np.ndarray) -> np.ndarray:
+    """``(size,)`` bool: the rows a round on ``sources`` may not match with ``exclude_self_match``:
+    the sources themselves and every row whose next state equals a source state."""
+    n = len(buffer)
+    out = np.isin(_row_keys(buffer.next_obs[:n]), _row_keys(buffer.obs[sources]))
+    out[sources] = True
+    return out
+
+
 def _finite_rows(*arrays: np.ndarray) -> np.ndarray:
     ok = np.ones(len(arrays[0]), dtype=bool)
     for a in arrays:
@@ -364,7 +387,7 @@ class CounterfactualAugmenter:
     transitions (unless a pre-trained STA was loaded with :meth:`load_sta`; at most
     ``pretrain_updates_per_step`` gradient steps per call, so acting is never held up long), fine-tunes it online
     when configured, and runs an augmentation round (:meth:`augment`) every ``interval_steps``
-    steps until the buffer is full.
+    steps until the buffer is full (or on, with ``augment_when_full``).
     """
 
     def __init__(self, space: SpaceSpec, buffer: ReplayBuffer, sta: StateTransitionAutoencoder,
@@ -396,6 +419,12 @@ class CounterfactualAugmenter:
         self.nan_rejected = 0
         self.infeasible_dropped = 0
         """Counterfactual actions not built because the source state marks them infeasible."""
+        self.self_match_kept = 0
+        """Kept pairs matched to their source's next state or to the source state itself."""
+        self.reward_model_r2 = math.nan
+        """R² of the last ``cf_reward="linear"`` fit on its rows."""
+        self.self_match_excluded = 0
+        """Real rows not matched in a round because ``exclude_self_match`` made them trivial there."""
         self._pretrain_rows: np.ndarray | None = None
         """Rows of the pre-training in progress (spread over steps); None when none is."""
         self._pretrain_left = 0
@@ -427,10 +456,14 @@ class CounterfactualAugmenter:
                 out["sta_pretrained"] = float(self.sta_ready)
         elif self.sta_ready and self.config.finetune_every and self.steps % self.config.finetune_every == 0:
             out["sta_loss"] = self.finetune()
-        if self.sta_ready and self.steps % self.config.interval_steps == 0 and not self.buffer.full:
+        if (self.sta_ready and self.steps % self.config.interval_steps == 0
+                and (self.config.augment_when_full or not self.buffer.full)):
             out.update(self.augment())
         out["sta_loss"] = out["sta_loss"] or self.last_sta_loss
         out["nan_rejected"] = float(self.nan_rejected)
+        out["infeasible_dropped"] = float(self.infeasible_dropped)
+        out["self_match_kept"] = float(self.self_match_kept)
+        out["self_match_excluded"] = float(self.self_match_excluded)
         out["cf_fraction"] = self.buffer.n_cf / max(1, len(self.buffer))
         return out
 
@@ -520,12 +553,41 @@ class CounterfactualAugmenter:
         rows = torch.arange(k).repeat_interleave(c.n_new_actions)
         return rows, new.reshape(k * c.n_new_actions, self.space.action_size)
 
-    def _budget(self, n_queries: int) -> int:
-        """How many pairs this round may keep: the ratio, the free slots, the counterfactual cap."""
+    def predict_next(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``ŝ' = s + d̂`` for ``(Q, O)`` states and ``(Q, action_size)`` actions: an STA sample,
+        then the action-determined components set by rule when configured."""
+        nxt = torch.empty_like(obs)
+        for i in range(0, len(obs), STA_CHUNK):  # chunks keep the MLP's activations in cache
+            nxt[i: i + STA_CHUNK] = obs[i: i + STA_CHUNK] + self.sta.sample(
+                obs[i: i + STA_CHUNK], actions[i: i + STA_CHUNK], self.generator)
+        if self.ad_map is not None:
+            self.ad_map.apply(nxt, actions)
+        return nxt
+
+    def reward_model(self, max_rows: int = 8192) -> np.ndarray | None:
+        """Least-squares ``reward ~ [s', 1]`` over (at most ``max_rows``, drawn at random, of) the
+        buffer's real, finite rows: ``(obs_size + 1,)`` coefficients, or None with too few rows.
+        Also sets :attr:`reward_model_r2` (on those rows)."""
+        idx = self._real_finite()
+        if len(idx) <= self.space.obs_size:
+            return None
+        if len(idx) > max_rows:
+            idx = idx[torch.randperm(len(idx), generator=self.generator)[:max_rows].numpy()]
+        b = self.buffer
+        x = np.hstack([b.next_obs[idx].astype(np.float64), np.ones((len(idx), 1))])
+        y = b.reward[idx].astype(np.float64)
+        coef = np.linalg.lstsq(x, y, rcond=None)[0]
+        var = float(np.var(y))
+        self.reward_model_r2 = 1.0 - float(np.mean((y - x @ coef) ** 2)) / var if var > 0 else 1.0
+        return coef
+
+    def _budget(self, n_queries: int, n_sources: int) -> int:
+        """How many pairs this round may keep: the ratio, the free slots (with ``augment_when_full``:
+        the slots that are not the round's sources), the counterfactual cap."""
         b, c = self.buffer, self.config
         ratio = c.threshold_ratio * ((1.0 - b.n_real / b.capacity) if c.anneal else 1.0)
         k = int(math.floor(ratio * n_queries + 1e-9))
-        k = min(k, b.capacity - len(b))
+        k = min(k, b.capacity - n_sources) if c.augment_when_full else min(k, b.capacity - len(b))
         if c.max_cf_fraction < 1.0:
             allowed = (c.max_cf_fraction * len(b) - b.n_cf) / (1.0 - c.max_cf_fraction)
             k = min(k, int(math.floor(allowed + 1e-9)))
@@ -538,7 +600,7 @@ class CounterfactualAugmenter:
         t0 = time.perf_counter()
         b, c = self.buffer, self.config
         res = {"aug_ms": 0.0, "n_cf_added": 0.0, "n_sources": 0.0, "n_queries": 0.0}
-        if b.full:
+        if b.full and not c.augment_when_full:
             return res
         if sources is None:
             src = b.unused_real_indices()
@@ -554,18 +616,13 @@ class CounterfactualAugmenter:
             pick = torch.randperm(len(src), generator=self.generator)[:limit].numpy()
             src = np.sort(src[pick])
         per_row = (self.space.action_n - 1) if self.space.discrete else c.n_new_actions
-        keep = self._budget(len(src) * per_row)
+        keep = self._budget(len(src) * per_row, len(src))
         if len(src) == 0 or keep == 0:
             return res  # sources stay unused for a later round
         obs = torch.from_numpy(b.obs[src])
         rows, cf_act = self.counterfactual_actions(torch.from_numpy(b.action[src]))
         q_obs = obs[rows]
-        cf_next = torch.empty_like(q_obs)
-        for i in range(0, len(rows), STA_CHUNK):  # chunks keep the MLP's activations in cache
-            cf_next[i: i + STA_CHUNK] = q_obs[i: i + STA_CHUNK] + self.sta.sample(
-                q_obs[i: i + STA_CHUNK], cf_act[i: i + STA_CHUNK], self.generator)
-        if self.ad_map is not None:
-            self.ad_map.apply(cf_next, cf_act)
+        cf_next = self.predict_next(q_obs, cf_act)
         finite = np.isfinite(cf_next.numpy()).all(1)  # numpy: ~10x faster than torch here
         if self.space.discrete and self.space.action_mask:  # an action the state refuses never ran
             feasible = self.space.feasible(b.obs[src])[rows.numpy(), cf_act[:, 0].long().numpy()]
@@ -576,13 +633,27 @@ class CounterfactualAugmenter:
         queries = cf_next[qrows]
         if self.target_cache is not None and len(queries):
             self.target_cache.update(b, queries.mean(0))
-        m = nearest_real(queries, b.next_obs[:n], ~b.is_cf[:n], c.distance, keep, c.nn_block_elems,
-                         prepared=self.target_cache, backend=self.nn_backend)
+        if c.exclude_self_match:  # one search without the round's trivial targets (not cached)
+            valid = ~b.is_cf[:n] & ~trivial_targets(b, src)
+            self.self_match_excluded += int((~b.is_cf[:n]).sum() - valid.sum())
+            m = nearest_real(queries, b.next_obs[:n], valid, c.distance, keep, c.nn_block_elems,
+                             backend=self.nn_backend)
+        else:
+            m = nearest_real(queries, b.next_obs[:n], ~b.is_cf[:n], c.distance, keep, c.nn_block_elems,
+                             prepared=self.target_cache, backend=self.nn_backend)
+        q_src = src[rows.numpy()[qrows.numpy()[m.query.numpy()]]]
+        self.self_match_kept += int(self_matches(b, q_src, m.target.numpy()).sum())
         kept = qrows[m.query].numpy()
         tgt = m.target.numpy()
         b.used_for_aug[src] = True
         if len(kept):
-            b.add_batch(q_obs.numpy()[kept], cf_act.numpy()[kept], b.reward[tgt].copy(),
+            reward = b.reward[tgt].copy()
+            if c.cf_reward == "linear":
+                coef = self.reward_model()
+                if coef is not None:
+                    nxt = cf_next.numpy()[kept].astype(np.float64)
+                    reward = (nxt @ coef[:-1] + coef[-1]).astype(np.float32)
+            b.add_batch(q_obs.numpy()[kept], cf_act.numpy()[kept], reward,
                         cf_next.numpy()[kept], b.done[tgt].copy(), is_cf=True)
         self.rounds += 1
         self.cf_added_total += len(kept)
@@ -605,6 +676,8 @@ class CounterfactualAugmenter:
             "cf_added_total": self.cf_added_total,
             "nan_rejected": self.nan_rejected,
             "infeasible_dropped": self.infeasible_dropped,
+            "self_match_kept": self.self_match_kept,
+            "self_match_excluded": self.self_match_excluded,
             "pretrain_rows": None if self._pretrain_rows is None else torch.from_numpy(self._pretrain_rows.copy()),
             "pretrain_left": self._pretrain_left,
             "last_sta_loss": self.last_sta_loss,
@@ -623,6 +696,8 @@ class CounterfactualAugmenter:
         self.cf_added_total = int(state["cf_added_total"])
         self.nan_rejected = int(state["nan_rejected"])
         self.infeasible_dropped = int(state.get("infeasible_dropped", 0))
+        self.self_match_kept = int(state.get("self_match_kept", 0))
+        self.self_match_excluded = int(state.get("self_match_excluded", 0))
         rows = state.get("pretrain_rows")
         self._pretrain_rows = None if rows is None else np.asarray(rows, dtype=np.int64)
         self._pretrain_left = int(state.get("pretrain_left", 0))
@@ -642,4 +717,22 @@ def build_augmenter(space: SpaceSpec, buffer: ReplayBuffer, seed: int,
     config = cea_config_from_overrides(overrides)
     gen = torch.Generator().manual_seed(int(seed))
     sta = StateTransitionAutoencoder(space, config.sta, gen)
-    return CounterfactualAugmenter(space, buffer, sta, config, gen)
+    augmenter = CounterfactualAugmenter(space, buffer, sta, config, gen)
+    if config.sta_file:
+        augmenter.load_sta(read_sta_file(config.sta_file))
+    return augmenter
+
+
+def read_sta_file(path: str) -> dict[str, Any]:
+    """The payload of a pre-trained STA file (``torch.load(weights_only=True)``); ValueError naming
+    the file and the fix when it is missing or is not one."""
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise ValueError(f"sta_file {path!r} does not exist; write one with scripts/train_sta.py") from None
+    except Exception as exc:  # a truncated file, another format, a pickle that needs code
+        raise ValueError(f"sta_file {path!r} is not a readable STA file ({type(exc).__name__}: {exc}); "
+                         "write one with scripts/train_sta.py") from None
+    if not isinstance(payload, dict) or "weights" not in payload:
+        raise ValueError(f"sta_file {path!r} holds no STA weights; write one with scripts/train_sta.py")
+    return payload

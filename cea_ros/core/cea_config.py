@@ -15,6 +15,8 @@ from typing import Any
 DISTANCES = ("l2", "l1")
 ESTIMATORS = ("auto", "grid", "mc")
 INITS = ("uniform", "stratified")
+CF_REWARDS = ("ctp", "linear")
+"""Valid ``CEAConfig.cf_reward`` values."""
 NN_BACKENDS = ("auto", "torch", "amx")
 """Nearest-neighbour search backends (CEAConfig.nn_backend)."""
 
@@ -118,10 +120,29 @@ class CEAConfig:
     """Online fine-tuning of the STA: environment steps between fine-tuning bursts; 0 = off."""
     finetune_updates: int = 1
     """Gradient steps per fine-tuning burst."""
+    sta_file: str = ""
+    """A pre-trained STA (the file ``scripts/train_sta.py`` writes, e.g. on random-policy data as
+    the paper does): loaded when the augmenter is built, instead of pre-training on the first
+    transitions; "" = pre-train online. Its options must match ``sta``."""
+    augment_when_full: bool = False
+    """Go on augmenting once the buffer is full, each round's rows replacing the oldest ones (the
+    schedule, cap and annealing still apply); off = stop when full (the paper's code)."""
+    exclude_self_match: bool = False
+    """Never pair a counterfactual with a trivial target: a round's own sources and the rows whose
+    next state equals a source state (a source's predecessor) are not matched in that round (such
+    a match copies a factual reward). Off = the paper's matching; either way ``self_match_kept``
+    counts the kept pairs matched to their own source or to a next state equal to it."""
+    cf_reward: str = "ctp"
+    """Reward of a kept counterfactual row: ``ctp`` copies the matched real transition's (the
+    paper); ``linear`` computes it from ``ŝ'`` with a least-squares fit of reward on next state over
+    the buffer's real rows, refitted each round (for rewards that are a function of the next
+    state; ``scripts/cf_fidelity.py`` measures both)."""
     sta: STAConfig = field(default_factory=STAConfig)
     """The state transition autoencoder."""
 
     def __post_init__(self) -> None:
+        if self.cf_reward not in CF_REWARDS:
+            raise ValueError(f"cf_reward must be one of {CF_REWARDS}, got {self.cf_reward!r}")
         if not (math.isfinite(self.threshold_ratio) and 0.0 < self.threshold_ratio <= 1.0):
             raise ValueError(
                 f"threshold_ratio must be in (0, 1] (paper: 0.1), got {self.threshold_ratio}"

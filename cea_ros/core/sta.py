@@ -203,6 +203,7 @@ class StateTransitionAutoencoder(nn.Module):
             "latent": self.latent,
             "hidden": self.config.hidden,
             "condition_on_state": self.config.condition_on_state,
+            "standardize": self.config.standardize,
             "weights": {k: v.detach().clone() for k, v in self.state_dict().items()},
             **(extra or {}),
         }
@@ -217,8 +218,10 @@ class StateTransitionAutoencoder(nn.Module):
                 "obs_size": self.obs_size, "action_kind": self.space.action_kind,
                 "action_features": self.action_features, "latent": self.latent,
                 "hidden": self.config.hidden, "condition_on_state": self.config.condition_on_state,
+                "standardize": self.config.standardize,
             }
-            diff = {k: (payload.get(k), v) for k, v in mine.items() if payload.get(k) != v}
+            diff = {k: (payload.get(k), v) for k, v in mine.items()
+                    if payload.get(k) != v and (k in payload or k != "standardize")}  # older files lack it
             if diff:
                 raise ValueError(
                     "pre-trained STA does not fit this space/config (saved, here): "

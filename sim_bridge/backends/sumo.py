@@ -49,6 +49,7 @@ totals are in :data:`EPISODE_METRICS` (the episode value is the last step's).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -414,6 +415,7 @@ class _EpisodeSession:
             "--tripinfo-output.write-unfinished", "true",
             "--tripinfo-output.write-undeparted", "true",
             "--no-step-log", "true",
+            "--save-state.rng", "true",  # what-if probes (outcomes) restore the random state too
         ]
         self.env = _CountingEnv(
             net_file=cfg.net,
@@ -436,6 +438,8 @@ class _EpisodeSession:
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
         self.closed = False
         self._truncated = False
+        self.probed = False
+        """:meth:`outcomes` ran: SUMO's tripinfo then also holds trips of the probes."""
 
     def _count_second(self) -> None:
         sim = self.env.sumo.simulation
@@ -573,12 +577,47 @@ class _EpisodeSession:
         metrics = self._metrics()
         if self._truncated:
             self.close()  # SUMO writes the tripinfo of unfinished/undeparted vehicles at close
-            metrics["trip_delay"], _ = trip_delay(self.tripinfo)
+            metrics["trip_delay"] = math.nan if self.probed else trip_delay(self.tripinfo)[0]
             try:
                 os.unlink(self.tripinfo)
             except OSError:
                 pass
         return {"metrics": metrics}
+
+    def outcomes(self, actions: list[int]) -> list[dict[str, Any]]:
+        """What each action would give from now: the reply of :meth:`step` for each, every one
+        simulated after loading the same saved state (SUMO's, its random state, and sumo-rl's);
+        the episode then goes on from that state loaded once more. SUMO's state files do not hold
+        everything (e.g. lane-change internals), so two runs from one state differ a little:
+        ``scripts/cf_fidelity.py`` measures that floor."""
+        sumo, env, ts = self.env.sumo, self.env, self.ts
+        path = os.path.abspath(f"probe-{os.getpid()}.xml")
+        sumo.simulation.saveState(path)
+        ts_fields = ("green_phase", "is_yellow", "time_since_last_phase_change", "next_action_time",
+                     "last_measure", "last_reward")
+        ts_state = {k: copy.deepcopy(getattr(ts, k)) for k in ts_fields}
+        env_state = (copy.deepcopy(env.vehicles), len(env.metrics), dict(env.observations), dict(env.rewards))
+        counters = (self.departed, self.arrived, self.departed_total, self.arrived_total, self._truncated)
+
+        def restore() -> None:
+            sumo.simulation.loadState(path)
+            for k, v in ts_state.items():
+                setattr(ts, k, copy.deepcopy(v))
+            env.vehicles = copy.deepcopy(env_state[0])
+            del env.metrics[env_state[1]:]
+            env.observations, env.rewards = dict(env_state[2]), dict(env_state[3])
+            (self.departed, self.arrived, self.departed_total, self.arrived_total, self._truncated) = counters
+
+        out = []
+        try:
+            for a in actions:
+                restore()
+                out.append(self.step(int(a)))
+            restore()
+        finally:
+            os.unlink(path)
+        self.probed = True
+        return out
 
     def close(self) -> None:
         if not self.closed:
@@ -609,6 +648,8 @@ def _worker_main(conn: Connection, payload: dict[str, Any]) -> None:
                 elif request[0] == "step":  # two replies: the observation first, then the metrics
                     conn.send(("ok", session.step(request[1])))
                     reply = session.step_metrics()
+                elif request[0] == "outcomes":
+                    reply = {"outcomes": session.outcomes(list(request[1]))}
                 else:
                     raise ValueError(f"unknown request {request[0]!r}")
             except BaseException as exc:
@@ -1128,6 +1169,31 @@ class SumoBackend:
         if self._current is not None:
             self._current.stop()
             self._current = None
+
+    def outcomes(self, actions: np.ndarray) -> list[StepResult]:
+        """Ground truth for counterfactuals: the result each action would have from the current
+        state, every one simulated from a saved SUMO state (``simulation.saveState`` / ``loadState``,
+        random state included); the episode is left as it was. Between steps only. The episode's
+        trip delay is then NaN (the probes' trips are in SUMO's tripinfo too)."""
+        if self._current is None or self._done or self._result_due or self._metrics_due:
+            raise BackendError("outcomes() needs a running episode between two steps")
+        acts = [int(a) for a in np.asarray(actions).reshape(-1)]
+        if any(not 0 <= a < self._spec.action_n for a in acts):
+            raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
+        try:
+            reply = self._current.request(("outcomes", acts), self.config.timeout_s * max(1, len(acts)),
+                                          f"probing at t={self._time:.0f} s")
+        except BackendError:
+            self._lose_worker()
+            raise
+        n = self._spec.action_n
+        results = []
+        for r in reply["outcomes"]:
+            obs = np.asarray(r["obs"], dtype=np.float64)
+            results.append(StepResult(observation=obs, reward=float(r["reward"]), terminated=False,
+                                      truncated=bool(r["truncated"]),
+                                      executed_action=np.array([float(np.argmax(obs[:n]))])))
+        return results
 
     def fallback_action(self) -> np.ndarray:
         """The phase the signal's own program shows now (see the module docstring)."""

@@ -55,18 +55,31 @@ def scenario() -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small rdqn-cea checkpoint trained through the stack on the default sumo scenario."""
+    """A small rdqn-cea checkpoint trained through the stack on the default sumo scenario (150 s
+    episodes), then evaluated beside the program on one evaluation seed (``--final-eval 1``)."""
     run_dir = tmp_path_factory.mktemp("live") / "train"
     r = subprocess.run([sys.executable, str(STACK), "--env", "sumo", "--algo", "rdqn-cea", "--steps", "60",
+                        "--seconds", "150", "--final-eval", "1",
                         "--run-dir", str(run_dir), "--no-progress", "--set", "warmup=16"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-3000:]
+    assert "greedy evaluation on demand seeds 10000..10000" in r.stdout, r.stdout[-2000:]
     best = run_dir / "checkpoints" / "best.ckpt"
     if best.exists():
         return best
     steps = sorted((run_dir / "checkpoints").glob("step-*.ckpt"))  # no finished episode: no "best" yet
     assert steps, f"no checkpoint in {run_dir}"
     return steps[-1]
+
+
+def test_training_ends_with_a_greedy_evaluation_beside_the_program(checkpoint: Path) -> None:
+    report = json.loads((checkpoint.parents[1] / "final_eval.json").read_text())
+    assert report["seeds"] == [10000]
+    names = [c["controller"] for c in report["controllers"]]
+    assert names[0].startswith("learned (step-") and names[1] == "program"
+    for c in report["controllers"]:
+        assert c["episodes"] == 1 and c["trip_delay"] > 0 and c["departed_total"] > 0
+        assert 0 < c["arrived_total"] <= c["departed_total"]
 
 
 def start_sim(scenario: dict[str, Any], ns: str, decisions: int, log: Path, *extra: str) -> subprocess.Popen[str]:

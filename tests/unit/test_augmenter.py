@@ -535,3 +535,96 @@ def test_buffer_must_fit_the_space() -> None:
         build_augmenter(GRID, ReplayBuffer(10, 2, 3), 0)
     with pytest.raises(ValueError, match="obs_size"):
         build_augmenter(GRID, ReplayBuffer(10, 5, 1), 0)
+
+
+# --- self-matches, augmenting a full buffer, a pre-trained STA file ---------------------------
+def _no_change(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    return torch.zeros_like(obs)
+
+
+def test_a_model_that_predicts_no_change_matches_its_own_source_unless_excluded() -> None:
+    # ŝ' = s: the closest real next state is s itself (a next state equal to the source state)
+    src = np.arange(0, 75, 5)
+    buf = chest_buffer()
+    aug = augmenter(buf, OracleSTA(GRID, _no_change), threshold_ratio=0.2)
+    out = aug.augment(sources=src)
+    assert out["n_cf_added"] == math.floor(0.2 * len(src) * 3) == 9
+    assert aug.self_match_kept == 9 and aug.self_match_excluded == 0
+
+    buf2 = chest_buffer()
+    n = len(buf2)
+    aug2 = augmenter(buf2, OracleSTA(GRID, _no_change), threshold_ratio=0.2, exclude_self_match=True)
+    assert aug2.augment(sources=src)["n_cf_added"] == 9  # the next closest pairs fill the budget
+    assert aug2.self_match_kept == 0 and aug2.self_match_excluded > len(src)
+    # the kept distances are the smallest over targets that are not trivial for the round (brute force)
+    obs, nxt = torch.from_numpy(buf2.obs[:n]), torch.from_numpy(buf2.next_obs[:n])
+    trivial = (nxt[:, None, :] == obs[src][None, :, :]).all(-1).any(1)
+    trivial[src] = True
+    best = torch.cdist(obs[src], nxt[~trivial]).min(1).values.repeat_interleave(3)
+    cf = np.flatnonzero(buf2.is_cf[: len(buf2)])
+    kept = torch.cdist(torch.from_numpy(buf2.next_obs[cf]), nxt[~trivial]).min(1).values
+    assert torch.allclose(kept.sort().values, best.sort().values[: len(cf)])
+    assert float(kept.min()) >= 1.0  # distance 0 only to s itself
+
+
+def test_augment_when_full_replaces_the_oldest_rows_and_spares_the_sources() -> None:
+    buf = chest_buffer(capacity=90)  # 75 real rows, room for 15
+    aug = augmenter(buf, OracleSTA(GRID, grid_moves), threshold_ratio=0.5, augment_when_full=True)
+    assert aug.augment()["n_cf_added"] == 15 and buf.full
+    for i in range(10):  # ten new real rows overwrite slots 0..9
+        s = np.array([1.0 + i % 5, 1.0], np.float32)
+        buf.add(s, np.array([0.0], np.float32), 0.0, s + MOVES[0].numpy(), False)
+    out = aug.augment()
+    assert out["n_sources"] == 10 and out["n_cf_added"] == 15 and buf.full
+    assert not buf.is_cf[:10].any() and buf.is_cf[10:25].all()  # the sources stay; the oldest go
+    plain = augmenter(chest_buffer(capacity=90), OracleSTA(GRID, grid_moves), threshold_ratio=0.5)
+    plain.augment()
+    assert plain.augment()["n_cf_added"] == 0  # the default stops when full
+
+
+def test_a_pretrained_sta_file_is_loaded_and_bad_files_are_named(tmp_path: Path) -> None:
+    sta_opts = {"hidden": 16, "condition_on_state": True, "standardize": True}
+    trained = build_augmenter(GRID, chest_buffer(), seed=1,
+                              overrides={"pretrain_transitions": 1, "pretrain_updates": 50, "sta": sta_opts})
+    trained.pretrain_from_buffer()
+    path = tmp_path / "sta.pt"
+    torch.save(trained.sta.to_payload(extra={"env": "grid"}), path)
+    aug = build_augmenter(GRID, chest_buffer(), seed=2, overrides={"sta_file": str(path), "sta": sta_opts})
+    assert aug.sta_ready
+    for k, v in trained.sta.state_dict().items():
+        assert torch.equal(aug.sta.state_dict()[k], v), k
+    assert aug.augment()["n_cf_added"] > 0  # no pre-training first
+    with pytest.raises(ValueError, match="does not fit"):
+        build_augmenter(GRID, chest_buffer(), seed=2, overrides={"sta_file": str(path), "sta": {**sta_opts, "standardize": False}})
+    with pytest.raises(ValueError, match="does not exist.*train_sta.py"):
+        build_augmenter(GRID, chest_buffer(), seed=2, overrides={"sta_file": str(tmp_path / "none.pt")})
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a readable STA file"):
+        build_augmenter(GRID, chest_buffer(), seed=2, overrides={"sta_file": str(tmp_path / "junk.pt")})
+
+
+def test_linear_cf_reward_computes_the_reward_of_the_predicted_next_state() -> None:
+    # a reward that is linear in the next state: the fitted model gives each row its own true reward,
+    # where CTP copies the reward of the matched neighbour
+    def lin(next_obs: np.ndarray) -> np.ndarray:
+        return (0.5 * next_obs[:, 0] - 2.0 * next_obs[:, 1] + 1.0).astype(np.float32)
+
+    def fill(buf: ReplayBuffer) -> ReplayBuffer:
+        rng = np.random.default_rng(0)
+        s = rng.uniform(0, 5, (60, 2)).astype(np.float32)
+        a = rng.integers(0, 4, 60)
+        s2 = s + MOVES.numpy()[a]
+        buf.add_batch(s, a[:, None].astype(np.float32), lin(s2), s2, np.zeros(60, np.float32))
+        return buf
+
+    aug = augmenter(fill(ReplayBuffer(400, 2, 1)), OracleSTA(GRID, grid_moves), threshold_ratio=0.5, cf_reward="linear")
+    aug.augment()
+    cf = np.flatnonzero(aug.buffer.is_cf[: len(aug.buffer)])
+    assert len(cf) == 90 and aug.reward_model_r2 > 0.999
+    assert np.allclose(aug.buffer.reward[cf], lin(aug.buffer.next_obs[cf]), atol=1e-4)
+    ctp = augmenter(fill(ReplayBuffer(400, 2, 1)), OracleSTA(GRID, grid_moves), threshold_ratio=0.5)
+    ctp.augment()
+    cf = np.flatnonzero(ctp.buffer.is_cf[: len(ctp.buffer)])
+    assert not np.allclose(ctp.buffer.reward[cf], lin(ctp.buffer.next_obs[cf]), atol=1e-2)
+    with pytest.raises(ValueError, match="cf_reward must be one of"):
+        cea_config_from_overrides({"cf_reward": "oracle"})

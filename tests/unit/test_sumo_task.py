@@ -109,3 +109,30 @@ def test_bad_task_options_name_the_valid_values(scenario_dir: str) -> None:
         scenario_config(scenario_dir=scenario_dir, demand_scale=0.0)
     with pytest.raises(ValueError, match="project's intersection only"):
         scenario_config(net=cfg.net, route=cfg.route, demand_scale=2.0)
+
+
+def test_outcomes_simulate_each_action_from_a_saved_state(task: SumoBackend) -> None:
+    from sim_bridge.backends import BackendError
+
+    obs = task.reset(3)
+    for t in range(20):  # 100 s, past the minimum phase: every phase may be asked for
+        obs = task.step(np.array([0.0 if t < 12 else 1.0])).observation
+    assert task.spec.action_n == 4 and obs[list(task.spec.action_mask)].all()
+    probe = task.outcomes(np.array([0, 1, 2, 3, 0]))
+    shown = [int(r.executed_action[0]) for r in probe]
+    assert shown == [0, 1, 2, 3, 0]  # each probe ran its own action from the same state
+    n = task.spec.action_n
+    lanes = slice(n + 2, n + 2 + 48)
+    across = np.abs(probe[0].observation[lanes] - probe[2].observation[lanes]).sum()
+    again = np.abs(probe[0].observation[lanes] - probe[4].observation[lanes]).sum()
+    assert across > 0 and again <= across  # the same action twice: at most SUMO's small state-file error
+    assert all(np.isfinite(r.reward) for r in probe)
+    with pytest.raises(ValueError, match="must lie in"):
+        task.outcomes(np.array([4]))
+    live = task.step(np.array([2.0]))  # the episode goes on from that state
+    assert int(live.executed_action[0]) == 2
+    while not live.truncated:
+        live = task.step(np.array([2.0]))
+    assert np.isnan(live.metrics["trip_delay"])  # the probes' trips are in SUMO's tripinfo too
+    with pytest.raises(BackendError, match="running episode"):
+        task.outcomes(np.array([0]))
