@@ -7,13 +7,13 @@
 A CEA checkpoint (agent, replay buffer and augmenter) drives the SUMO backend greedily on demand
 seeds used neither for training nor for evaluation. Its real transitions go on into its buffer, as
 in training. At every ``--every``-th decision where a change is allowed, each action is simulated
-from a saved SUMO state (``SumoBackend.outcomes``), which gives the true next state and reward of
-every counterfactual action. Beside them: the STA's ``ŝ'`` (as an augmentation round builds it),
+in a forked copy of the SUMO worker (``SumoBackend.outcomes``), which gives the true next state
+and reward of every counterfactual action. Beside them: the STA's ``ŝ'`` (as an augmentation round builds it),
 CTP's reward (copied from the nearest real next state in the buffer, with and without the
 exclusion of trivial matches), and a reward computed from ``ŝ'`` by a linear model fitted on the
 buffer. Baselines: copy the state (``ŝ' = s``), copy the factual next state and reward (what a
-match to the source's own row gives), and the floor: the taken action simulated twice from one
-saved state (SUMO's state files are not exact). "Kept" = the ``threshold_ratio`` closest pairs, as
+match to the source's own row gives). Check: the probe of the taken action against the real step
+(``replay_max_abs_*``, 0 when the probes are exact). "Kept" = the ``threshold_ratio`` closest pairs, as
 an augmentation round keeps them. docs/cf_fidelity.md reads the figures.
 """
 
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         coef, r2 = linear_reward_model(buf.next_obs[real], buf.reward[real])
         rec: dict[str, list[Any]] = {k: [] for k in (
             "s", "s_fact", "r_fact", "s_true", "r_true", "s_hat", "r_ctp", "d_ctp", "self_ctp",
-            "r_ctp_x", "d_ctp_x", "r_model", "floor_s", "floor_r", "floor_true_r")}
+            "r_ctp_x", "d_ctp_x", "r_model", "floor_s", "floor_r")}
         seed, episodes = args.seed, 0
         while len(rec["floor_r"]) < args.samples and episodes < 20:
             obs, done, k = backend.reset(seed + episodes), False, 0
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                 cf = [b for b in range(n_act) if b != a and feasible[b]]
                 probe = bool(cf) and k % args.every == 0
                 k += bool(cf)
-                truth = backend.outcomes(np.array(list(range(n_act)) + [a])) if probe else []
+                truth = backend.outcomes(np.arange(n_act)) if probe else []
                 r = backend.step(np.array([a]))
                 done = r.terminated or r.truncated
                 executed = float(np.asarray(r.executed_action).reshape(-1)[0])
@@ -143,9 +143,8 @@ def main(argv: list[str] | None = None) -> int:
                     rec["r_ctp_x"] += list(buf.reward[tx])
                     rec["d_ctp_x"] += list(mx.dist.numpy())
                     rec["r_model"] += list(np.hstack([s_hat.numpy(), np.ones((len(cf), 1))]) @ coef)
-                    rec["floor_s"].append(float(np.abs(truth[a].observation - truth[n_act].observation)[~rule].mean()))
-                    rec["floor_r"].append(truth[n_act].reward - truth[a].reward)
-                    rec["floor_true_r"].append(truth[a].reward)
+                    rec["floor_s"].append(float(np.abs(truth[a].observation - r.observation).max()))
+                    rec["floor_r"].append(truth[a].reward - r.reward)
                 obs = r.observation
     finally:
         backend.close()
@@ -171,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                                "sta_kept": rmse(sh[kept][:, tr], st[kept][:, tr]),
                                "copy_state_kept": rmse(s[kept][:, tr], st[kept][:, tr])},
         "state_rmse_rule": {"sta": rmse(sh[:, rule], st[:, rule]), "copy_state": rmse(s[:, rule], st[:, rule])},
-        "floor_mean_abs_traffic": float(np.mean(a_["floor_s"])),
+        "replay_max_abs_obs": float(np.max(a_["floor_s"])),
+        "replay_max_abs_reward": float(np.max(np.abs(a_["floor_r"]))),
         "reward_within_tol": {
             "ctp_kept": share(a_["r_ctp"][kept] - a_["r_true"][kept], a_["r_true"][kept]),
             "ctp_all": share(a_["r_ctp"] - a_["r_true"], a_["r_true"]),
@@ -180,7 +180,6 @@ def main(argv: list[str] | None = None) -> int:
             "model_from_s_hat_all": share(a_["r_model"] - a_["r_true"], a_["r_true"]),
             "model_from_s_hat_kept": share(a_["r_model"][kept] - a_["r_true"][kept], a_["r_true"][kept]),
             "copy_factual_all": share(a_["r_fact"] - a_["r_true"], a_["r_true"]),
-            "floor": share(a_["floor_r"], a_["floor_true_r"]),
         },
         "reward_mae": {
             "ctp_kept": float(np.abs(a_["r_ctp"][kept] - a_["r_true"][kept]).mean()),
@@ -188,7 +187,6 @@ def main(argv: list[str] | None = None) -> int:
             "ctp_excl_kept": float(np.abs(a_["r_ctp_x"][kept_x] - a_["r_true"][kept_x]).mean()),
             "model_from_s_hat_all": float(np.abs(a_["r_model"] - a_["r_true"]).mean()),
             "copy_factual_all": float(np.abs(a_["r_fact"] - a_["r_true"]).mean()),
-            "floor": float(np.abs(a_["floor_r"]).mean()),
         },
         "reward_true_mean_abs": float(np.abs(a_["r_true"]).mean()),
         "reward_model_r2": r2,

@@ -107,9 +107,10 @@ class CEAConfig:
     rounding, ~1e-7 of ``|q - c|^2 + |t - c|^2``, can pick a near-tie among rows that close), ``amx`` (Intel AMX bf16 tiles as a
     filter, then direct float32 distances: the float32 nearest row; L2 only; needs
     ``scripts/build_native.py``), or ``auto`` = amx where it runs, else torch."""
-    pretrain_transitions: int = 2000
+    pretrain_transitions: int = 500
     """Real transitions to collect before the STA is pre-trained on them, when no pre-trained STA
-    was loaded. Augmentation starts after pre-training."""
+    was loaded (``sta_file``). Augmentation starts after pre-training; 500 lets the default
+    2000-decision run augment (it was 2000, and that run never did)."""
     pretrain_updates: int = 2000
     """Gradient steps of that pre-training (minibatches of ``sta.batch_size``)."""
     pretrain_updates_per_step: int = 100

@@ -19,6 +19,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -152,7 +153,8 @@ class AgentNode(Node):
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.observation, self._on_observation, HOT_QOS)
         self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
-        self._act_pub = self.create_publisher(Float64MultiArray, self.topics.action, HOT_QOS)
+        self._act_pub: Publisher | None = None  # created once the agent is built: a lockstep bridge
+        # starts when it sees an action publisher, so it never waits on an agent still building
         self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
         self.create_timer(self.cfg.stats_period_s, self.publish_stats, clock=self._steady)
         self._state_pub = self.create_publisher(UInt8MultiArray, self.topics.agent_state, STATE_QOS)
@@ -210,6 +212,7 @@ class AgentNode(Node):
             return
         self.spec = spec
         self.agent = agent
+        self._act_pub = self.create_publisher(Float64MultiArray, self.topics.action, HOT_QOS)
         self.algo_name = resolve_algo(self.cfg.algo, spec) if self._factory is None else self.cfg.algo
         backend = getattr(getattr(agent, "augmenter", None), "nn_backend", None)
         search = f"; CEA nearest-neighbour search: {backend}" if backend else ""
@@ -295,6 +298,7 @@ class AgentNode(Node):
             return
         if self._answer is not None and obs.id == self._answer[0]:
             self.answers_resent += 1  # the bridge re-sent: our action may have been lost
+            assert self._act_pub is not None
             self._act_pub.publish(self._answer[1])
             return
         if self._latest is not None and obs.id <= self._latest:
@@ -316,6 +320,7 @@ class AgentNode(Node):
             values = self.agent.act(obs.values, explore=self.cfg.explore and not evaluating)
             self.eval_actions += int(evaluating)
             out = codecs.encode_action(Action(obs.episode, obs.step, np.asarray(values, dtype=np.float64)))
+            assert self._act_pub is not None  # made with the agent
             self._act_pub.publish(out)
             self._answer = (obs.id, out)
             self.actions_sent += 1

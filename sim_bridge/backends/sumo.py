@@ -49,7 +49,6 @@ totals are in :data:`EPISODE_METRICS` (the episode value is the last step's).
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
@@ -415,7 +414,6 @@ class _EpisodeSession:
             "--tripinfo-output.write-unfinished", "true",
             "--tripinfo-output.write-undeparted", "true",
             "--no-step-log", "true",
-            "--save-state.rng", "true",  # what-if probes (outcomes) restore the random state too
         ]
         self.env = _CountingEnv(
             net_file=cfg.net,
@@ -439,7 +437,7 @@ class _EpisodeSession:
         self.closed = False
         self._truncated = False
         self.probed = False
-        """:meth:`outcomes` ran: SUMO's tripinfo then also holds trips of the probes."""
+        """:meth:`outcomes` ran: SUMO's tripinfo may then hold trips of the probes too."""
 
     def _count_second(self) -> None:
         sim = self.env.sumo.simulation
@@ -585,37 +583,34 @@ class _EpisodeSession:
         return {"metrics": metrics}
 
     def outcomes(self, actions: list[int]) -> list[dict[str, Any]]:
-        """What each action would give from now: the reply of :meth:`step` for each, every one
-        simulated after loading the same saved state (SUMO's, its random state, and sumo-rl's);
-        the episode then goes on from that state loaded once more. SUMO's state files do not hold
-        everything (e.g. lane-change internals), so two runs from one state differ a little:
-        ``scripts/cf_fidelity.py`` measures that floor."""
-        sumo, env, ts = self.env.sumo, self.env, self.ts
-        path = os.path.abspath(f"probe-{os.getpid()}.xml")
-        sumo.simulation.saveState(path)
-        ts_fields = ("green_phase", "is_yellow", "time_since_last_phase_change", "next_action_time",
-                     "last_measure", "last_reward")
-        ts_state = {k: copy.deepcopy(getattr(ts, k)) for k in ts_fields}
-        env_state = (copy.deepcopy(env.vehicles), len(env.metrics), dict(env.observations), dict(env.rewards))
-        counters = (self.departed, self.arrived, self.departed_total, self.arrived_total, self._truncated)
-
-        def restore() -> None:
-            sumo.simulation.loadState(path)
-            for k, v in ts_state.items():
-                setattr(ts, k, copy.deepcopy(v))
-            env.vehicles = copy.deepcopy(env_state[0])
-            del env.metrics[env_state[1]:]
-            env.observations, env.rewards = dict(env_state[2]), dict(env_state[3])
-            (self.departed, self.arrived, self.departed_total, self.arrived_total, self._truncated) = counters
-
+        """What each action would give from now: the reply of :meth:`step` for each, computed in a
+        forked copy of this process (SUMO runs in-process with libsumo: the copy holds its whole
+        state, random state included), so the episode itself is untouched. (SUMO's own
+        saveState / loadState was tried first: each reload added vehicles, 348 -> 830 after 60.)"""
+        if not self.cfg.use_libsumo:
+            raise ValueError("outcomes() needs libsumo (SUMO in this process); TraCI runs it apart")
         out = []
-        try:
-            for a in actions:
-                restore()
-                out.append(self.step(int(a)))
-            restore()
-        finally:
-            os.unlink(path)
+        for a in actions:
+            rfd, wfd = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # the copy: one step, its reply down the pipe, then gone without cleanup
+                code = 1
+                try:
+                    os.close(rfd)
+                    reply = self.step(int(a))
+                    data = json.dumps({**reply, "obs": np.asarray(reply["obs"]).tolist()}).encode()
+                    with os.fdopen(wfd, "wb") as f:
+                        f.write(data)
+                    code = 0
+                finally:
+                    os._exit(code)
+            os.close(wfd)
+            with os.fdopen(rfd, "rb") as f:
+                data = f.read()
+            _, status = os.waitpid(pid, 0)
+            if status != 0 or not data:
+                raise RuntimeError(f"the probe of action {a} failed (exit status {status})")
+            out.append(json.loads(data))
         self.probed = True
         return out
 
@@ -1172,9 +1167,9 @@ class SumoBackend:
 
     def outcomes(self, actions: np.ndarray) -> list[StepResult]:
         """Ground truth for counterfactuals: the result each action would have from the current
-        state, every one simulated from a saved SUMO state (``simulation.saveState`` / ``loadState``,
-        random state included); the episode is left as it was. Between steps only. The episode's
-        trip delay is then NaN (the probes' trips are in SUMO's tripinfo too)."""
+        state, each simulated in a forked copy of the worker (libsumo only), so the episode goes on
+        untouched. Between steps only. The episode's trip delay is then NaN (a probe may have
+        written trips into SUMO's tripinfo)."""
         if self._current is None or self._done or self._result_due or self._metrics_due:
             raise BackendError("outcomes() needs a running episode between two steps")
         acts = [int(a) for a in np.asarray(actions).reshape(-1)]

@@ -121,16 +121,12 @@ def test_outcomes_simulate_each_action_from_a_saved_state(task: SumoBackend) -> 
     probe = task.outcomes(np.array([0, 1, 2, 3, 0]))
     shown = [int(r.executed_action[0]) for r in probe]
     assert shown == [0, 1, 2, 3, 0]  # each probe ran its own action from the same state
-    n = task.spec.action_n
-    lanes = slice(n + 2, n + 2 + 48)
-    across = np.abs(probe[0].observation[lanes] - probe[2].observation[lanes]).sum()
-    again = np.abs(probe[0].observation[lanes] - probe[4].observation[lanes]).sum()
-    assert across > 0 and again <= across  # the same action twice: at most SUMO's small state-file error
-    assert all(np.isfinite(r.reward) for r in probe)
+    assert not np.array_equal(probe[0].observation, probe[2].observation)
+    assert np.array_equal(probe[0].observation, probe[4].observation) and probe[0].reward == probe[4].reward
     with pytest.raises(ValueError, match="must lie in"):
         task.outcomes(np.array([4]))
-    live = task.step(np.array([2.0]))  # the episode goes on from that state
-    assert int(live.executed_action[0]) == 2
+    live = task.step(np.array([2.0]))  # the episode goes on untouched: the probe of 2 was exact
+    assert np.array_equal(live.observation, probe[2].observation) and live.reward == probe[2].reward
     while not live.truncated:
         live = task.step(np.array([2.0]))
     assert np.isnan(live.metrics["trip_delay"])  # the probes' trips are in SUMO's tripinfo too
