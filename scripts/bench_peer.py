@@ -1,0 +1,186 @@
+"""Peer benchmark: Stable-Baselines3's DQN on sumo-rl's own environment, evaluated as ours is.
+
+    pip install -e '.[bench]'
+    python scripts/bench_peer.py --steps 20000 --seed 0 --out runs/peer-sb3-s0 --demand-per-episode
+
+What a new user of sumo-rl would run: SB3's DQN (learning rate 1e-3, target update every 500 steps,
+epsilon 0.05 -> 0.01, batch 32, learning from the first step, one gradient step per decision: the
+settings of sumo-rl's own DQN example) on ``sumo_rl.SumoEnvironment`` with the project's
+intersection, the paper's task (sumo-rl's observation and diff-waiting-time reward, decisions every
+5 s, yellow 2 s, min green 5 s), 2000 s episodes from t = 1000 s. The Q-network's weights are saved
+every ``--checkpoint-every`` decisions with the training wall time so far (``checkpoints.csv``);
+then each is evaluated greedily with ``scripts/evaluate.py``'s episode runner on the evaluation
+seeds (the same demand and figures as every controller there): ``eval_curve.csv``, with the
+training wall time beside each delay, for the time-to-quality figure.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scripts.common import OneLineParser
+
+
+def build_parser() -> OneLineParser:
+    """The command line."""
+    p = OneLineParser(prog="bench_peer.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--steps", type=int, default=20_000, help="training decisions (default 20000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of SB3 and of SUMO (episode k: seed + k)")
+    p.add_argument("--checkpoint-every", type=int, default=2000, help="decisions between saved weights")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--demand-per-episode", action="store_true",
+                   help="each training episode draws its demand from its seed (as ours with the flag)")
+    p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoints already in --out")
+    p.add_argument("--seeds", default="", help="evaluation seeds (default: evaluate.py's 10000-10004)")
+    return p
+
+
+def _train(args: Any, out: Path) -> None:
+    from sim_bridge.backends.sumo import resolve_sumo_home, scenario_config
+
+    resolve_sumo_home()
+    os.environ["LIBSUMO_AS_TRACI"] = "1"
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
+    from sumo_rl import SumoEnvironment
+
+    from sim_bridge.scenarios.intersection import IntersectionConfig, write_routes
+
+    torch.set_num_threads(1)
+    cfg = scenario_config(demand_per_episode=args.demand_per_episode)
+    env = SumoEnvironment(net_file=cfg.net, route_file=cfg.route_files[0], begin_time=cfg.begin,
+                          num_seconds=cfg.seconds, delta_time=5, yellow_time=2, min_green=5,
+                          single_agent=True, sumo_seed=args.seed, sumo_warnings=False,
+                          add_system_info=False, add_per_agent_info=False)
+
+    class PerEpisodeDemand(gym.Wrapper):  # type: ignore[type-arg]
+        """Episode k runs on the demand (and SUMO seed) ``seed + k``, written before its reset."""
+
+        def __init__(self, inner: Any) -> None:
+            super().__init__(inner)
+            self.k = 0
+
+        def reset(self, **kwargs: Any) -> Any:
+            seed = args.seed + self.k
+            self.k += 1
+            if args.demand_per_episode:
+                base = json.loads(cfg.route_per_episode)
+                self.env.unwrapped._route = str(write_routes(IntersectionConfig(**{**base, "seed": seed}),
+                                                             out / "route.rou.xml"))
+            self.env.unwrapped.sumo_seed = seed
+            return self.env.reset(**{**kwargs, "seed": seed})
+
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+
+    class Saver(BaseCallback):  # type: ignore[misc]
+        """Saves the Q-network weights and the training wall time every ``checkpoint_every`` steps."""
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps % args.checkpoint_every == 0:
+                path = out / f"step-{self.num_timesteps:09d}.pt"
+                torch.save(self.model.q_net.state_dict(), path)
+                rows.append({"step": self.num_timesteps, "wall_s": round(time.perf_counter() - t0, 2), "file": path.name})
+            return True
+
+    model = DQN("MlpPolicy", PerEpisodeDemand(env), learning_rate=1e-3, learning_starts=0, train_freq=1,
+                target_update_interval=500, exploration_initial_eps=0.05, exploration_final_eps=0.01,
+                batch_size=32, seed=args.seed, device="cpu", verbose=0)
+    model.learn(total_timesteps=args.steps, callback=Saver())
+    env.close()
+    with open(out / "checkpoints.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "wall_s", "file"])
+        w.writeheader()
+        w.writerows(rows)
+    print(json.dumps({"trained": args.steps, "wall_s": round(time.perf_counter() - t0, 1)}), flush=True)
+
+
+def _evaluate(out: Path, seeds: list[int]) -> list[dict[str, Any]]:
+    import torch
+
+    from scripts.evaluate import run_episode, summarise
+    from sim_bridge.backends import BackendOptions, make_backend
+
+    torch.set_num_threads(1)
+    with open(out / "checkpoints.csv") as f:
+        ckpts = list(csv.DictReader(f))
+    backend = make_backend("sumo", BackendOptions(demand_per_episode=True))
+    results = []
+    try:
+        for row in ckpts:
+            state = torch.load(out / row["file"], weights_only=True, map_location="cpu")
+            layers = sorted({k.split(".")[1] for k in state if k.startswith("q_net.")}, key=int)
+            mods: list[torch.nn.Module] = []
+            for i, name in enumerate(layers):
+                w = state[f"q_net.{name}.weight"]
+                mods.append(torch.nn.Linear(w.shape[1], w.shape[0]))
+                if i < len(layers) - 1:
+                    mods.append(torch.nn.ReLU())
+            net = torch.nn.Sequential(*mods)
+            net.load_state_dict({f"{2 * i}.{k.split('.')[-1]}": v for i, name in enumerate(layers)
+                                 for k, v in state.items() if k.startswith(f"q_net.{name}.")})
+
+            def act(obs: np.ndarray, net: torch.nn.Module = net) -> np.ndarray:
+                with torch.no_grad():
+                    q = net(torch.as_tensor(obs, dtype=torch.float32)[None])
+                return np.array([float(q.argmax())])
+
+            s = summarise(row["file"], [run_episode(backend, act, seed) for seed in seeds])
+            s.update(step=int(row["step"]), train_wall_s=float(row["wall_s"]))
+            results.append(s)
+            print(f"{row['file']}: delay {s['trip_delay']:.2f} s  wait {s['mean_waiting_time']:.2f} s  "
+                  f"arrived {s['arrived_total']:.0f}/{s['departed_total']:.0f}  after {s['train_wall_s']:.0f} s of training",
+                  flush=True)
+    finally:
+        backend.close()
+    keys = ["step", "train_wall_s", "trip_delay", "mean_waiting_time", "arrived_total", "departed_total",
+            "switches_per_hour", "mean_green_s", "trip_delay_min", "trip_delay_max"]
+    with open(out / "eval_curve.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for s in results:
+            w.writerow({k: s[k] for k in keys})
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: 0 on success, 2 on bad arguments or a missing ``bench`` extra."""
+    args = build_parser().parse_args(argv)
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        print("bench_peer.py: error: Stable-Baselines3 is not installed; pip install -e '.[bench]'", file=sys.stderr)
+        return 2
+    if args.steps < 1 or args.checkpoint_every < 1:
+        print("bench_peer.py: error: --steps and --checkpoint-every must be >= 1", file=sys.stderr)
+        return 2
+    from scripts.evaluate import EVAL_SEEDS
+
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()] or list(EVAL_SEEDS)
+    except ValueError:
+        print(f"bench_peer.py: error: --seeds wants comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.eval_only:
+        _train(args, out)
+    elif not (out / "checkpoints.csv").exists():
+        print(f"bench_peer.py: error: no {out}/checkpoints.csv to evaluate; run without --eval-only", file=sys.stderr)
+        return 2
+    _evaluate(out, seeds)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
