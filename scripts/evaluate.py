@@ -130,7 +130,7 @@ def summarise(name: str, rows: list[dict[str, float]]) -> dict[str, Any]:
 def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: Sequence[int]) -> list[dict[str, Any]]:
     """Greedy evaluation of a run's newest step checkpoint and of the signal's own program on the
     same ``seeds``: their summaries (see :func:`summarise`), the checkpoint's first.
-    ``options``: the run's BackendOptions overrides."""
+    ``options``: the run's BackendOptions overrides (the program runs without ``min_phase``)."""
     import torch
 
     from cea_ros.core.controllers import build_controller
@@ -141,7 +141,9 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
     newest = checkpoints_of(run_dir)[-1]
     out = []
     for controller_obs in (False, True):
-        backend = make_backend("sumo", BackendOptions(**{**options, "controller_obs": controller_obs}))
+        # the program runs as the signal was timed: without the learner's minimum phase
+        opts = {k: v for k, v in options.items() if not (controller_obs and k == "min_phase")}
+        backend = make_backend("sumo", BackendOptions(**{**opts, "controller_obs": controller_obs}))
         try:
             if controller_obs:
                 program = build_controller("program", space_from_spec(backend.spec), 0)
