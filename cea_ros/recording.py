@@ -10,9 +10,10 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 BASE_COLUMNS = ("episode", "step", "return", "length", "wall_s", "fallbacks")
 """The fixed first columns of metrics.csv; per-episode traffic/env metrics follow, by name."""

@@ -15,8 +15,8 @@ is filled with the labels below for readers, and ignored on decode — only ``da
 from __future__ import annotations
 
 import array
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 from builtin_interfaces.msg import Time

@@ -151,7 +151,7 @@ class EnvSpec:
         )
 
     @staticmethod
-    def from_json(text: str) -> "EnvSpec":
+    def from_json(text: str) -> EnvSpec:
         """Parse and validate the JSON of ``/<ns>/spec``; raises :class:`ContractError`."""
         try:
             d = json.loads(text)

@@ -84,7 +84,7 @@ class Topics:
     ns: str
 
     @staticmethod
-    def of(ns: str) -> "Topics":
+    def of(ns: str) -> Topics:
         """Topics for a namespace (normalised)."""
         return Topics(normalize_ns(ns))
 

@@ -18,7 +18,6 @@ if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from scripts.common import OneLineParser  # noqa: E402
-
 from sim_bridge.scenarios.intersection import (  # noqa: E402
     EPISODE_BEGIN_S,
     EPISODE_SECONDS,

@@ -10,7 +10,6 @@ Needs matplotlib (``pip install -e '.[plot]'``). Prints the table it drew (final
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 from pathlib import Path

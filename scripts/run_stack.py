@@ -18,9 +18,10 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -171,7 +172,6 @@ def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
         return 0
     from cea_ros.core.checkpoint import unpack_state
     from cea_ros.recording import resume_point
-
     from msgs_py.spec import EnvSpec
 
     info, state, _, _ = resume_point(run_dir, unpack_state)

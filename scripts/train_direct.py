@@ -11,11 +11,11 @@ are parsed as JSON where they can be (``--set lr=5e-4 --set n_step=1``).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 if __package__ in (None, ""):  # run as a file: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))

@@ -68,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from cea_ros.core.random_agent import RandomAgent
-    from cea_ros.nodes.convert import space_from_spec
     from cea_ros.core.sta import StateTransitionAutoencoder, sta_quality
+    from cea_ros.nodes.convert import space_from_spec
     from sim_bridge.backends import BackendError, BackendOptions, make_backend
 
     torch.set_num_threads(1)

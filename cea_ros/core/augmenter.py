@@ -22,11 +22,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from cea_ros.core import nn_amx
 from cea_ros.core.agent import Transition
 from cea_ros.core.buffers.base import ReplayBuffer
 from cea_ros.core.cea_config import NN_BACKENDS, CEAConfig, cea_config_from_overrides, config_to_dict
 from cea_ros.core.counterfactual import discrete_counterfactuals, max_entropy_actions
-from cea_ros.core import nn_amx
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.sta import ActionDeterminedMap, StateTransitionAutoencoder
 

@@ -8,13 +8,14 @@ and stored, one gradient step, and the algorithm's own part of the saved state.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
 
 from cea_ros.core.agent import Transition
-from cea_ros.core.buffers import PrioritizedReplayBuffer, ReplayBuffer, Batch
+from cea_ros.core.buffers import Batch, PrioritizedReplayBuffer, ReplayBuffer
 from cea_ros.core.config import config_to_dict
 from cea_ros.core.networks import (
     AugmenterLike,

@@ -32,7 +32,7 @@ def _in_range(name: str, value: float, lo: float, hi: float, lo_open: bool = Fal
         raise ValueError(f"{name} must be a finite number in {lb}{lo}, {hi}{rb}, got {value!r}")
 
 
-def _check_per(cfg: "RainbowConfig | DDPGConfig") -> None:
+def _check_per(cfg: RainbowConfig | DDPGConfig) -> None:
     _in_range("alpha", cfg.alpha, 0.0, math.inf, hi_open=True)
     _in_range("beta", cfg.beta, 0.0, 1.0)
     _in_range("prior_eps", cfg.prior_eps, 0.0, math.inf, lo_open=True, hi_open=True)

@@ -11,9 +11,10 @@ import array
 import json
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -29,12 +30,12 @@ from cea_ros.core.schedule import EvalSchedule
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
 from msgs_py import codecs
-from msgs_py.codecs import Action, Observation, Reward, StepId
+from msgs_py.codecs import Action, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.params import declare_config
 from msgs_py.runtime import run_node_main
-from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 from msgs_py.spec import EnvSpec
+from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 
 AgentFactory = Callable[[SpaceSpec, int], Agent]
 """(space, seed) -> agent. The node calls it once, when the spec arrives."""

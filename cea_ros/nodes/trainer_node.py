@@ -24,8 +24,14 @@ from std_srvs.srv import Trigger
 from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
 from cea_ros.core.schedule import EvalSchedule
 from cea_ros.recording import (
-    CheckpointStore, EpisodeAccumulator, MetricsCsv, ScalarWriter, keep_rows_before, package_versions,
-    resume_point, write_json_atomic,
+    CheckpointStore,
+    EpisodeAccumulator,
+    MetricsCsv,
+    ScalarWriter,
+    keep_rows_before,
+    package_versions,
+    resume_point,
+    write_json_atomic,
 )
 from msgs_py import codecs
 from msgs_py.codecs import StepId

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from sim_bridge.backends.base import BackendError, SimBackend, StepResult
 from sim_bridge.backends.sumo_features import OBSERVATIONS, REWARDS

@@ -6,7 +6,8 @@ labels and scales are documented in ``docs/sumo_task.md``.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

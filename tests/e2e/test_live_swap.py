@@ -15,8 +15,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import pytest
 
@@ -185,13 +186,12 @@ def test_sigterm_stops_the_controller_cleanly(tmp_path: Path, scenario: dict[str
 @pytest.fixture
 def listener(ros_context: object) -> Iterator[Any]:
     """A node of this project's side that records the controller's messages on /junction5."""
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray, String
 
     from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
-
-    from diagnostic_msgs.msg import DiagnosticArray
 
     topics = Topics.of("junction5")
     node = Node("listener", context=ros_context)

@@ -17,7 +17,6 @@ from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.agent_node import AgentNode
 from cea_ros.nodes.trainer_node import TrainerNode
 from msgs_py import codecs, runtime
-from msgs_py.codecs import Action
 from msgs_py.topics import HOT_QOS, REWARD_QOS, STATS_QOS, Topics
 from sim_bridge.backends.base import BackendError, SplitStepBackend, StepResult
 from sim_bridge.backends.fake import FakeBackend

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from cea_ros.core import nn_amx
 from cea_ros.core.agent import Transition
 from cea_ros.core.augmenter import (
     DIAGNOSTIC_KEYS,
@@ -19,12 +20,10 @@ from cea_ros.core.augmenter import (
     build_augmenter,
     nearest_real,
 )
-from cea_ros.core import nn_amx
 from cea_ros.core.buffers.base import ReplayBuffer
 from cea_ros.core.cea_config import CEAConfig, STAConfig, cea_config_from_overrides
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.sta import StateTransitionAutoencoder
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -5,7 +5,8 @@ Short episodes (300 s, 60 decisions) on the project's intersection.
 
 from __future__ import annotations
 
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest

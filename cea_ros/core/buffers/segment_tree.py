@@ -8,7 +8,7 @@ update (never incremented), so sums do not drift however many updates are made.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
