@@ -21,7 +21,7 @@ endif
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c "import random; print(random.randint(1, 101))")
 
-.PHONY: install run test bench clean
+.PHONY: install run test lint clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
@@ -43,6 +43,11 @@ run: install
 # pytest's own exit code is kept in $(VENV)/.pytest-rc (make itself exits 2 on any failure).
 test: install
 	@$(PY) -m pytest -q $(ARGS); rc=$$?; echo $$rc > $(VENV)/.pytest-rc; exit $$rc
+
+# Lint and format check (ruff, configured in pyproject.toml); `ruff format .` fixes the format.
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

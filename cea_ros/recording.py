@@ -158,8 +158,9 @@ class CheckpointStore:
                 continue
         return sorted(out, key=lambda c: c.step)
 
-    def save(self, step: int, data: bytes, meta: dict[str, Any], metric: float | None = None,
-             higher_is_better: bool = True) -> Path:
+    def save(
+        self, step: int, data: bytes, meta: dict[str, Any], metric: float | None = None, higher_is_better: bool = True
+    ) -> Path:
         """Write ``step-<step>.ckpt``; update best.ckpt when ``metric`` beats the best so far."""
         path = self.dir / f"step-{step:09d}.ckpt"
         write_bytes_atomic(path, data)
@@ -167,7 +168,8 @@ class CheckpointStore:
         man["checkpoints"][path.name] = {**meta, "step": step, "metric": metric}
         best = man.get("best")
         better = metric is not None and (
-            best is None or best.get("metric") is None
+            best is None
+            or best.get("metric") is None
             or (metric > best["metric"] if higher_is_better else metric < best["metric"])
         )
         if better:
@@ -226,7 +228,9 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def resume_point(run_dir: Path, check: Callable[[bytes], dict[str, Any]]) -> tuple[CheckpointInfo, dict[str, Any], bytes, list[str]]:
+def resume_point(
+    run_dir: Path, check: Callable[[bytes], dict[str, Any]]
+) -> tuple[CheckpointInfo, dict[str, Any], bytes, list[str]]:
     """The newest usable checkpoint of a run: (info, its state, its bytes, skipped reasons).
 
     ``check`` turns bytes into the state (the checkpoint format's ``unpack_state``). Raises
@@ -247,6 +251,7 @@ def resume_point(run_dir: Path, check: Callable[[bytes], dict[str, Any]]) -> tup
 # (length, masked CRC-32C of the length, payload, masked CRC-32C of the payload) around Event
 # protobufs {wall_time: 1 (double), step: 2 (int64), file_version: 3 (string), summary: 5
 # {value: 1 {tag: 1 (string), simple_value: 2 (float)}}}.
+
 
 def _crc32c_table() -> list[int]:
     table = []
@@ -359,22 +364,22 @@ def read_scalars(path: Path) -> list[tuple[int, str, float]]:
             if wt == 0:
                 v, i = varint(buf, i)
             elif wt == 1:
-                v, i = buf[i:i + 8], i + 8
+                v, i = buf[i : i + 8], i + 8
             elif wt == 5:
-                v, i = buf[i:i + 4], i + 4
+                v, i = buf[i : i + 4], i + 4
             else:
                 ln, i = varint(buf, i)
-                v, i = buf[i:i + ln], i + ln
+                v, i = buf[i : i + ln], i + ln
             res.append((num, wt, v))
         return res
 
     while pos < len(data):
-        head = data[pos:pos + 8]
+        head = data[pos : pos + 8]
         (length,) = struct.unpack("<Q", head)
-        if struct.unpack("<I", data[pos + 8:pos + 12])[0] != _masked_crc(head):
+        if struct.unpack("<I", data[pos + 8 : pos + 12])[0] != _masked_crc(head):
             raise ValueError(f"{path}: bad length CRC at byte {pos}")
-        rec = data[pos + 12:pos + 12 + length]
-        if struct.unpack("<I", data[pos + 12 + length:pos + 16 + length])[0] != _masked_crc(rec):
+        rec = data[pos + 12 : pos + 12 + length]
+        if struct.unpack("<I", data[pos + 12 + length : pos + 16 + length])[0] != _masked_crc(rec):
             raise ValueError(f"{path}: bad record CRC at byte {pos}")
         pos += 16 + length
         step = 0

@@ -206,7 +206,7 @@ def decode_observation(msg: Float64MultiArray, spec: EnvSpec) -> Observation:
         step=_uint(d[1], "step", what),
         sim_time=float(d[2]),
         final=_flag(d[3], "final", what),
-        values=d[len(OBS_HEADER):].copy(),
+        values=d[len(OBS_HEADER) :].copy(),
     )
 
 
@@ -217,11 +217,13 @@ def encode_reward(r: Reward, spec: EnvSpec) -> Float64MultiArray:
     """``/<ns>/reward``; metrics are written in the spec's ``metric_names`` order (missing -> 0)."""
     header = [r.episode, r.step, r.reward, float(r.terminated), float(r.truncated), float(r.fallback), r.sim_time]
     metrics = [float(r.metrics.get(name, 0.0)) for name in spec.metric_names]
-    return _pack([
-        ("header:" + ",".join(REWARD_HEADER), header),
-        ("action", r.action),
-        ("metrics:" + ",".join(spec.metric_names), metrics),
-    ])
+    return _pack(
+        [
+            ("header:" + ",".join(REWARD_HEADER), header),
+            ("action", r.action),
+            ("metrics:" + ",".join(spec.metric_names), metrics),
+        ]
+    )
 
 
 def decode_reward(msg: Float64MultiArray, spec: EnvSpec) -> Reward:
@@ -229,7 +231,7 @@ def decode_reward(msg: Float64MultiArray, spec: EnvSpec) -> Reward:
     what = "reward"
     h, k, m = len(REWARD_HEADER), spec.action_size, len(spec.metric_names)
     d = _data(msg, h + k + m, what)
-    action, _ = _validate_action_values(d[h:h + k].copy(), spec, clip=False, what=what)
+    action, _ = _validate_action_values(d[h : h + k].copy(), spec, clip=False, what=what)
     return Reward(
         episode=_uint(d[0], "episode", what),
         step=_uint(d[1], "step", what),
@@ -239,7 +241,7 @@ def decode_reward(msg: Float64MultiArray, spec: EnvSpec) -> Reward:
         fallback=_flag(d[5], "fallback", what),
         sim_time=float(d[6]),
         action=action,
-        metrics={name: float(v) for name, v in zip(spec.metric_names, d[h + k:])},
+        metrics={name: float(v) for name, v in zip(spec.metric_names, d[h + k :])},
     )
 
 
@@ -268,7 +270,7 @@ def decode_action(
     got = StepId(_uint(d[0], "episode", what), _uint(d[1], "step", what))
     if expected is not None:
         check_step(got, expected, previous, what)
-    values, clipped = _validate_action_values(d[len(ACTION_HEADER):].copy(), spec, clip, what)
+    values, clipped = _validate_action_values(d[len(ACTION_HEADER) :].copy(), spec, clip, what)
     return Action(got.episode, got.step, values, clipped)
 
 
@@ -294,7 +296,10 @@ def encode_stats(
     if stamp is not None:
         arr.header.stamp = stamp
     status = DiagnosticStatus(
-        level=bytes([level]), name=name, hardware_id=name, message=message or "ok",
+        level=bytes([level]),
+        name=name,
+        hardware_id=name,
+        message=message or "ok",
         values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
     )
     arr.status = [status]

@@ -66,9 +66,7 @@ class EnvSpec:
         if not self.obs_labels:
             raise ContractError("malformed", "obs_labels is empty; an observation needs >= 1 component")
         if self.action_kind not in ACTION_KINDS:
-            raise ContractError(
-                "malformed", f"action_kind {self.action_kind!r} is not one of {ACTION_KINDS}"
-            )
+            raise ContractError("malformed", f"action_kind {self.action_kind!r} is not one of {ACTION_KINDS}")
         if self.action_kind == "discrete":
             if self.action_n < 1:
                 raise ContractError("malformed", f"discrete action_n must be >= 1, got {self.action_n}")
@@ -89,9 +87,7 @@ class EnvSpec:
         n = len(self.obs_labels)
         for i in self.action_determined:
             if not 0 <= i < n:
-                raise ContractError(
-                    "malformed", f"action_determined index {i} is outside the observation (size {n})"
-                )
+                raise ContractError("malformed", f"action_determined index {i} is outside the observation (size {n})")
         if self.action_mask:
             if self.action_kind != "discrete" or len(self.action_mask) != self.action_n:
                 raise ContractError(
@@ -110,9 +106,7 @@ class EnvSpec:
         if len(set(self.metric_names)) != len(self.metric_names):
             raise ContractError("malformed", f"metric_names has duplicates: {self.metric_names}")
         if not (math.isfinite(self.decision_period_s) and self.decision_period_s > 0):
-            raise ContractError(
-                "malformed", f"decision_period_s must be > 0, got {self.decision_period_s}"
-            )
+            raise ContractError("malformed", f"decision_period_s must be > 0, got {self.decision_period_s}")
 
     @property
     def obs_size(self) -> int:
@@ -164,16 +158,13 @@ class EnvSpec:
             if version != CONTRACT_VERSION:
                 raise ContractError(
                     "version",
-                    f"contract version {version} is not supported; this build speaks "
-                    f"version {CONTRACT_VERSION}",
+                    f"contract version {version} is not supported; this build speaks version {CONTRACT_VERSION}",
                 )
             obs = d["observation"]
             act = d["action"]
             labels = tuple(str(x) for x in obs["labels"])
             if int(obs["size"]) != len(labels):
-                raise ContractError(
-                    "malformed", f"observation size {obs['size']} != {len(labels)} labels"
-                )
+                raise ContractError("malformed", f"observation size {obs['size']} != {len(labels)} labels")
             kind = str(act["kind"])
             return EnvSpec(
                 env=str(d["env"]),

@@ -68,8 +68,10 @@ CLOCK_TOPIC = "/clock"
 def normalize_ns(ns: str) -> str:
     """``"tl1"``, ``"/tl1"``, ``"/tl1/"`` -> ``"/tl1"``; rejects empty and malformed names."""
     name = ns.strip().strip("/")
-    if not name or not all(part and (part[0].isalpha() or part[0] == "_") and
-                           all(c.isalnum() or c == "_" for c in part) for part in name.split("/")):
+    if not name or not all(
+        part and (part[0].isalpha() or part[0] == "_") and all(c.isalnum() or c == "_" for c in part)
+        for part in name.split("/")
+    ):
         raise ValueError(
             f"namespace {ns!r} is not a valid ROS name: use letters, digits and '_' "
             "(each part starting with a letter or '_'), parts separated by '/'"

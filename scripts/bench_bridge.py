@@ -67,9 +67,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: sumo, highway, pendulum")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--repeats", type=int, default=5,
-                   help="best of R interleaved runs of each (default 5; SUMO's own speed varies by about 8 %% "
-                        "between identical runs, so fewer say little)")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="best of R interleaved runs of each (default 5; SUMO's own speed varies by about 8 %% "
+        "between identical runs, so fewer say little)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON objects only")
     args = p.parse_args(argv)
     if args.steps < 10:
@@ -84,11 +88,18 @@ def main(argv: list[str] | None = None) -> int:
             bridges.append(bridge_steps_per_s(env, args.steps, args.seed, {}))
         direct, bridge = max(directs), max(bridges)
         pairs = sorted(b / d for d, b in zip(directs, bridges))
-        row = {"env": env, "steps": args.steps, "repeats": args.repeats, "direct_steps_per_s": round(direct, 2),
-               "bridge_steps_per_s": round(bridge, 2), "ratio": round(bridge / direct, 4),
-               "ratio_of_medians": round(statistics.median(bridges) / statistics.median(directs), 4),
-               "ratio_median_of_pairs": round(statistics.median(pairs), 4),
-               "direct_all": [round(x, 1) for x in directs], "bridge_all": [round(x, 1) for x in bridges]}
+        row = {
+            "env": env,
+            "steps": args.steps,
+            "repeats": args.repeats,
+            "direct_steps_per_s": round(direct, 2),
+            "bridge_steps_per_s": round(bridge, 2),
+            "ratio": round(bridge / direct, 4),
+            "ratio_of_medians": round(statistics.median(bridges) / statistics.median(directs), 4),
+            "ratio_median_of_pairs": round(statistics.median(pairs), 4),
+            "direct_all": [round(x, 1) for x in directs],
+            "bridge_all": [round(x, 1) for x in bridges],
+        }
         print(json.dumps(row), flush=True)
     return 0
 

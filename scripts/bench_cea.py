@@ -64,8 +64,7 @@ CASES: tuple[Case, ...] = (
     Case("discrete_obs25_rows128_fill1k", "discrete", obs=25, n_actions=5, fill=1000),
     Case("discrete_obs25_rows128_fill20k", "discrete", obs=25, n_actions=5, fill=20000),
     Case("discrete_obs25_rows128_fill200k", "discrete", obs=25, n_actions=5, fill=200000),
-    Case("discrete_obs37_allrows_fill20k", "discrete", obs=37, n_actions=4, fill=20000, rows=0,
-         naive_fraction=1 / 16),
+    Case("discrete_obs37_allrows_fill20k", "discrete", obs=37, n_actions=4, fill=20000, rows=0, naive_fraction=1 / 16),
     Case("continuous_dim1_new3_batch128", "continuous", dim=1, n_new=3, low=-2.0, high=2.0),
     Case("continuous_dim2_new9_batch128", "continuous", dim=2, n_new=9, low=-1.0, high=1.0),
 )
@@ -74,8 +73,7 @@ continuous boxes of Pendulum and LunarLander)."""
 
 EXTRA_CASES: tuple[Case, ...] = (
     Case("discrete_obs21_rows128_fill20k", "discrete", obs=21, n_actions=4, fill=20000),
-    Case("discrete_obs37_rows128_fill1m", "discrete", obs=37, n_actions=4, fill=1000000,
-         naive_fraction=1 / 8),
+    Case("discrete_obs37_rows128_fill1m", "discrete", obs=37, n_actions=4, fill=1000000, naive_fraction=1 / 8),
 )
 """Optional cases (``--cases``): obs 21 is the authors' published timing; 1M shows bounded memory."""
 
@@ -179,8 +177,9 @@ def run_discrete(case: Case, repeats: int, naive_full: bool, nn_backend: str = "
         src = sources(r)
         if fraction < 1.0:
             src = src[: max(1, int(round(len(src) * fraction)))]
-        return naive_augment_discrete(naive_buf, aug.sta, src, case.n_actions, aug.config.threshold_ratio,
-                                      torch.Generator().manual_seed(1000 + r))
+        return naive_augment_discrete(
+            naive_buf, aug.sta, src, case.n_actions, aug.config.threshold_ratio, torch.Generator().manual_seed(1000 + r)
+        )
 
     ours(-1)  # warm-up of both (code pages, library workspaces), so peaks measure allocations
     naive(-1)
@@ -188,6 +187,7 @@ def run_discrete(case: Case, repeats: int, naive_full: bool, nn_backend: str = "
     _, _, naive_peak, _ = measure_peak(lambda: naive(0))
     same = None
     if fraction == 1.0:  # both stored the same counterfactual transitions (as sets)?
+
         def stored(b: Any) -> np.ndarray:
             new = slice(case.fill, b.size)
             return np.sort(np.concatenate([b.obs[new], b.next_obs[new], b.reward[new, None]], 1), axis=0)
@@ -198,13 +198,24 @@ def run_discrete(case: Case, repeats: int, naive_full: bool, nn_backend: str = "
     ours_ms = _median_ms(ours, reps, 1)
     naive_ms = _median_ms(naive, reps, 1) / fraction
     out = {
-        "name": case.name, "ours_ms": round(ours_ms, 3), "naive_ms": round(naive_ms, 3),
-        "ratio": round(naive_ms / ours_ms, 2), "peak_mb": round(peak, 1),
-        "naive_peak_mb": round(naive_peak, 1), "naive_extrapolated": fraction < 1.0,
-        "n_queries": int(res_ours["n_queries"]), "n_cf_added": int(res_ours["n_cf_added"]),
-        "buffer_fill": case.fill, "same_pairs_as_naive": same, "peak_method": method,
-        "target_cache_mb": round(0.0 if aug.target_cache is None else
-                                 aug.target_cache.rows.numel() * aug.target_cache.rows.element_size() / 2**20, 1),
+        "name": case.name,
+        "ours_ms": round(ours_ms, 3),
+        "naive_ms": round(naive_ms, 3),
+        "ratio": round(naive_ms / ours_ms, 2),
+        "peak_mb": round(peak, 1),
+        "naive_peak_mb": round(naive_peak, 1),
+        "naive_extrapolated": fraction < 1.0,
+        "n_queries": int(res_ours["n_queries"]),
+        "n_cf_added": int(res_ours["n_cf_added"]),
+        "buffer_fill": case.fill,
+        "same_pairs_as_naive": same,
+        "peak_method": method,
+        "target_cache_mb": round(
+            0.0
+            if aug.target_cache is None
+            else aug.target_cache.rows.numel() * aug.target_cache.rows.element_size() / 2**20,
+            1,
+        ),
         "nn_backend": aug.nn_backend,
     }
     if fraction < 1.0:  # the naive peak above is that of the fraction; its distance matrix scales linearly
@@ -237,10 +248,17 @@ def run_continuous(case: Case, repeats: int, naive_full: bool) -> dict[str, Any]
     )
     naive_ms = naive_s * 1e3  # one call: it takes seconds
     return {
-        "name": case.name, "ours_ms": round(ours_ms, 3), "naive_ms": round(naive_ms, 3),
-        "ratio": round(naive_ms / ours_ms, 1), "peak_mb": round(peak, 1),
-        "naive_peak_mb": round(naive_peak, 1), "naive_extrapolated": False, "batch": batch,
-        "action_dim": case.dim, "n_new": case.n_new, "peak_method": method,
+        "name": case.name,
+        "ours_ms": round(ours_ms, 3),
+        "naive_ms": round(naive_ms, 3),
+        "ratio": round(naive_ms / ours_ms, 1),
+        "peak_mb": round(peak, 1),
+        "naive_peak_mb": round(naive_peak, 1),
+        "naive_extrapolated": False,
+        "batch": batch,
+        "action_dim": case.dim,
+        "n_new": case.n_new,
+        "peak_method": method,
     }
 
 
@@ -262,8 +280,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", default="", help="comma-separated case names (default: the standard set)")
     p.add_argument("--repeats", type=int, default=7, help="timed calls per case (median)")
     p.add_argument("--naive-full", action="store_true", help="never extrapolate the naive method")
-    p.add_argument("--nn-backend", default="auto", choices=("auto", "torch", "amx"),
-                   help="our nearest-neighbour search (CEAConfig.nn_backend; default auto = amx where it runs)")
+    p.add_argument(
+        "--nn-backend",
+        default="auto",
+        choices=("auto", "torch", "amx"),
+        help="our nearest-neighbour search (CEAConfig.nn_backend; default auto = amx where it runs)",
+    )
     p.add_argument("--case", default="", help=argparse.SUPPRESS)  # internal: run one case here
     args = p.parse_args(argv)
     if args.repeats < 1:
@@ -282,8 +304,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rc = 0
     for name in names:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--case", name, "--repeats", str(args.repeats),
-               "--nn-backend", args.nn_backend]
+        cmd = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--case",
+            name,
+            "--repeats",
+            str(args.repeats),
+            "--nn-backend",
+            args.nn_backend,
+        ]
         if args.naive_full:
             cmd.append("--naive-full")
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=str(ROOT))

@@ -36,8 +36,11 @@ def build_parser() -> OneLineParser:
     p.add_argument("--seed", type=int, default=0, help="seed of SB3 and of SUMO (episode k: seed + k)")
     p.add_argument("--checkpoint-every", type=int, default=2000, help="decisions between saved weights")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--demand-per-episode", action="store_true",
-                   help="each training episode draws its demand from its seed (as ours with the flag)")
+    p.add_argument(
+        "--demand-per-episode",
+        action="store_true",
+        help="each training episode draws its demand from its seed (as ours with the flag)",
+    )
     p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--seeds", default="", help="evaluation seeds (default: evaluate.py's 10000-10004)")
     return p
@@ -58,10 +61,20 @@ def _train(args: Any, out: Path) -> None:
 
     torch.set_num_threads(1)
     cfg = scenario_config(demand_per_episode=args.demand_per_episode)
-    env = SumoEnvironment(net_file=cfg.net, route_file=cfg.route_files[0], begin_time=cfg.begin,
-                          num_seconds=cfg.seconds, delta_time=5, yellow_time=2, min_green=5,
-                          single_agent=True, sumo_seed=args.seed, sumo_warnings=False,
-                          add_system_info=False, add_per_agent_info=False)
+    env = SumoEnvironment(
+        net_file=cfg.net,
+        route_file=cfg.route_files[0],
+        begin_time=cfg.begin,
+        num_seconds=cfg.seconds,
+        delta_time=5,
+        yellow_time=2,
+        min_green=5,
+        single_agent=True,
+        sumo_seed=args.seed,
+        sumo_warnings=False,
+        add_system_info=False,
+        add_per_agent_info=False,
+    )
 
     class PerEpisodeDemand(gym.Wrapper):  # type: ignore[type-arg]
         """Episode k runs on the demand (and SUMO seed) ``seed + k``, written before its reset."""
@@ -75,8 +88,9 @@ def _train(args: Any, out: Path) -> None:
             self.k += 1
             if args.demand_per_episode:
                 base = json.loads(cfg.route_per_episode)
-                self.env.unwrapped._route = str(write_routes(IntersectionConfig(**{**base, "seed": seed}),
-                                                             out / "route.rou.xml"))
+                self.env.unwrapped._route = str(
+                    write_routes(IntersectionConfig(**{**base, "seed": seed}), out / "route.rou.xml")
+                )
             self.env.unwrapped.sumo_seed = seed
             return self.env.reset(**{**kwargs, "seed": seed})
 
@@ -90,12 +104,25 @@ def _train(args: Any, out: Path) -> None:
             if self.num_timesteps % args.checkpoint_every == 0:
                 path = out / f"step-{self.num_timesteps:09d}.pt"
                 torch.save(self.model.q_net.state_dict(), path)
-                rows.append({"step": self.num_timesteps, "wall_s": round(time.perf_counter() - t0, 2), "file": path.name})
+                rows.append(
+                    {"step": self.num_timesteps, "wall_s": round(time.perf_counter() - t0, 2), "file": path.name}
+                )
             return True
 
-    model = DQN("MlpPolicy", PerEpisodeDemand(env), learning_rate=1e-3, learning_starts=0, train_freq=1,
-                target_update_interval=500, exploration_initial_eps=0.05, exploration_final_eps=0.01,
-                batch_size=32, seed=args.seed, device="cpu", verbose=0)
+    model = DQN(
+        "MlpPolicy",
+        PerEpisodeDemand(env),
+        learning_rate=1e-3,
+        learning_starts=0,
+        train_freq=1,
+        target_update_interval=500,
+        exploration_initial_eps=0.05,
+        exploration_final_eps=0.01,
+        batch_size=32,
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
+    )
     model.learn(total_timesteps=args.steps, callback=Saver())
     env.close()
     with open(out / "checkpoints.csv", "w", newline="") as f:
@@ -127,8 +154,14 @@ def _evaluate(out: Path, seeds: list[int]) -> list[dict[str, Any]]:
                 if i < len(layers) - 1:
                     mods.append(torch.nn.ReLU())
             net = torch.nn.Sequential(*mods)
-            net.load_state_dict({f"{2 * i}.{k.split('.')[-1]}": v for i, name in enumerate(layers)
-                                 for k, v in state.items() if k.startswith(f"q_net.{name}.")})
+            net.load_state_dict(
+                {
+                    f"{2 * i}.{k.split('.')[-1]}": v
+                    for i, name in enumerate(layers)
+                    for k, v in state.items()
+                    if k.startswith(f"q_net.{name}.")
+                }
+            )
 
             def act(obs: np.ndarray, net: torch.nn.Module = net) -> np.ndarray:
                 with torch.no_grad():
@@ -138,13 +171,26 @@ def _evaluate(out: Path, seeds: list[int]) -> list[dict[str, Any]]:
             s = summarise(row["file"], [run_episode(backend, act, seed) for seed in seeds])
             s.update(step=int(row["step"]), train_wall_s=float(row["wall_s"]))
             results.append(s)
-            print(f"{row['file']}: delay {s['trip_delay']:.2f} s  wait {s['mean_waiting_time']:.2f} s  "
-                  f"arrived {s['arrived_total']:.0f}/{s['departed_total']:.0f}  after {s['train_wall_s']:.0f} s of training",
-                  flush=True)
+            print(
+                f"{row['file']}: delay {s['trip_delay']:.2f} s  wait {s['mean_waiting_time']:.2f} s  "
+                f"arrived {s['arrived_total']:.0f}/{s['departed_total']:.0f}  "
+                f"after {s['train_wall_s']:.0f} s of training",
+                flush=True,
+            )
     finally:
         backend.close()
-    keys = ["step", "train_wall_s", "trip_delay", "mean_waiting_time", "arrived_total", "departed_total",
-            "switches_per_hour", "mean_green_s", "trip_delay_min", "trip_delay_max"]
+    keys = [
+        "step",
+        "train_wall_s",
+        "trip_delay",
+        "mean_waiting_time",
+        "arrived_total",
+        "departed_total",
+        "switches_per_hour",
+        "mean_green_s",
+        "trip_delay_min",
+        "trip_delay_max",
+    ]
     with open(out / "eval_curve.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()

@@ -41,7 +41,9 @@ def direct_seconds(env: str, algo: str, steps: int, seed: int, overrides: dict[s
     backend = make_backend(env, BackendOptions())
     try:
         name = resolve_algo(algo, backend.spec)
-        agent = build_agent(name, space_from_spec(backend.spec), seed, {**spec_overrides(name, backend.spec), **overrides})
+        agent = build_agent(
+            name, space_from_spec(backend.spec), seed, {**spec_overrides(name, backend.spec), **overrides}
+        )
         t0 = time.perf_counter()
         train(agent, backend, steps, seed)
         return time.perf_counter() - t0
@@ -52,13 +54,17 @@ def direct_seconds(env: str, algo: str, steps: int, seed: int, overrides: dict[s
 def stack_run(env: str, algo: str, steps: int, seed: int, overrides: dict[str, Any], processes: bool) -> dict[str, Any]:
     """Seconds from the first to the last step through the stack, and the agent's act latency."""
     with tempfile.TemporaryDirectory() as d:
-        cfg = StackConfig(env=env, algo=algo, steps=steps, seed=seed, run_dir=d, overrides=overrides,
-                          processes=processes)
+        cfg = StackConfig(
+            env=env, algo=algo, steps=steps, seed=seed, run_dir=d, overrides=overrides, processes=processes
+        )
         summary = (run_processes if processes else run_in_process)(cfg, progress=False)
     stats = summary["node_stats"]
     run_s = float(stats["bridge"]["run_s"]) * steps / max(steps - 1, 1)  # run_s spans steps - 1 gaps
-    return {"stack_s": run_s, "p50": float(stats["agent"]["act_latency_ms_p50"]),
-            "p99": float(stats["agent"]["act_latency_ms_p99"])}
+    return {
+        "stack_s": run_s,
+        "p50": float(stats["agent"]["act_latency_ms_p50"]),
+        "p99": float(stats["agent"]["act_latency_ms_p99"]),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,8 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=0, help="default: 2000 for sumo, 5000 otherwise")
     p.add_argument("--algo", default="auto")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", default=None, metavar="KEY=VALUE",
-                   help=f"config override, repeatable (default: {' '.join(DEFAULT_SETS)})")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help=f"config override, repeatable (default: {' '.join(DEFAULT_SETS)})",
+    )
     p.add_argument("--processes", action="store_true", help="also measure one process per node")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1, both sides)")
     p.add_argument("--json", action="store_true", help="JSON lines only")
@@ -81,12 +92,18 @@ def main(argv: list[str] | None = None) -> int:
     for env in args.env or ["sumo", "pendulum"]:
         steps = args.steps or (2000 if env == "sumo" else 5000)
         direct = direct_seconds(env, args.algo, steps, args.seed, overrides)
-        for processes in ([False, True] if args.processes else [False]):
+        for processes in [False, True] if args.processes else [False]:
             s = stack_run(env, args.algo, steps, args.seed, overrides, processes)
-            row = {"env": env, "mode": "processes" if processes else "one-process", "steps": steps,
-                   "direct_s": round(direct, 3), "stack_s": round(s["stack_s"], 3),
-                   "ratio": round(s["stack_s"] / direct, 4),
-                   "act_latency_ms_p50": s["p50"], "act_latency_ms_p99": s["p99"]}
+            row = {
+                "env": env,
+                "mode": "processes" if processes else "one-process",
+                "steps": steps,
+                "direct_s": round(direct, 3),
+                "stack_s": round(s["stack_s"], 3),
+                "ratio": round(s["stack_s"] / direct, 4),
+                "act_latency_ms_p50": s["p50"],
+                "act_latency_ms_p99": s["p99"],
+            }
             print(json.dumps(row), flush=True)
     return 0
 

@@ -50,7 +50,7 @@ def linear_reward_model(next_obs: np.ndarray, reward: np.ndarray) -> tuple[np.nd
     coef, *_ = np.linalg.lstsq(x, reward.astype(np.float64), rcond=None)
     res = reward - x @ coef
     var = float(np.var(reward))
-    return coef, (1.0 - float(np.mean(res ** 2)) / var) if var > 0 else math.nan
+    return coef, (1.0 - float(np.mean(res**2)) / var) if var > 0 else math.nan
 
 
 def build_parser() -> OneLineParser:
@@ -59,8 +59,12 @@ def build_parser() -> OneLineParser:
     p.add_argument("--checkpoint", required=True, help="a -cea checkpoint file (step-*.ckpt)")
     p.add_argument("--samples", type=int, default=150, help="states probed (default 150)")
     p.add_argument("--every", type=int, default=3, help="probe every k-th decision that may change (default 3)")
-    p.add_argument("--seed", type=int, default=20_000,
-                   help="first demand seed of the probe episodes (default 20000: neither training nor evaluation)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=20_000,
+        help="first demand seed of the probe episodes (default 20000: neither training nor evaluation)",
+    )
     add_sumo_args(p)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.add_argument("--out", default="", help="also write the summary (JSON) to this file")
@@ -95,17 +99,36 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         aug = getattr(agent, "augmenter", None)
         if aug is None or not aug.sta_ready:
-            print(f"cf_fidelity.py: error: {args.checkpoint} has no trained CEA augmenter; pass a -cea "
-                  "checkpoint taken after the STA's pre-training", file=sys.stderr)
+            print(
+                f"cf_fidelity.py: error: {args.checkpoint} has no trained CEA augmenter; pass a -cea "
+                "checkpoint taken after the STA's pre-training",
+                file=sys.stderr,
+            )
             return 2
         buf, n_act = agent.buffer, spec.action_n
         labels = list(spec.obs_labels)
         rule = np.array([lab.startswith(RULE_PREFIXES) for lab in labels])
         real = buf.real_indices()
         coef, r2 = linear_reward_model(buf.next_obs[real], buf.reward[real])
-        rec: dict[str, list[Any]] = {k: [] for k in (
-            "s", "s_fact", "r_fact", "s_true", "r_true", "s_hat", "r_ctp", "d_ctp", "self_ctp",
-            "r_ctp_x", "d_ctp_x", "r_model", "floor_s", "floor_r")}
+        rec: dict[str, list[Any]] = {
+            k: []
+            for k in (
+                "s",
+                "s_fact",
+                "r_fact",
+                "s_true",
+                "r_true",
+                "s_hat",
+                "r_ctp",
+                "d_ctp",
+                "self_ctp",
+                "r_ctp_x",
+                "d_ctp_x",
+                "r_model",
+                "floor_s",
+                "floor_r",
+            )
+        }
         seed, episodes = args.seed, 0
         while len(rec["floor_r"]) < args.samples and episodes < 20:
             obs, done, k = backend.reset(seed + episodes), False, 0
@@ -120,8 +143,15 @@ def main(argv: list[str] | None = None) -> int:
                 r = backend.step(np.array([a]))
                 done = r.terminated or r.truncated
                 executed = float(np.asarray(r.executed_action).reshape(-1)[0])
-                slot = int(buf.add(obs.astype(np.float32), np.array([executed], np.float32), float(r.reward),
-                                   r.observation.astype(np.float32), bool(r.terminated)))
+                slot = int(
+                    buf.add(
+                        obs.astype(np.float32),
+                        np.array([executed], np.float32),
+                        float(r.reward),
+                        r.observation.astype(np.float32),
+                        bool(r.terminated),
+                    )
+                )
                 if probe:
                     s = torch.as_tensor(np.repeat(obs[None], len(cf), 0), dtype=torch.float32)
                     acts = torch.tensor([[float(b)] for b in cf])
@@ -163,12 +193,20 @@ def main(argv: list[str] | None = None) -> int:
 
     s, st, sh = a_["s"], a_["s_true"], a_["s_hat"]
     summary = {
-        "checkpoint": args.checkpoint, "samples": len(a_["floor_r"]), "queries": q, "kept": len(kept),
-        "episodes": episodes, "seed": args.seed, "threshold_ratio": ratio,
-        "state_rmse_traffic": {"sta": rmse(sh[:, tr], st[:, tr]), "copy_state": rmse(s[:, tr], st[:, tr]),
-                               "copy_factual_next": rmse(a_["s_fact"][:, tr], st[:, tr]),
-                               "sta_kept": rmse(sh[kept][:, tr], st[kept][:, tr]),
-                               "copy_state_kept": rmse(s[kept][:, tr], st[kept][:, tr])},
+        "checkpoint": args.checkpoint,
+        "samples": len(a_["floor_r"]),
+        "queries": q,
+        "kept": len(kept),
+        "episodes": episodes,
+        "seed": args.seed,
+        "threshold_ratio": ratio,
+        "state_rmse_traffic": {
+            "sta": rmse(sh[:, tr], st[:, tr]),
+            "copy_state": rmse(s[:, tr], st[:, tr]),
+            "copy_factual_next": rmse(a_["s_fact"][:, tr], st[:, tr]),
+            "sta_kept": rmse(sh[kept][:, tr], st[kept][:, tr]),
+            "copy_state_kept": rmse(s[kept][:, tr], st[kept][:, tr]),
+        },
         "state_rmse_rule": {"sta": rmse(sh[:, rule], st[:, rule]), "copy_state": rmse(s[:, rule], st[:, rule])},
         "replay_max_abs_obs": float(np.max(a_["floor_s"])),
         "replay_max_abs_reward": float(np.max(np.abs(a_["floor_r"]))),

@@ -25,22 +25,48 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--route", default="", help="SUMO .rou.xml (required with --net)")
     g.add_argument("--begin", type=int, default=-1, help="episode start, s (default 1000; 0 with --net)")
     g.add_argument("--seconds", type=int, default=0, help="episode length, s (default 2000)")
-    g.add_argument("--reward", default=d.reward, choices=REWARDS,
-                   help=f"reward (default {d.reward}); halting and wait are level rewards")
-    g.add_argument("--observation", default=d.observation, choices=OBSERVATIONS,
-                   help=f"observation (default {d.observation}): sumo-rl's, or traffic (time in phase; "
-                        "queue, approaching vehicles and wait per lane within --detection-m)")
-    g.add_argument("--detection-m", type=float, default=d.detection_m,
-                   help=f"metres before the stop line the traffic observation sees (default {d.detection_m:g})")
-    g.add_argument("--action-mask", action="store_true",
-                   help="declare the feasible phases (the spec's action_mask): agents never ask for a refused change")
-    g.add_argument("--min-phase-s", type=int, default=d.min_phase,
-                   help="seconds a phase is shown, yellow included, before SUMO accepts a change "
-                        "(default 0 = yellow 2 + min green 5)")
-    g.add_argument("--demand-scale", type=float, default=d.demand_scale,
-                   help="the project's intersection: multiply its 4000 vehicles (congested: e.g. 1.5)")
-    g.add_argument("--demand-per-episode", action="store_true",
-                   help="the project's intersection: draw each episode's demand from its seed")
+    g.add_argument(
+        "--reward",
+        default=d.reward,
+        choices=REWARDS,
+        help=f"reward (default {d.reward}); halting and wait are level rewards",
+    )
+    g.add_argument(
+        "--observation",
+        default=d.observation,
+        choices=OBSERVATIONS,
+        help=f"observation (default {d.observation}): sumo-rl's, or traffic (time in phase; "
+        "queue, approaching vehicles and wait per lane within --detection-m)",
+    )
+    g.add_argument(
+        "--detection-m",
+        type=float,
+        default=d.detection_m,
+        help=f"metres before the stop line the traffic observation sees (default {d.detection_m:g})",
+    )
+    g.add_argument(
+        "--action-mask",
+        action="store_true",
+        help="declare the feasible phases (the spec's action_mask): agents never ask for a refused change",
+    )
+    g.add_argument(
+        "--min-phase-s",
+        type=int,
+        default=d.min_phase,
+        help="seconds a phase is shown, yellow included, before SUMO accepts a change "
+        "(default 0 = yellow 2 + min green 5)",
+    )
+    g.add_argument(
+        "--demand-scale",
+        type=float,
+        default=d.demand_scale,
+        help="the project's intersection: multiply its 4000 vehicles (congested: e.g. 1.5)",
+    )
+    g.add_argument(
+        "--demand-per-episode",
+        action="store_true",
+        help="the project's intersection: draw each episode's demand from its seed",
+    )
     g.add_argument("--traci", action="store_true", help="TraCI with a sumo subprocess instead of libsumo")
     g.add_argument("--scenario-dir", default="", help="cache folder of generated scenarios")
 
@@ -48,10 +74,19 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
 def sumo_backend_options(args: argparse.Namespace, controller_obs: bool = False) -> dict[str, Any]:
     """BackendOptions overrides for the flags of :func:`add_sumo_args` (only non-defaults)."""
     opts: dict[str, Any] = {
-        "net": args.net, "route": args.route, "begin": args.begin, "seconds": args.seconds,
-        "reward": args.reward, "use_libsumo": not args.traci, "scenario_dir": args.scenario_dir,
-        "controller_obs": controller_obs, "observation": args.observation, "detection_m": args.detection_m,
-        "action_mask": args.action_mask, "min_phase": args.min_phase_s, "demand_scale": args.demand_scale,
+        "net": args.net,
+        "route": args.route,
+        "begin": args.begin,
+        "seconds": args.seconds,
+        "reward": args.reward,
+        "use_libsumo": not args.traci,
+        "scenario_dir": args.scenario_dir,
+        "controller_obs": controller_obs,
+        "observation": args.observation,
+        "detection_m": args.detection_m,
+        "action_mask": args.action_mask,
+        "min_phase": args.min_phase_s,
+        "demand_scale": args.demand_scale,
         "demand_per_episode": args.demand_per_episode,
     }
     from sim_bridge.backends import BackendOptions

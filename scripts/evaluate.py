@@ -35,8 +35,15 @@ EVAL_SEEDS = tuple(range(10_000, 10_005))
 """Evaluation demand seeds: training runs seed episode k with ``seed + k`` for small seeds, so
 these are never trained on (with ``--demand-per-episode`` each seed is also its own demand)."""
 
-SUMMARY_KEYS = ("trip_delay", "mean_waiting_time", "arrived_total", "departed_total",
-                "switches_per_hour", "mean_green_s", "return")
+SUMMARY_KEYS = (
+    "trip_delay",
+    "mean_waiting_time",
+    "arrived_total",
+    "departed_total",
+    "switches_per_hour",
+    "mean_green_s",
+    "return",
+)
 """Per-episode figures, averaged over the seeds in the summary row."""
 
 
@@ -48,8 +55,10 @@ def traffic_summary(phases: Sequence[int], seconds: float, yellow_s: float) -> d
     p = np.asarray(phases, dtype=np.int64)
     switches = int((p[1:] != p[:-1]).sum()) if len(p) > 1 else 0
     green = max(0.0, seconds - switches * yellow_s)
-    return {"switches_per_hour": switches * 3600.0 / seconds if seconds > 0 else 0.0,
-            "mean_green_s": green / (switches + 1)}
+    return {
+        "switches_per_hour": switches * 3600.0 / seconds if seconds > 0 else 0.0,
+        "mean_green_s": green / (switches + 1),
+    }
 
 
 def run_episode(backend: Any, act: Callable[[np.ndarray], np.ndarray], seed: int) -> dict[str, float]:
@@ -68,9 +77,13 @@ def run_episode(backend: Any, act: Callable[[np.ndarray], np.ndarray], seed: int
         metrics = r.metrics
         wait_sum += metrics.get("mean_waiting_time", 0.0)
         phases.append(int(np.asarray(r.executed_action).reshape(-1)[0]))
-    out = {"trip_delay": metrics["trip_delay"], "mean_waiting_time": wait_sum / max(1, steps),
-           "arrived_total": metrics["arrived_total"], "departed_total": metrics["departed_total"],
-           "return": ret}
+    out = {
+        "trip_delay": metrics["trip_delay"],
+        "mean_waiting_time": wait_sum / max(1, steps),
+        "arrived_total": metrics["arrived_total"],
+        "departed_total": metrics["departed_total"],
+        "return": ret,
+    }
     out.update(traffic_summary(phases, steps * spec.decision_period_s, float(spec.extra.get("yellow_s", 2))))
     return out
 
@@ -111,8 +124,7 @@ def checkpoints_of(target: Path) -> list[Path]:
     """A checkpoint file, or a run folder's step checkpoints in step order."""
     if target.is_file():
         return [target]
-    files = sorted((target / "checkpoints").glob("step-*.ckpt"),
-                   key=lambda p: int(re.sub(r"\D", "", p.stem) or 0))
+    files = sorted((target / "checkpoints").glob("step-*.ckpt"), key=lambda p: int(re.sub(r"\D", "", p.stem) or 0))
     if not files:
         raise ValueError(f"no checkpoint file or {target}/checkpoints/step-*.ckpt found")
     return files
@@ -148,7 +160,7 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
         try:
             if controller_obs:
                 program = build_controller("program", space_from_spec(backend.spec), 0)
-                name, act = "program", lambda o: program.act(o, explore=False)
+                name, act = "program", lambda o, p=program: p.act(o, explore=False)
             else:
                 name, act = f"learned ({newest.name})", load_checkpoint_policy(newest, backend.spec)
             out.append(summarise(name, [run_episode(backend, act, seed) for seed in seeds]))
@@ -163,10 +175,18 @@ def build_parser() -> argparse.ArgumentParser:
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--controller", choices=CONTROLLER_NAMES, help="a classical controller")
     who.add_argument("--checkpoint", help="a checkpoint file, or a run folder (every step checkpoint)")
-    p.add_argument("--controller-min-phase-s", type=float, default=DEFAULT_MIN_PHASE_S,
-                   help=f"max-pressure / longest-queue: seconds a phase is kept before reconsidering (default {DEFAULT_MIN_PHASE_S:g})")
-    p.add_argument("--seeds", default=",".join(map(str, EVAL_SEEDS)),
-                   help="comma-separated evaluation seeds (default the fixed evaluation seeds 10000-10004)")
+    p.add_argument(
+        "--controller-min-phase-s",
+        type=float,
+        default=DEFAULT_MIN_PHASE_S,
+        help="max-pressure / longest-queue: seconds a phase is kept before reconsidering "
+        f"(default {DEFAULT_MIN_PHASE_S:g})",
+    )
+    p.add_argument(
+        "--seeds",
+        default=",".join(map(str, EVAL_SEEDS)),
+        help="comma-separated evaluation seeds (default the fixed evaluation seeds 10000-10004)",
+    )
     add_sumo_args(p)
     p.add_argument("--json", action="store_true", help="JSON lines: every episode, then the summary")
     return p
@@ -199,9 +219,12 @@ def main(argv: list[str] | None = None) -> int:
     summaries: list[tuple[Path | None, dict[str, Any]]] = []
     try:
         if args.controller:
-            agent = build_controller(args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s)
+            agent = build_controller(
+                args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s
+            )
             policies: list[tuple[str, Path | None, Callable[[np.ndarray], np.ndarray]]] = [
-                (args.controller, None, lambda o: agent.act(o, explore=False))]
+                (args.controller, None, lambda o: agent.act(o, explore=False))
+            ]
         else:
             files = checkpoints_of(Path(args.checkpoint))
             policies = [(str(f), f, load_checkpoint_policy(f, backend.spec)) for f in files]
@@ -214,11 +237,15 @@ def main(argv: list[str] | None = None) -> int:
                     print(json.dumps(row), flush=True)
             summary = summarise(name, rows)
             summaries.append((path, summary))
-            print(json.dumps({"summary": True, **summary}) if args.json else
-                  f"{name}: delay {summary['trip_delay']:.2f} s ({summary['trip_delay_min']:.1f}-"
-                  f"{summary['trip_delay_max']:.1f})  wait {summary['mean_waiting_time']:.2f} s  arrived "
-                  f"{summary['arrived_total']:.0f}/{summary['departed_total']:.0f}  switches/h "
-                  f"{summary['switches_per_hour']:.0f}  green {summary['mean_green_s']:.1f} s", flush=True)
+            print(
+                json.dumps({"summary": True, **summary})
+                if args.json
+                else f"{name}: delay {summary['trip_delay']:.2f} s ({summary['trip_delay_min']:.1f}-"
+                f"{summary['trip_delay_max']:.1f})  wait {summary['mean_waiting_time']:.2f} s  arrived "
+                f"{summary['arrived_total']:.0f}/{summary['departed_total']:.0f}  switches/h "
+                f"{summary['switches_per_hour']:.0f}  green {summary['mean_green_s']:.1f} s",
+                flush=True,
+            )
     except (ValueError, KeyError) as exc:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
         return 2
@@ -231,8 +258,13 @@ def main(argv: list[str] | None = None) -> int:
             w.writeheader()
             for path, s in summaries:
                 assert path is not None
-                w.writerow({"checkpoint": path.name, "step": int(re.sub(r"\D", "", path.stem) or 0),
-                            **{k: s[k] for k in w.fieldnames if k in s}})
+                w.writerow(
+                    {
+                        "checkpoint": path.name,
+                        "step": int(re.sub(r"\D", "", path.stem) or 0),
+                        **{k: s[k] for k in w.fieldnames if k in s},
+                    }
+                )
         best = min(summaries, key=lambda ps: ps[1]["trip_delay"])[0]
         assert best is not None
         shutil.copyfile(best, run / "checkpoints" / "best-delay.ckpt")

@@ -44,8 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: 0 on success, 2 on bad arguments, 1 if netconvert fails."""
     args = build_parser().parse_args(argv)
     try:
-        cfg = IntersectionConfig(seed=args.seed, vehicles=args.vehicles, horizon_s=args.horizon,
-                                 straight_share=args.straight)
+        cfg = IntersectionConfig(
+            seed=args.seed, vehicles=args.vehicles, horizon_s=args.horizon, straight_share=args.straight
+        )
     except ValueError as exc:
         print(f"make_scenario.py: error: {exc}", file=sys.stderr)
         return 2
@@ -54,13 +55,21 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:
         print(f"make_scenario.py: error: {exc}", file=sys.stderr)
         return 1
-    out = {"net": str(files.net), "route": str(files.route), "folder": str(files.folder), "ts_id": files.ts_id,
-           "begin": EPISODE_BEGIN_S, "seconds": EPISODE_SECONDS}
+    out = {
+        "net": str(files.net),
+        "route": str(files.route),
+        "folder": str(files.folder),
+        "ts_id": files.ts_id,
+        "begin": EPISODE_BEGIN_S,
+        "seconds": EPISODE_SECONDS,
+    }
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"net:   {files.net}\nroute: {files.route}\nsignal {files.ts_id}; episodes from {EPISODE_BEGIN_S} s "
-              f"for {EPISODE_SECONDS} s (run_baselines.py/run_stack.py use this scenario by default)")
+        print(
+            f"net:   {files.net}\nroute: {files.route}\nsignal {files.ts_id}; episodes from {EPISODE_BEGIN_S} s "
+            f"for {EPISODE_SECONDS} s (run_baselines.py/run_stack.py use this scenario by default)"
+        )
     return 0
 
 

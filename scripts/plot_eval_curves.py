@@ -36,8 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--group", action="append", default=[], metavar="LABEL=RUN,RUN", help="runs of one controller")
     p.add_argument("--line", action="append", default=[], metavar="LABEL=DELAY", help="a horizontal reference")
-    p.add_argument("--early", type=int, default=10000,
-                   help="also print each seed's mean over the checkpoints up to this step (default 10000)")
+    p.add_argument(
+        "--early",
+        type=int,
+        default=10000,
+        help="also print each seed's mean over the checkpoints up to this step (default 10000)",
+    )
     p.add_argument("--title", default="evaluation trip delay (5 evaluation seeds, greedy)")
     args = p.parse_args(argv)
     try:
@@ -65,13 +69,23 @@ def main(argv: list[str] | None = None) -> int:
         ax.plot(steps, mean, label=f"{label} (mean of {len(d)} seeds)")
         ax.fill_between(steps, d.min(0), d.max(0), alpha=0.25)
         early = d[:, steps <= args.early].mean(1)
-        print(f"{label}: final {mean[-1]:.1f} s (seeds {', '.join(f'{x:.1f}' for x in d[:, -1])}), "
-              f"curve mean {d.mean():.1f} s, mean up to {args.early}: {early.mean():.1f} s "
-              f"(seeds {', '.join(f'{x:.1f}' for x in early)})")
+        print(
+            f"{label}: final {mean[-1]:.1f} s (seeds {', '.join(f'{x:.1f}' for x in d[:, -1])}), "
+            f"curve mean {d.mean():.1f} s, mean up to {args.early}: {early.mean():.1f} s "
+            f"(seeds {', '.join(f'{x:.1f}' for x in early)})"
+        )
     for i, (label, v) in enumerate(sorted(lines, key=lambda lv: lv[1])):
         ax.axhline(v, linestyle="--", linewidth=1, color="gray")
-        ax.annotate(f"{label} {v:.1f} s", (1.0, v), xycoords=("axes fraction", "data"), xytext=(4, 6 * i - 3),
-                    textcoords="offset points", fontsize=7, color="dimgray", va="center")
+        ax.annotate(
+            f"{label} {v:.1f} s",
+            (1.0, v),
+            xycoords=("axes fraction", "data"),
+            xytext=(4, 6 * i - 3),
+            textcoords="offset points",
+            fontsize=7,
+            color="dimgray",
+            va="center",
+        )
     ax.set_xlabel("training decisions")
     ax.set_ylabel("trip delay (s)")
     ax.set_title(args.title, fontsize=10)

@@ -32,8 +32,15 @@ from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S  # no
 from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options  # noqa: E402
 
 REPORT_KEYS = (
-    "trip_delay", "mean_waiting_time", "mean_speed", "total_stopped", "mean_stopped",
-    "departed", "arrived", "departed_total", "arrived_total",
+    "trip_delay",
+    "mean_waiting_time",
+    "mean_speed",
+    "total_stopped",
+    "mean_stopped",
+    "departed",
+    "arrived",
+    "departed_total",
+    "arrived_total",
 )
 """Traffic metrics printed for every episode (names of the SUMO backend's metrics)."""
 
@@ -45,9 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES)
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode k: seed + k)")
-    p.add_argument("--controller-min-phase-s", type=float, default=DEFAULT_MIN_PHASE_S,
-                   help=f"max-pressure / longest-queue: seconds a phase is kept before reconsidering "
-                        f"(default {DEFAULT_MIN_PHASE_S:g})")
+    p.add_argument(
+        "--controller-min-phase-s",
+        type=float,
+        default=DEFAULT_MIN_PHASE_S,
+        help=f"max-pressure / longest-queue: seconds a phase is kept before reconsidering "
+        f"(default {DEFAULT_MIN_PHASE_S:g})",
+    )
     add_sumo_args(p)
     p.add_argument("--run-dir", default="", help="bridge run folder (default runs/baseline-<controller>-<time>)")
     p.add_argument("--direct", action="store_true", help="no ROS: the controller drives the backend in a loop")
@@ -60,14 +71,28 @@ def backend_options(args: argparse.Namespace) -> dict[str, Any]:
     return sumo_backend_options(args, controller_obs=True)
 
 
-def _row(controller: str, episode: int, seed: int, ret: float, length: int, fallbacks: int,
-         metrics: dict[str, float]) -> dict[str, Any]:
-    return {"controller": controller, "episode": episode, "seed": seed, "return": ret, "length": length,
-            "fallbacks": fallbacks, **{k: metrics.get(k, float("nan")) for k in REPORT_KEYS}}
+def _row(
+    controller: str, episode: int, seed: int, ret: float, length: int, fallbacks: int, metrics: dict[str, float]
+) -> dict[str, Any]:
+    return {
+        "controller": controller,
+        "episode": episode,
+        "seed": seed,
+        "return": ret,
+        "length": length,
+        "fallbacks": fallbacks,
+        **{k: metrics.get(k, float("nan")) for k in REPORT_KEYS},
+    }
 
 
-def run_direct(env: str, controller: str, episodes: int, seed: int, options: dict[str, Any],
-               min_phase_s: float = DEFAULT_MIN_PHASE_S) -> list[dict[str, Any]]:
+def run_direct(
+    env: str,
+    controller: str,
+    episodes: int,
+    seed: int,
+    options: dict[str, Any],
+    min_phase_s: float = DEFAULT_MIN_PHASE_S,
+) -> list[dict[str, Any]]:
     """The controller against the backend in a plain loop (no ROS); one row per episode."""
     from cea_ros.core.controllers import build_controller
     from cea_ros.nodes.convert import space_from_spec
@@ -94,19 +119,35 @@ def run_direct(env: str, controller: str, episodes: int, seed: int, options: dic
         backend.close()
 
 
-def run_bridge(env: str, controller: str, episodes: int, seed: int, options: dict[str, Any],
-               run_dir: str, min_phase_s: float = DEFAULT_MIN_PHASE_S) -> list[dict[str, Any]]:
+def run_bridge(
+    env: str,
+    controller: str,
+    episodes: int,
+    seed: int,
+    options: dict[str, Any],
+    run_dir: str,
+    min_phase_s: float = DEFAULT_MIN_PHASE_S,
+) -> list[dict[str, Any]]:
     """The controller as the agent of the ROS stack (bridge, agent, trainer in one process)."""
     from cea_ros.core.controllers import build_controller
     from scripts.run_stack import StackConfig, run_in_process
 
     cfg = StackConfig(env=env, steps=0, episodes=episodes, seed=seed, run_dir=run_dir, backend=options)
-    summary = run_in_process(cfg, lambda space, s: build_controller(controller, space, s, min_phase_s=min_phase_s), progress=False)
+    summary = run_in_process(
+        cfg, lambda space, s: build_controller(controller, space, s, min_phase_s=min_phase_s), progress=False
+    )
     if summary.get("interrupted"):
         raise KeyboardInterrupt(summary["interrupted"])
     return [
-        _row(controller, int(r["episode"]), seed + int(r["episode"]), float(r["return"]), int(r["length"]),
-             int(r.get("fallbacks", 0)), r)
+        _row(
+            controller,
+            int(r["episode"]),
+            seed + int(r["episode"]),
+            float(r["return"]),
+            int(r["length"]),
+            int(r.get("fallbacks", 0)),
+            r,
+        )
         for r in summary.get("episodes_rows", [])
     ]
 
@@ -123,12 +164,12 @@ def main(argv: list[str] | None = None) -> int:
 
         check_backend(args.env, BackendOptions(**options))
         if args.direct:
-            rows = run_direct(args.env, args.controller, args.episodes, args.seed, options,
-                              args.controller_min_phase_s)
+            rows = run_direct(args.env, args.controller, args.episodes, args.seed, options, args.controller_min_phase_s)
         else:
             run_dir = args.run_dir or str(Path("runs") / f"baseline-{args.controller}-{time.strftime('%Y%m%d-%H%M%S')}")
-            rows = run_bridge(args.env, args.controller, args.episodes, args.seed, options, run_dir,
-                              args.controller_min_phase_s)
+            rows = run_bridge(
+                args.env, args.controller, args.episodes, args.seed, options, run_dir, args.controller_min_phase_s
+            )
     except ValueError as exc:
         print(f"run_baselines.py: error: {exc}", file=sys.stderr)
         return 2
@@ -138,10 +179,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             print(json.dumps(row), flush=True)
         else:
-            print(f"{row['controller']:>13s} ep {row['episode']:2d} seed {row['seed']:3d}  "
-                  f"delay {row['trip_delay']:7.2f} s  wait {row['mean_waiting_time']:6.2f} s  "
-                  f"speed {row['mean_speed']:5.2f} m/s  arrived {row['arrived_total']:5.0f}/"
-                  f"{row['departed_total']:5.0f}  return {row['return']:8.2f}  fallbacks {row['fallbacks']}")
+            print(
+                f"{row['controller']:>13s} ep {row['episode']:2d} seed {row['seed']:3d}  "
+                f"delay {row['trip_delay']:7.2f} s  wait {row['mean_waiting_time']:6.2f} s  "
+                f"speed {row['mean_speed']:5.2f} m/s  arrived {row['arrived_total']:5.0f}/"
+                f"{row['departed_total']:5.0f}  return {row['return']:8.2f}  fallbacks {row['fallbacks']}"
+            )
     if len(rows) < args.episodes:
         print(f"run_baselines.py: only {len(rows)} of {args.episodes} episodes finished", file=sys.stderr)
         return 1

@@ -146,24 +146,48 @@ class Progress:
 
 
 def _bridge_config(cfg: StackConfig, start_episode: int = 0) -> dict[str, Any]:
-    return {"env": cfg.env, "ns": cfg.namespace, "seed": cfg.seed, "mode": cfg.mode,
-            "max_steps": cfg.steps, "max_episodes": cfg.episodes, "min_reward_readers": 2,
-            "start_episode": start_episode}
+    return {
+        "env": cfg.env,
+        "ns": cfg.namespace,
+        "seed": cfg.seed,
+        "mode": cfg.mode,
+        "max_steps": cfg.steps,
+        "max_episodes": cfg.episodes,
+        "min_reward_readers": 2,
+        "start_episode": start_episode,
+    }
 
 
 def _trainer_config(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
     if cfg.live_checkpoint:
-        return {"ns": cfg.namespace, "run_dir": str(run_dir), "checkpoint_file": cfg.live_checkpoint,
-                "final_checkpoint": False}
-    return {"ns": cfg.namespace, "run_dir": str(run_dir), "resume": cfg.resume,
-            "checkpoint_every": cfg.checkpoint_every, "eval_every": cfg.eval_every, "keep_last": cfg.keep_last}
+        return {
+            "ns": cfg.namespace,
+            "run_dir": str(run_dir),
+            "checkpoint_file": cfg.live_checkpoint,
+            "final_checkpoint": False,
+        }
+    return {
+        "ns": cfg.namespace,
+        "run_dir": str(run_dir),
+        "resume": cfg.resume,
+        "checkpoint_every": cfg.checkpoint_every,
+        "eval_every": cfg.eval_every,
+        "keep_last": cfg.keep_last,
+    }
 
 
 def _agent_config(cfg: StackConfig) -> dict[str, Any]:
     live = bool(cfg.live_checkpoint)
-    return {"ns": cfg.namespace, "algo": cfg.algo, "seed": cfg.seed, "wait_for_restore": cfg.resume or live,
-            "overrides": json.dumps(cfg.overrides) if cfg.overrides else "",
-            "explore": not live, "learn": not live, "eval_every": 0 if live else cfg.eval_every}
+    return {
+        "ns": cfg.namespace,
+        "algo": cfg.algo,
+        "seed": cfg.seed,
+        "wait_for_restore": cfg.resume or live,
+        "overrides": json.dumps(cfg.overrides) if cfg.overrides else "",
+        "explore": not live,
+        "learn": not live,
+        "eval_every": 0 if live else cfg.eval_every,
+    }
 
 
 def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
@@ -206,9 +230,13 @@ def run_in_process(
     # Our own signal handling: the loop stops between two callbacks (rclpy's handler would shut
     # the context down under a running callback, whose next publish then raises).
     stop: list[str] = []
-    old = {s: signal.signal(s, lambda n, _f: stop.append(signal.Signals(n).name)) for s in (signal.SIGINT, signal.SIGTERM)}
-    rclpy.init(args=["run_stack", "--ros-args", *ros_args] if ros_args else None,
-               signal_handler_options=SignalHandlerOptions.NO)  # Jazzy: init() is no context manager
+    old = {
+        s: signal.signal(s, lambda n, _f: stop.append(signal.Signals(n).name)) for s in (signal.SIGINT, signal.SIGTERM)
+    }
+    rclpy.init(
+        args=["run_stack", "--ros-args", *ros_args] if ros_args else None,
+        signal_handler_options=SignalHandlerOptions.NO,
+    )  # Jazzy: init() is no context manager
     try:
         trainer = TrainerNode(_trainer_config(cfg, run_dir), parameter_overrides=sim_time)
         agent = AgentNode(agent_factory, _agent_config(cfg), parameter_overrides=sim_time)
@@ -244,8 +272,12 @@ def run_in_process(
         try:
             while not bridge.finished and not stop and (bridge_thread.is_alive() or not threaded):
                 ex.spin_once(timeout_sec=0.05)
-                bar.update(bridge.total_steps, bridge.episodes,
-                           trainer.returns[-1] if trainer.returns else None, _extra(trainer, agent))
+                bar.update(
+                    bridge.total_steps,
+                    bridge.episodes,
+                    trainer.returns[-1] if trainer.returns else None,
+                    _extra(trainer, agent),
+                )
             halt.set()
             if threaded:
                 bridge_thread.join()
@@ -268,12 +300,18 @@ def run_in_process(
             interrupted = stop[0] if stop else ""
             bar.close()
             # The latest counters, in the same shape as the stats topic gives them.
-            trainer.node_stats.update({n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, agent)})
-            summary = trainer.finalize({
-                "interrupted": interrupted,
-                "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
-                "bridge": bridge.stats(), "agent": agent.stats(), "episodes_rows": trainer.rows,
-            })
+            trainer.node_stats.update(
+                {n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, agent)}
+            )
+            summary = trainer.finalize(
+                {
+                    "interrupted": interrupted,
+                    "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                    "bridge": bridge.stats(),
+                    "agent": agent.stats(),
+                    "episodes_rows": trainer.rows,
+                }
+            )
             halt.set()
             if threaded:
                 bridge_thread.join()
@@ -301,7 +339,9 @@ def _extra(trainer: Any, agent: Any) -> str:
     return out
 
 
-def _run_live(cfg: StackConfig, trainer: Any, agent: Any, bar: Progress, stop: list[str], run_dir: Path) -> dict[str, Any]:
+def _run_live(
+    cfg: StackConfig, trainer: Any, agent: Any, bar: Progress, stop: list[str], run_dir: Path
+) -> dict[str, Any]:
     """Agent + trainer only, on topics someone else (a real controller) publishes."""
     ex = make_executor(cfg.executor)
     for n in (trainer, agent):
@@ -318,9 +358,15 @@ def _run_live(cfg: StackConfig, trainer: Any, agent: Any, bar: Progress, stop: l
     finally:
         bar.close()
         trainer.node_stats.update({"agent": {k: str(v) for k, v in agent.stats().items()}})
-        summary = trainer.finalize({"interrupted": stop[0] if stop else "", "live": True,
-                                    "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
-                                    "agent": agent.stats(), "episodes_rows": trainer.rows})
+        summary = trainer.finalize(
+            {
+                "interrupted": stop[0] if stop else "",
+                "live": True,
+                "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                "agent": agent.stats(),
+                "episodes_rows": trainer.rows,
+            }
+        )
         ex.shutdown()
         for n in (agent, trainer):
             n.destroy_node()
@@ -353,13 +399,16 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
     py = [sys.executable, "-m"]
     common = ["-p", f"use_sim_time:={'true' if cfg.sim_time else 'false'}"]
     cmds = {
-        "trainer": py + ["cea_ros.nodes.trainer_node", "--ros-args", *common,
-                         *_ros_params(_trainer_config(cfg, run_dir)), *ros_args],
-        "agent": py + ["cea_ros.nodes.agent_node", "--ros-args", *common,
-                       *_ros_params(_agent_config(cfg)), *ros_args],
-        "bridge": py + ["sim_bridge.node", "--ros-args",
-                        *_ros_params({**_bridge_config(cfg, _start_episode(cfg, run_dir)), **cfg.backend}),
-                        *ros_args],
+        "trainer": py
+        + ["cea_ros.nodes.trainer_node", "--ros-args", *common, *_ros_params(_trainer_config(cfg, run_dir)), *ros_args],
+        "agent": py + ["cea_ros.nodes.agent_node", "--ros-args", *common, *_ros_params(_agent_config(cfg)), *ros_args],
+        "bridge": py
+        + [
+            "sim_bridge.node",
+            "--ros-args",
+            *_ros_params({**_bridge_config(cfg, _start_episode(cfg, run_dir)), **cfg.backend}),
+            *ros_args,
+        ],
     }
     root = str(Path(__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)}
@@ -389,8 +438,11 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
                 if procs[name].poll() is not None and name not in reported and not interrupted:
                     # The bridge carries on (fallback actions without an agent); say so once.
                     reported.add(name)
-                    print(f"run_stack: the {name} process exited with code {procs[name].returncode}; "
-                          "the bridge goes on", file=sys.stderr, flush=True)
+                    print(
+                        f"run_stack: the {name} process exited with code {procs[name].returncode}; the bridge goes on",
+                        file=sys.stderr,
+                        flush=True,
+                    )
         bar.update(monitor.steps, monitor.episodes, monitor.last_return)
         monitor.close()
         try:  # the trainer exits by itself once the final checkpoint is written
@@ -483,31 +535,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--run-dir", default="", help="output folder (default runs/<env>-<time>)")
     p.add_argument("--ns", default="", help="entity namespace (default: the env's own)")
-    p.add_argument("--algo", default="auto",
-                   help="auto (default: rdqn-cea for discrete, ddpg-cea for box actions), rdqn, rdqn-per, "
-                        "rdqn-cea, rdqn-cea-per, ddpg, ddpg-per, ddpg-cea, ddpg-cea-per, or random (stand-in)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="algorithm config override, repeatable (cea.KEY for the augmenter)")
+    p.add_argument(
+        "--algo",
+        default="auto",
+        help="auto (default: rdqn-cea for discrete, ddpg-cea for box actions), rdqn, rdqn-per, "
+        "rdqn-cea, rdqn-cea-per, ddpg, ddpg-per, ddpg-cea, ddpg-cea-per, or random (stand-in)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="algorithm config override, repeatable (cea.KEY for the augmenter)",
+    )
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "live"))
     p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
     p.add_argument("--checkpoint-every", type=int, default=0, help="checkpoint every N steps (0: final only)")
-    p.add_argument("--keep-last", type=int, default=StackConfig.keep_last,
-                   help=f"step checkpoints kept (default {StackConfig.keep_last})")
-    p.add_argument("--eval-every", type=int, default=0,
-                   help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)")
-    p.add_argument("--final-eval", type=int, default=None, metavar="N",
-                   help="sumo: after training, evaluate the newest checkpoint greedily beside the signal's "
-                        "program on N evaluation seeds (default 2 with --env sumo, 0 otherwise)")
-    p.add_argument("--live", action="store_true",
-                   help="no bridge: an inference-only agent from --checkpoint on existing topics of --ns")
+    p.add_argument(
+        "--keep-last",
+        type=int,
+        default=StackConfig.keep_last,
+        help=f"step checkpoints kept (default {StackConfig.keep_last})",
+    )
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=0,
+        help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)",
+    )
+    p.add_argument(
+        "--final-eval",
+        type=int,
+        default=None,
+        metavar="N",
+        help="sumo: after training, evaluate the newest checkpoint greedily beside the signal's "
+        "program on N evaluation seeds (default 2 with --env sumo, 0 otherwise)",
+    )
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="no bridge: an inference-only agent from --checkpoint on existing topics of --ns",
+    )
     p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
     p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="ROS topic remap (repeatable)")
     p.add_argument("--processes", action="store_true", help="each node in its own OS process")
     p.add_argument("--executor", default="events", choices=EXECUTORS, help="rclpy executor (default: events)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--sim-time", action="store_true",
-                   help="agent and trainer use_sim_time (follow /clock; costs two callbacks per step)")
+    p.add_argument(
+        "--sim-time",
+        action="store_true",
+        help="agent and trainer use_sim_time (follow /clock; costs two callbacks per step)",
+    )
     add_sumo_args(p)
     return p
 
@@ -520,7 +599,7 @@ def main(argv: list[str] | None = None) -> int:
     ros_args: list[str] = []
     if "--ros-args" in raw:
         i = raw.index("--ros-args")
-        ros_args = raw[i + 1:]
+        ros_args = raw[i + 1 :]
         raw = remove_ros_args(["run_stack", *raw])[1:]
     args = build_parser().parse_args(raw)
     for r in args.remap:
@@ -540,12 +619,27 @@ def main(argv: list[str] | None = None) -> int:
         if args.resume and args.run_dir and args.run_dir != args.resume:
             raise ValueError("--resume DIR continues DIR: leave --run-dir out")
         cfg = StackConfig(
-            env=args.env, steps=args.steps, episodes=args.episodes, seed=args.seed, run_dir=args.resume or args.run_dir,
-            ns=args.ns, algo=args.algo, mode=args.mode, processes=args.processes, executor=args.executor,
-            resume=bool(args.resume), checkpoint_every=args.checkpoint_every, keep_last=args.keep_last, overrides=parse_set(args.set),
-            live_checkpoint=args.checkpoint, sim_time=args.sim_time, eval_every=args.eval_every,
-            backend={**({"episode_steps": args.episode_steps} if args.episode_steps else {}),
-                     **(sumo_backend_options(args) if args.env == "sumo" else {})},
+            env=args.env,
+            steps=args.steps,
+            episodes=args.episodes,
+            seed=args.seed,
+            run_dir=args.resume or args.run_dir,
+            ns=args.ns,
+            algo=args.algo,
+            mode=args.mode,
+            processes=args.processes,
+            executor=args.executor,
+            resume=bool(args.resume),
+            checkpoint_every=args.checkpoint_every,
+            keep_last=args.keep_last,
+            overrides=parse_set(args.set),
+            live_checkpoint=args.checkpoint,
+            sim_time=args.sim_time,
+            eval_every=args.eval_every,
+            backend={
+                **({"episode_steps": args.episode_steps} if args.episode_steps else {}),
+                **(sumo_backend_options(args) if args.env == "sumo" else {}),
+            },
         )
         from cea_ros.nodes.agent_node import check_algo
 
@@ -570,8 +664,10 @@ def main(argv: list[str] | None = None) -> int:
     mean = summary.get("mean_return")
     mean_s = "-" if mean is None else f"{mean:.3f}"
     state = f" (interrupted by {summary['interrupted']})" if summary.get("interrupted") else ""
-    print(f"run_stack: {summary.get('steps', 0)} steps, {summary.get('episodes', 0)} episodes, "
-          f"mean return {mean_s}{state}; run directory: {cfg.run_dir}")
+    print(
+        f"run_stack: {summary.get('steps', 0)} steps, {summary.get('episodes', 0)} episodes, "
+        f"mean return {mean_s}{state}; run directory: {cfg.run_dir}"
+    )
     if summary.get("interrupted"):
         return 130 if summary["interrupted"] == "SIGINT" else 143
     bad = {n: c for n, c in summary.get("exit_codes", {}).items() if c not in (0, None)}
@@ -599,9 +695,13 @@ def _final_evaluation(cfg: StackConfig, n: int) -> int:
         print(f"run_stack: error: final evaluation failed: {exc}", file=sys.stderr)
         return 1
     for r in rows:
-        print(f"  {r['controller']:<32} trip delay {r['trip_delay']:7.1f} s   wait {r['mean_waiting_time']:6.1f} s   "
-              f"arrived {r['arrived_total']:.0f}/{r['departed_total']:.0f}")
-    (Path(cfg.run_dir) / "final_eval.json").write_text(json.dumps({"seeds": seeds, "controllers": rows}, indent=2) + "\n")
+        print(
+            f"  {r['controller']:<32} trip delay {r['trip_delay']:7.1f} s   wait {r['mean_waiting_time']:6.1f} s   "
+            f"arrived {r['arrived_total']:.0f}/{r['departed_total']:.0f}"
+        )
+    (Path(cfg.run_dir) / "final_eval.json").write_text(
+        json.dumps({"seeds": seeds, "controllers": rows}, indent=2) + "\n"
+    )
     return 0
 
 

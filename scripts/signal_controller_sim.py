@@ -151,7 +151,8 @@ def _import_sumo_rl(use_libsumo: bool) -> Any:
         os.environ["SUMO_HOME"] = str(sumo.SUMO_HOME)
     except ImportError:
         if not os.environ.get("SUMO_HOME"):
-            raise SystemExit("signal_controller_sim: SUMO not found: pip install eclipse-sumo libsumo sumo-rl")
+            msg = "signal_controller_sim: SUMO not found: pip install eclipse-sumo libsumo sumo-rl"
+            raise SystemExit(msg) from None
     if use_libsumo:
         os.environ["LIBSUMO_AS_TRACI"] = "1"
     else:
@@ -211,8 +212,12 @@ class Intersection:
     def labels(self) -> list[str]:
         """One label per observation component (sumo-rl's default observation)."""
         lanes = list(self.ts.lanes)
-        return ([f"phase:{k}" for k in range(self.num_actions)] + ["min_green"]
-                + [f"density:{lane}" for lane in lanes] + [f"queue:{lane}" for lane in lanes])
+        return (
+            [f"phase:{k}" for k in range(self.num_actions)]
+            + ["min_green"]
+            + [f"density:{lane}" for lane in lanes]
+            + [f"queue:{lane}" for lane in lanes]
+        )
 
     def program_phase(self) -> int:
         """The green the controller's own program would select now."""
@@ -303,8 +308,9 @@ class SignalController:
         self._obs_pub = self.node.create_publisher(Float64MultiArray, args.observation_topic, OBS_QOS)
         self._rew_pub = self.node.create_publisher(Float64MultiArray, args.reward_topic, REWARD_QOS)
         self._stats_pub = self.node.create_publisher(DiagnosticArray, args.stats_topic, STATS_QOS)
-        self._action_sub = self.node.create_subscription(Float64MultiArray, args.action_topic, self._on_action,
-                                                         ACTION_QOS)
+        self._action_sub = self.node.create_subscription(
+            Float64MultiArray, args.action_topic, self._on_action, ACTION_QOS
+        )
 
     # ------------------------------------------------------------ contract messages
 
@@ -313,28 +319,35 @@ class SignalController:
         n = self.sim.num_actions
         labels = self.sim.labels()
         a = self.args
-        return json.dumps({
-            "contract_version": CONTRACT_VERSION,
-            "env": "sumo",
-            "observation": {"size": len(labels), "labels": labels, "action_determined": list(range(n))},
-            "action": {"kind": "discrete", "n": n},
-            "reward_name": "diff-waiting-time",
-            "metric_names": list(METRIC_NAMES),
-            "episode_metrics": [],
-            "decision_period_s": float(a.delta_time),
-            "extra": {
-                "namespace": self.node.get_namespace(),
-                "ts_id": self.sim.ts_id,
-                "controller": "signal_controller_sim (stand-alone; fixed-time program fallback)",
-                "net": a.net, "route": a.route, "begin_s": a.begin, "seconds": a.seconds,
-                "yellow_s": a.yellow, "min_green_s": a.min_green,
-                "program_shares_s": list(self.sim.plan.shares),
-                "fallback": "the controller's own fixed-time program (each green for its share of the cycle)",
-                # Span of discounted returns of diff-waiting-time on such an intersection: a hint
-                # to value-distribution agents (their return support), not part of the contract.
-                "value_range": [float(a.value_range[0]), float(a.value_range[1])],
+        return json.dumps(
+            {
+                "contract_version": CONTRACT_VERSION,
+                "env": "sumo",
+                "observation": {"size": len(labels), "labels": labels, "action_determined": list(range(n))},
+                "action": {"kind": "discrete", "n": n},
+                "reward_name": "diff-waiting-time",
+                "metric_names": list(METRIC_NAMES),
+                "episode_metrics": [],
+                "decision_period_s": float(a.delta_time),
+                "extra": {
+                    "namespace": self.node.get_namespace(),
+                    "ts_id": self.sim.ts_id,
+                    "controller": "signal_controller_sim (stand-alone; fixed-time program fallback)",
+                    "net": a.net,
+                    "route": a.route,
+                    "begin_s": a.begin,
+                    "seconds": a.seconds,
+                    "yellow_s": a.yellow,
+                    "min_green_s": a.min_green,
+                    "program_shares_s": list(self.sim.plan.shares),
+                    "fallback": "the controller's own fixed-time program (each green for its share of the cycle)",
+                    # Span of discounted returns of diff-waiting-time on such an intersection: a hint
+                    # to value-distribution agents (their return support), not part of the contract.
+                    "value_range": [float(a.value_range[0]), float(a.value_range[1])],
+                },
             },
-        }, sort_keys=True)
+            sort_keys=True,
+        )
 
     def publish_spec(self) -> None:
         """Latch the spec."""
@@ -343,27 +356,47 @@ class SignalController:
     def publish_observation(self, final: bool) -> None:
         """Observation ``(episode, step)`` of the current state."""
         header = [float(self.episode), float(self.step_id), self.sim.sim_time(), 1.0 if final else 0.0]
-        self._obs_pub.publish(_pack([("header:episode,step,sim_time,final", header),
-                                     ("observation", list(self.sim.obs))]))
+        self._obs_pub.publish(
+            _pack([("header:episode,step,sim_time,final", header), ("observation", list(self.sim.obs))])
+        )
 
-    def publish_reward(self, reward: float, truncated: bool, fallback: bool, executed: int,
-                       metrics: dict[str, float]) -> None:
+    def publish_reward(
+        self, reward: float, truncated: bool, fallback: bool, executed: int, metrics: dict[str, float]
+    ) -> None:
         """Reward of decision ``(episode, step)`` with the action actually executed."""
-        header = [float(self.episode), float(self.step_id), reward, 0.0, 1.0 if truncated else 0.0,
-                  1.0 if fallback else 0.0, self.sim.sim_time()]
-        self._rew_pub.publish(_pack([
-            ("header:episode,step,reward,terminated,truncated,fallback,sim_time", header),
-            ("action", [float(executed)]),
-            ("metrics:" + ",".join(METRIC_NAMES), [metrics[m] for m in METRIC_NAMES]),
-        ]))
+        header = [
+            float(self.episode),
+            float(self.step_id),
+            reward,
+            0.0,
+            1.0 if truncated else 0.0,
+            1.0 if fallback else 0.0,
+            self.sim.sim_time(),
+        ]
+        self._rew_pub.publish(
+            _pack(
+                [
+                    ("header:episode,step,reward,terminated,truncated,fallback,sim_time", header),
+                    ("action", [float(executed)]),
+                    ("metrics:" + ",".join(METRIC_NAMES), [metrics[m] for m in METRIC_NAMES]),
+                ]
+            )
+        )
 
     def publish_stats(self) -> None:
         """One ``controller`` status with the counters."""
         c = self.count
-        values = {"state": self.state, "decisions": c.decisions, "applied": c.applied, "fallbacks": c.fallbacks,
-                  "dropped": c.dropped, "episode": self.episode, "step": self.step_id,
-                  "sim_time": f"{self.sim.sim_time():.1f}",
-                  **{f"dropped_{k}": v for k, v in sorted(c.dropped_by_kind.items())}}
+        values = {
+            "state": self.state,
+            "decisions": c.decisions,
+            "applied": c.applied,
+            "fallbacks": c.fallbacks,
+            "dropped": c.dropped,
+            "episode": self.episode,
+            "step": self.step_id,
+            "sim_time": f"{self.sim.sim_time():.1f}",
+            **{f"dropped_{k}": v for k, v in sorted(c.dropped_by_kind.items())},
+        }
         status = DiagnosticStatus()
         status.level = DiagnosticStatus.OK
         status.name = "controller"
@@ -426,8 +459,11 @@ class SignalController:
         self.state = "waiting for peers"
         until = time.monotonic() + timeout_s
         while not self.stop_reason and time.monotonic() < until:
-            if (self._obs_pub.get_subscription_count() > 0 and self._rew_pub.get_subscription_count() > 0
-                    and self.node.count_publishers(self._action_sub.topic_name) > 0):
+            if (
+                self._obs_pub.get_subscription_count() > 0
+                and self._rew_pub.get_subscription_count() > 0
+                and self.node.count_publishers(self._action_sub.topic_name) > 0
+            ):
                 return
             self.tick(0.05)
 
@@ -475,10 +511,19 @@ class SignalController:
     def summary(self) -> dict[str, Any]:
         """The exit JSON."""
         c = self.count
-        return {"ns": self.node.get_namespace(), "decisions": c.decisions, "applied": c.applied,
-                "fallbacks": c.fallbacks, "dropped": c.dropped, "dropped_by_kind": c.dropped_by_kind,
-                "episodes_finished": c.episodes, "episode": self.episode, "step": self.step_id,
-                "sim_time": round(self.sim.sim_time(), 1), "stopped_by": self.stop_reason or "error"}
+        return {
+            "ns": self.node.get_namespace(),
+            "decisions": c.decisions,
+            "applied": c.applied,
+            "fallbacks": c.fallbacks,
+            "dropped": c.dropped,
+            "dropped_by_kind": c.dropped_by_kind,
+            "episodes_finished": c.episodes,
+            "episode": self.episode,
+            "step": self.step_id,
+            "sim_time": round(self.sim.sim_time(), 1),
+            "stopped_by": self.stop_reason or "error",
+        }
 
     def close(self) -> None:
         """Release the ROS entities."""
@@ -492,8 +537,10 @@ class SignalController:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
-    p = argparse.ArgumentParser(prog="signal_controller_sim.py",
-                                description="A stand-alone SUMO signal controller speaking the cea-ros contract.")
+    p = argparse.ArgumentParser(
+        prog="signal_controller_sim.py",
+        description="A stand-alone SUMO signal controller speaking the cea-ros contract.",
+    )
     p.add_argument("--net", required=True, help="SUMO network (.net.xml) with one traffic light")
     p.add_argument("--route", required=True, help="SUMO route file(s) (.rou.xml, comma-separated)")
     p.add_argument("--begin", type=int, default=1000, help="simulated second episodes start at (default 1000)")
@@ -506,12 +553,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decisions", type=int, default=0, help="stop after N decisions (default 0: run until stopped)")
     p.add_argument("--realtime", action="store_true", help="pace decisions by wall time (delta_time / speed)")
     p.add_argument("--speed", type=float, default=1.0, help="with --realtime: simulated seconds per wall second")
-    p.add_argument("--deadline-s", type=float, default=0.2,
-                   help="without --realtime: wall seconds to wait for an action per decision (default 0.2)")
-    p.add_argument("--wait-peers", type=float, default=0.0,
-                   help="wait up to S wall seconds for an agent (obs/reward readers, action writer) before starting")
-    p.add_argument("--value-range", type=float, nargs=2, default=(-100.0, 100.0), metavar=("LO", "HI"),
-                   help="span of discounted returns announced in spec.extra (default -100 100)")
+    p.add_argument(
+        "--deadline-s",
+        type=float,
+        default=0.2,
+        help="without --realtime: wall seconds to wait for an action per decision (default 0.2)",
+    )
+    p.add_argument(
+        "--wait-peers",
+        type=float,
+        default=0.0,
+        help="wait up to S wall seconds for an agent (obs/reward readers, action writer) before starting",
+    )
+    p.add_argument(
+        "--value-range",
+        type=float,
+        nargs=2,
+        default=(-100.0, 100.0),
+        metavar=("LO", "HI"),
+        help="span of discounted returns announced in spec.extra (default -100 100)",
+    )
     p.add_argument("--traci", action="store_true", help="run SUMO over TraCI instead of libsumo")
     for name in ("spec", "observation", "reward", "action", "stats"):
         p.add_argument(f"--{name}-topic", default=name, help=f"topic name, relative to --ns (default {name})")

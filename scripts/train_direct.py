@@ -79,8 +79,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.env not in ENV_NAMES:
         p.error(f"env {args.env!r} has no backend in sim_bridge.backends yet; available: {', '.join(ENV_NAMES)}")
     try:
-        options = BackendOptions(episode_steps=args.episode_steps,
-                                 **(sumo_backend_options(args) if args.env == "sumo" else {}))
+        options = BackendOptions(
+            episode_steps=args.episode_steps, **(sumo_backend_options(args) if args.env == "sumo" else {})
+        )
         check_backend(args.env, options)
     except ValueError as exc:
         p.error(str(exc))

@@ -5,12 +5,13 @@
     python scripts/train_sta.py --env sumo --observation traffic --action-mask --steps 4000 \
         --condition-on-state --standardize --out sta_sumo.pt
 
-A random policy (feasible actions only where the spec declares a mask) drives the backend for ``--steps`` transitions; 10% are held out. The STA is
-trained for ``--updates`` minibatch steps and evaluated on the held-out part (reconstruction
-error, silhouette of generated state changes grouped by action). The output is ``torch.save`` of
-a plain dict (tensors, numbers, strings; ``torch.load(weights_only=True)`` reads it) that
-``CounterfactualAugmenter.load_sta`` accepts; an agent loads it with ``--set cea.sta_file=FILE``
-(with the same ``cea.sta`` options). Prints one JSON line with the quality figures.
+A random policy (feasible actions only where the spec declares a mask) drives the backend for
+``--steps`` transitions; 10% are held out. The STA is trained for ``--updates`` minibatch steps
+and evaluated on the held-out part (reconstruction error, silhouette of generated state changes
+grouped by action). The output is ``torch.save`` of a plain dict (tensors, numbers, strings;
+``torch.load(weights_only=True)`` reads it) that ``CounterfactualAugmenter.load_sta`` accepts; an
+agent loads it with ``--set cea.sta_file=FILE`` (with the same ``cea.sta`` options). Prints one
+JSON line with the quality figures.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     """Command line entry point; returns the exit status."""
     from sim_bridge.backends import ENV_NAMES
 
-    p = OneLineParser(prog="train_sta",
-                      description="Pre-train the CEA state transition autoencoder on random interaction.")
+    p = OneLineParser(
+        prog="train_sta", description="Pre-train the CEA state transition autoencoder on random interaction."
+    )
     p.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
     p.add_argument("--steps", type=int, required=True, help="random-interaction transitions to collect (>= 20)")
     p.add_argument("--out", required=True, help="output file (torch.save of a plain dict)")
@@ -59,8 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from cea_ros.core.cea_config import STAConfig
 
-        sta_config = STAConfig(hidden=args.hidden, latent=args.latent, condition_on_state=args.condition_on_state,
-                               standardize=args.standardize)
+        sta_config = STAConfig(
+            hidden=args.hidden,
+            latent=args.latent,
+            condition_on_state=args.condition_on_state,
+            standardize=args.standardize,
+        )
     except ValueError as exc:
         return _fail(str(exc))
 
@@ -75,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        options = BackendOptions(episode_steps=args.episode_steps,
-                                 **(sumo_backend_options(args) if args.env == "sumo" else {}))
+        options = BackendOptions(
+            episode_steps=args.episode_steps, **(sumo_backend_options(args) if args.env == "sumo" else {})
+        )
         backend = make_backend(args.env, options)
     except (ValueError, BackendError) as exc:
         return _fail(str(exc))
@@ -119,17 +126,28 @@ def main(argv: list[str] | None = None) -> int:
     fit = sta.fit(obs_t[train], act_t[train], next_t[train], args.updates, gen)
     quality = sta_quality(sta, obs_t[hold], act_t[hold], next_t[hold], gen)
     summary = {
-        "env": args.env, "steps": args.steps, "seed": args.seed, "updates": args.updates,
-        "train_transitions": int(train.numel()), "heldout_transitions": int(n_hold),
-        "nan_dropped": int((~finite).sum()), "backend_faults": faults, "episodes": episode,
-        "final_train_loss": fit["sta_loss"], **{f"heldout_{k}": v for k, v in quality.items()},
+        "env": args.env,
+        "steps": args.steps,
+        "seed": args.seed,
+        "updates": args.updates,
+        "train_transitions": int(train.numel()),
+        "heldout_transitions": int(n_hold),
+        "nan_dropped": int((~finite).sum()),
+        "backend_faults": faults,
+        "episodes": episode,
+        "final_train_loss": fit["sta_loss"],
+        **{f"heldout_{k}": v for k, v in quality.items()},
         "wall_s": round(time.perf_counter() - t0, 2),
     }
-    payload = sta.to_payload(extra={
-        "env": args.env, "steps": args.steps, "seed": args.seed,
-        "sta_config": dataclasses.asdict(sta_config),
-        "quality": {k: float(v) for k, v in quality.items()},
-    })
+    payload = sta.to_payload(
+        extra={
+            "env": args.env,
+            "steps": args.steps,
+            "seed": args.seed,
+            "sta_config": dataclasses.asdict(sta_config),
+            "quality": {k: float(v) for k, v in quality.items()},
+        }
+    )
     torch.save(payload, out)
     print(json.dumps({**summary, "out": str(out)}), flush=True)
     return 0

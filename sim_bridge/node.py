@@ -251,8 +251,15 @@ class BridgeNode(Node):
             self.get_logger().warning(f"episode {sid.episode} truncated: {res.info}")
         executed = action if res.executed_action is None else res.executed_action
         rew = Reward(
-            sid.episode, sid.step, float(res.reward), bool(res.terminated), bool(res.truncated),
-            fallback, self.backend.sim_time(), np.asarray(executed, dtype=np.float64), dict(res.metrics),
+            sid.episode,
+            sid.step,
+            float(res.reward),
+            bool(res.terminated),
+            bool(res.truncated),
+            fallback,
+            self.backend.sim_time(),
+            np.asarray(executed, dtype=np.float64),
+            dict(res.metrics),
         )
         self._return += rew.reward
         if split:
@@ -269,8 +276,10 @@ class BridgeNode(Node):
 
     def _limit_reached(self) -> bool:
         """The run's step or episode limit is reached."""
-        return bool((self.cfg.max_steps and self.total_steps >= self.cfg.max_steps) or (
-            self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes))
+        return bool(
+            (self.cfg.max_steps and self.total_steps >= self.cfg.max_steps)
+            or (self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes)
+        )
 
     def _after_step(self, rew: Reward, final_obs: bool = True) -> None:
         """Episode and run bookkeeping once the reward of a step is out; the next observation
@@ -278,8 +287,11 @@ class BridgeNode(Node):
         if rew.done:
             self.episodes += 1
             if final_obs:
-                self._obs_pub.publish(codecs.encode_observation(
-                    Observation(rew.episode, rew.step + 1, rew.sim_time, True, self._last_obs)))
+                self._obs_pub.publish(
+                    codecs.encode_observation(
+                        Observation(rew.episode, rew.step + 1, rew.sim_time, True, self._last_obs)
+                    )
+                )
         if self._limit_reached():
             self.finished = True
             self.publish_stats()
@@ -338,8 +350,11 @@ class BridgeNode(Node):
         self.clipped += int(act.clipped)
         if self.spec.action_mask and self._last_obs[self.spec.action_mask[int(act.values[0])]] < 0.5:
             self.infeasible += 1  # taken as sent: the simulator holds the phase, as it always did
-            self.get_logger().warning(f"action {int(act.values[0])} for {self._expected} is infeasible "
-                                      "(the spec's action_mask): the simulator holds", throttle_duration_sec=1.0)
+            self.get_logger().warning(
+                f"action {int(act.values[0])} for {self._expected} is infeasible "
+                "(the spec's action_mask): the simulator holds",
+                throttle_duration_sec=1.0,
+            )
         if self.cfg.mode == "live" and self.cfg.realtime:
             self._pending_live = act  # applied at the decision tick; the newest wins
             return
@@ -394,8 +409,11 @@ class BridgeNode(Node):
     def stats(self) -> dict[str, float | int | str]:
         """Current counters (the content of the stats topic)."""
         d: dict[str, float | int | str] = {
-            "state": "finished" if self.finished else "stopped" if self.stopped else (
-                "running" if self.started else "waiting_for_agent"),
+            "state": "finished"
+            if self.finished
+            else "stopped"
+            if self.stopped
+            else ("running" if self.started else "waiting_for_agent"),
             "steps": self.total_steps,
             "episodes": self.episodes,
             "last_return": "" if self.last_return is None else round(self.last_return, 6),
@@ -436,6 +454,7 @@ class BridgeNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished."""
+
     def on_exit(node: BridgeNode, spin_until: Any) -> None:
         if not node.finished:  # tell the trainer, which then takes its final checkpoint
             node.halt()

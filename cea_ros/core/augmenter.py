@@ -31,8 +31,17 @@ from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.sta import ActionDeterminedMap, StateTransitionAutoencoder
 
 DIAGNOSTIC_KEYS = (
-    "aug_ms", "n_cf_added", "n_sources", "n_queries", "sta_loss", "sta_pretrained",
-    "nan_rejected", "cf_fraction", "infeasible_dropped", "self_match_kept", "self_match_excluded",
+    "aug_ms",
+    "n_cf_added",
+    "n_sources",
+    "n_queries",
+    "sta_loss",
+    "sta_pretrained",
+    "nan_rejected",
+    "cf_fraction",
+    "infeasible_dropped",
+    "self_match_kept",
+    "self_match_excluded",
 )
 """Keys of the dict returned by :meth:`CounterfactualAugmenter.on_env_step` (always all of them)."""
 STA_CHUNK = 4096
@@ -75,7 +84,7 @@ class _L2Blocks:
         t2 = ta[:, self.o]
         torch.sum(t * t, dim=1, out=t2)
         t.mul_(-2.0)
-        ta[:, self.o + 1:] = 0.0
+        ta[:, self.o + 1 :] = 0.0
         ok = torch.isfinite(t2)
         if valid is not None:
             ok &= valid
@@ -182,15 +191,16 @@ class TargetCache:
             self.spread = max(rms, 1e-6)
         if self.kind == "amx":  # from the start of n's block, so the block norms stay aligned
             a0 = self.n // nn_amx.BLOCK * nn_amx.BLOCK
-            valid = torch.from_numpy(~buffer.is_cf[a0: upto])
-            _, bt = nn_amx.prepare_targets(torch.from_numpy(buffer.next_obs[a0: upto]), self.center, valid,
-                                           out=self.rows[a0: upto])
-            self.block_tmax[a0 // nn_amx.BLOCK: a0 // nn_amx.BLOCK + len(bt)] = bt
+            valid = torch.from_numpy(~buffer.is_cf[a0:upto])
+            _, bt = nn_amx.prepare_targets(
+                torch.from_numpy(buffer.next_obs[a0:upto]), self.center, valid, out=self.rows[a0:upto]
+            )
+            self.block_tmax[a0 // nn_amx.BLOCK : a0 // nn_amx.BLOCK + len(bt)] = bt
         else:
-            valid = torch.from_numpy(~buffer.is_cf[self.n: upto])
-            block = torch.from_numpy(buffer.next_obs[self.n: upto])
+            valid = torch.from_numpy(~buffer.is_cf[self.n : upto])
+            block = torch.from_numpy(buffer.next_obs[self.n : upto])
             blocks = _L2Blocks(torch.zeros(1, self.obs_size), self.center)
-            self.rows[self.n: upto] = blocks.prepare(block, valid)
+            self.rows[self.n : upto] = blocks.prepare(block, valid)
         self.n = upto
 
 
@@ -207,8 +217,9 @@ class _L1Blocks:
             ok &= valid
         return torch.nan_to_num(block, nan=0.0, posinf=0.0, neginf=0.0), ~ok
 
-    def dist(self, rows: torch.Tensor | slice, prepared: tuple[torch.Tensor, torch.Tensor],
-             out: torch.Tensor | None = None) -> torch.Tensor:
+    def dist(
+        self, rows: torch.Tensor | slice, prepared: tuple[torch.Tensor, torch.Tensor], out: torch.Tensor | None = None
+    ) -> torch.Tensor:
         block, invalid = prepared
         d = torch.cdist(self.queries[rows], block, p=1.0)
         return d.masked_fill_(invalid[None, :], math.inf)
@@ -278,9 +289,9 @@ def nearest_real(
             return cache[jb]
         j = jb * tb
         if prepared is not None and min(j + tb, n_t) <= prepared.n:
-            return prepared.rows[j: min(j + tb, n_t)]
-        block_valid = None if tgt_valid is None else tgt_valid[j: j + tb]
-        block = blocks.prepare(tgt[j: j + tb].to(torch.float32), block_valid)
+            return prepared.rows[j : min(j + tb, n_t)]
+        block_valid = None if tgt_valid is None else tgt_valid[j : j + tb]
+        block = blocks.prepare(tgt[j : j + tb].to(torch.float32), block_valid)
         nonlocal cached
         if cached + blocks.nbytes(block) <= cache_bytes:
             cache[jb] = block
@@ -299,7 +310,7 @@ def nearest_real(
             for i in range(s0, s1, qb):
                 nq = min(qb, s1 - i)
                 d = blocks.dist(slice(i, i + nq), block, out=buf[: nq * nt].view(nq, nt))
-                torch.amin(d, 1, out=table[jb, i - s0: i - s0 + nq])
+                torch.amin(d, 1, out=table[jb, i - s0 : i - s0 + nq])
         torch.min(table, 0, out=(best[s0:s1], best_blk[s0:s1]))
     approx = best + blocks.q2
     found = torch.isfinite(approx)
@@ -316,8 +327,8 @@ def nearest_real(
         blk_ids, counts = torch.unique_consecutive(best_blk[sel_sorted], return_counts=True)
         start = 0
         for jb, c in zip(blk_ids.tolist(), counts.tolist()):
-            rows = sel_sorted[start: start + c]
-            target[order[start: start + c]] = blocks.dist(rows, prepared_block(jb)).argmin(1) + jb * tb
+            rows = sel_sorted[start : start + c]
+            target[order[start : start + c]] = blocks.dist(rows, prepared_block(jb)).argmin(1) + jb * tb
             start += c
     diff = queries[sel] - tgt[target.clamp_min(0)].to(torch.float32)
     dist = diff.norm(dim=1) if metric == "l2" else diff.abs().sum(1)
@@ -331,8 +342,9 @@ def nearest_real(
     return Matches(sel[order], target[order], dist[order])
 
 
-def _nearest_amx(queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor | None, keep: int | None,
-                 prepared: TargetCache | None) -> Matches:
+def _nearest_amx(
+    queries: torch.Tensor, tgt: torch.Tensor, valid: torch.Tensor | None, keep: int | None, prepared: TargetCache | None
+) -> Matches:
     """:func:`nearest_real` by :func:`cea_ros.core.nn_amx.nearest_real_amx` (exact float32 result)."""
     tgt = tgt if tgt.dtype == torch.float32 else tgt.to(torch.float32)
     amx_rows = prepared.amx_targets() if prepared is not None else None
@@ -390,8 +402,14 @@ class CounterfactualAugmenter:
     steps until the buffer is full (or on, with ``augment_when_full``).
     """
 
-    def __init__(self, space: SpaceSpec, buffer: ReplayBuffer, sta: StateTransitionAutoencoder,
-                 config: CEAConfig, generator: torch.Generator) -> None:
+    def __init__(
+        self,
+        space: SpaceSpec,
+        buffer: ReplayBuffer,
+        sta: StateTransitionAutoencoder,
+        config: CEAConfig,
+        generator: torch.Generator,
+    ) -> None:
         if buffer.obs_size != space.obs_size:
             raise ValueError(f"buffer obs_size {buffer.obs_size} != spec obs_size {space.obs_size}")
         if buffer.action_size != space.action_size:
@@ -400,9 +418,7 @@ class CounterfactualAugmenter:
                 "build the buffer with action_size=space.action_size"
             )
         if config.sta.set_action_determined and not space.discrete:
-            raise ValueError(
-                "sta.set_action_determined needs a discrete action space; turn it off for box actions"
-            )
+            raise ValueError("sta.set_action_determined needs a discrete action space; turn it off for box actions")
         self.space = space
         self.buffer = buffer
         self.sta = sta
@@ -430,8 +446,11 @@ class CounterfactualAugmenter:
         self._pretrain_left = 0
         self.last_sta_loss = 0.0
         self.nn_backend = resolve_backend(config.nn_backend, config.distance)
-        self.target_cache = (TargetCache(space.obs_size, config.nn_cache_mb << 20, self.nn_backend)
-                             if config.distance == "l2" and config.nn_cache_mb else None)
+        self.target_cache = (
+            TargetCache(space.obs_size, config.nn_cache_mb << 20, self.nn_backend)
+            if config.distance == "l2" and config.nn_cache_mb
+            else None
+        )
         self._low = torch.as_tensor(space.action_low, dtype=torch.float32)
         self._high = torch.as_tensor(space.action_high, dtype=torch.float32)
 
@@ -440,15 +459,19 @@ class CounterfactualAugmenter:
         """Account for one real step; train the STA / augment when due. Returns diagnostics."""
         self.steps += 1
         out = dict.fromkeys(DIAGNOSTIC_KEYS, 0.0)
-        arrays = tuple(np.asarray(x, dtype=np.float64) for x in (
-            transition.obs, transition.action, transition.next_obs, [transition.reward]))
+        arrays = tuple(
+            np.asarray(x, dtype=np.float64)
+            for x in (transition.obs, transition.action, transition.next_obs, [transition.reward])
+        )
         if all(np.isfinite(a).all() for a in arrays):
             self.real_seen += 1
             if self.ad_map is not None and self.sta_ready:  # before pre-training it learns from the buffer
                 self.ad_map.update(torch.from_numpy(arrays[1]), torch.from_numpy(arrays[2])[None])
         else:
             self.nan_rejected += 1  # the buffer row is skipped by every round and by STA training
-        if not self.sta_ready and (self._pretrain_rows is not None or self.real_seen >= self.config.pretrain_transitions):
+        if not self.sta_ready and (
+            self._pretrain_rows is not None or self.real_seen >= self.config.pretrain_transitions
+        ):
             if self._pretrain_rows is None and len(self._real_finite()):  # else nothing stored yet: next step
                 self._begin_pretraining()
             if self._pretrain_rows is not None:
@@ -456,8 +479,11 @@ class CounterfactualAugmenter:
                 out["sta_pretrained"] = float(self.sta_ready)
         elif self.sta_ready and self.config.finetune_every and self.steps % self.config.finetune_every == 0:
             out["sta_loss"] = self.finetune()
-        if (self.sta_ready and self.steps % self.config.interval_steps == 0
-                and (self.config.augment_when_full or not self.buffer.full)):
+        if (
+            self.sta_ready
+            and self.steps % self.config.interval_steps == 0
+            and (self.config.augment_when_full or not self.buffer.full)
+        ):
             out.update(self.augment())
         out["sta_loss"] = out["sta_loss"] or self.last_sta_loss
         out["nan_rejected"] = float(self.nan_rejected)
@@ -485,12 +511,20 @@ class CounterfactualAugmenter:
         """The next ``pretrain_updates_per_step`` pre-training steps; the last one makes the STA ready."""
         assert self._pretrain_rows is not None
         b, idx, c = self.buffer, self._pretrain_rows, self.config
-        todo = self._pretrain_left if c.pretrain_updates_per_step == 0 else min(self._pretrain_left, c.pretrain_updates_per_step)
+        todo = (
+            self._pretrain_left
+            if c.pretrain_updates_per_step == 0
+            else min(self._pretrain_left, c.pretrain_updates_per_step)
+        )
         bs = min(c.sta.batch_size, len(idx))
         for _ in range(todo):
             rows = idx[torch.randint(0, len(idx), (bs,), generator=self.generator).numpy()]
-            self.last_sta_loss = self.sta.train_step(torch.from_numpy(b.obs[rows]), torch.from_numpy(b.action[rows]),
-                                                     torch.from_numpy(b.next_obs[rows]), self.generator)["sta_loss"]
+            self.last_sta_loss = self.sta.train_step(
+                torch.from_numpy(b.obs[rows]),
+                torch.from_numpy(b.action[rows]),
+                torch.from_numpy(b.next_obs[rows]),
+                self.generator,
+            )["sta_loss"]
         self._pretrain_left -= todo
         if self._pretrain_left == 0:
             if self.ad_map is not None:
@@ -506,8 +540,13 @@ class CounterfactualAugmenter:
         if len(idx) == 0:
             raise ValueError("no finite real transition in the buffer to pre-train the STA on")
         b = self.buffer
-        stats = self.sta.fit(torch.from_numpy(b.obs[idx]), torch.from_numpy(b.action[idx]),
-                             torch.from_numpy(b.next_obs[idx]), self.config.pretrain_updates, self.generator)
+        stats = self.sta.fit(
+            torch.from_numpy(b.obs[idx]),
+            torch.from_numpy(b.action[idx]),
+            torch.from_numpy(b.next_obs[idx]),
+            self.config.pretrain_updates,
+            self.generator,
+        )
         if self.ad_map is not None:
             self.ad_map.update(torch.from_numpy(b.action[idx, 0]), torch.from_numpy(b.next_obs[idx]))
         self.sta_ready = True
@@ -525,8 +564,12 @@ class CounterfactualAugmenter:
             cand = cand[_finite_rows(b.obs[cand], b.action[cand], b.next_obs[cand], b.reward[cand])][:bs]
             if len(cand) == 0:
                 break
-            loss = self.sta.train_step(torch.from_numpy(b.obs[cand]), torch.from_numpy(b.action[cand]),
-                                       torch.from_numpy(b.next_obs[cand]), self.generator)["sta_loss"]
+            loss = self.sta.train_step(
+                torch.from_numpy(b.obs[cand]),
+                torch.from_numpy(b.action[cand]),
+                torch.from_numpy(b.next_obs[cand]),
+                self.generator,
+            )["sta_loss"]
         self.last_sta_loss = loss
         return loss
 
@@ -544,9 +587,18 @@ class CounterfactualAugmenter:
             return rows, cf.to(torch.float32)[:, None]
         c = self.config
         new = max_entropy_actions(
-            actions, self._low, self._high, c.n_new_actions, self.generator, bandwidth=c.bandwidth,
-            steps=c.entropy_steps, lr=c.entropy_lr, estimator=c.entropy_estimator,
-            grid_points=c.grid_points, mc_points=c.mc_points, normalize=c.entropy_normalize,
+            actions,
+            self._low,
+            self._high,
+            c.n_new_actions,
+            self.generator,
+            bandwidth=c.bandwidth,
+            steps=c.entropy_steps,
+            lr=c.entropy_lr,
+            estimator=c.entropy_estimator,
+            grid_points=c.grid_points,
+            mc_points=c.mc_points,
+            normalize=c.entropy_normalize,
             init=c.entropy_init,
         )
         k = actions.shape[0]
@@ -558,8 +610,9 @@ class CounterfactualAugmenter:
         then the action-determined components set by rule when configured."""
         nxt = torch.empty_like(obs)
         for i in range(0, len(obs), STA_CHUNK):  # chunks keep the MLP's activations in cache
-            nxt[i: i + STA_CHUNK] = obs[i: i + STA_CHUNK] + self.sta.sample(
-                obs[i: i + STA_CHUNK], actions[i: i + STA_CHUNK], self.generator)
+            nxt[i : i + STA_CHUNK] = obs[i : i + STA_CHUNK] + self.sta.sample(
+                obs[i : i + STA_CHUNK], actions[i : i + STA_CHUNK], self.generator
+            )
         if self.ad_map is not None:
             self.ad_map.apply(nxt, actions)
         return nxt
@@ -636,11 +689,20 @@ class CounterfactualAugmenter:
         if c.exclude_self_match:  # one search without the round's trivial targets (not cached)
             valid = ~b.is_cf[:n] & ~trivial_targets(b, src)
             self.self_match_excluded += int((~b.is_cf[:n]).sum() - valid.sum())
-            m = nearest_real(queries, b.next_obs[:n], valid, c.distance, keep, c.nn_block_elems,
-                             backend=self.nn_backend)
+            m = nearest_real(
+                queries, b.next_obs[:n], valid, c.distance, keep, c.nn_block_elems, backend=self.nn_backend
+            )
         else:
-            m = nearest_real(queries, b.next_obs[:n], ~b.is_cf[:n], c.distance, keep, c.nn_block_elems,
-                             prepared=self.target_cache, backend=self.nn_backend)
+            m = nearest_real(
+                queries,
+                b.next_obs[:n],
+                ~b.is_cf[:n],
+                c.distance,
+                keep,
+                c.nn_block_elems,
+                prepared=self.target_cache,
+                backend=self.nn_backend,
+            )
         q_src = src[rows.numpy()[qrows.numpy()[m.query.numpy()]]]
         self.self_match_kept += int(self_matches(b, q_src, m.target.numpy()).sum())
         kept = qrows[m.query].numpy()
@@ -653,12 +715,17 @@ class CounterfactualAugmenter:
                 if coef is not None:
                     nxt = cf_next.numpy()[kept].astype(np.float64)
                     reward = (nxt @ coef[:-1] + coef[-1]).astype(np.float32)
-            b.add_batch(q_obs.numpy()[kept], cf_act.numpy()[kept], reward,
-                        cf_next.numpy()[kept], b.done[tgt].copy(), is_cf=True)
+            b.add_batch(
+                q_obs.numpy()[kept], cf_act.numpy()[kept], reward, cf_next.numpy()[kept], b.done[tgt].copy(), is_cf=True
+            )
         self.rounds += 1
         self.cf_added_total += len(kept)
-        res.update(aug_ms=(time.perf_counter() - t0) * 1e3, n_cf_added=float(len(kept)),
-                   n_sources=float(len(src)), n_queries=float(len(rows)))
+        res.update(
+            aug_ms=(time.perf_counter() - t0) * 1e3,
+            n_cf_added=float(len(kept)),
+            n_sources=float(len(src)),
+            n_queries=float(len(rows)),
+        )
         return res
 
     # --- persistence ----------------------------------------------------------------------------
@@ -706,8 +773,9 @@ class CounterfactualAugmenter:
             self.ad_map.load_state_dict(state["ad_map"])
 
 
-def build_augmenter(space: SpaceSpec, buffer: ReplayBuffer, seed: int,
-                    overrides: dict[str, Any] | None = None) -> CounterfactualAugmenter:
+def build_augmenter(
+    space: SpaceSpec, buffer: ReplayBuffer, seed: int, overrides: dict[str, Any] | None = None
+) -> CounterfactualAugmenter:
     """A :class:`CounterfactualAugmenter` with a fresh STA, configured by ``overrides``.
 
     ``overrides``: :class:`CEAConfig` field names (``"sta"``: a dict of STA options). The STA's
@@ -731,8 +799,10 @@ def read_sta_file(path: str) -> dict[str, Any]:
     except FileNotFoundError:
         raise ValueError(f"sta_file {path!r} does not exist; write one with scripts/train_sta.py") from None
     except Exception as exc:  # a truncated file, another format, a pickle that needs code
-        raise ValueError(f"sta_file {path!r} is not a readable STA file ({type(exc).__name__}: {exc}); "
-                         "write one with scripts/train_sta.py") from None
+        raise ValueError(
+            f"sta_file {path!r} is not a readable STA file ({type(exc).__name__}: {exc}); "
+            "write one with scripts/train_sta.py"
+        ) from None
     if not isinstance(payload, dict) or "weights" not in payload:
         raise ValueError(f"sta_file {path!r} holds no STA weights; write one with scripts/train_sta.py")
     return payload

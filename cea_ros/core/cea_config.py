@@ -104,8 +104,8 @@ class CEAConfig:
     beyond it are prepared per round as without a cache. 0 = no cache."""
     nn_backend: str = "auto"
     """Nearest-neighbour search: ``torch`` (float32 matrix products of the expanded distance, whose
-    rounding, ~1e-7 of ``|q - c|^2 + |t - c|^2``, can pick a near-tie among rows that close), ``amx`` (Intel AMX bf16 tiles as a
-    filter, then direct float32 distances: the float32 nearest row; L2 only; needs
+    rounding, ~1e-7 of ``|q - c|^2 + |t - c|^2``, can pick a near-tie among rows that close),
+    ``amx`` (Intel AMX bf16 tiles as a filter, then direct float32 distances: the float32 nearest row; L2 only; needs
     ``scripts/build_native.py``), or ``auto`` = amx where it runs, else torch."""
     pretrain_transitions: int = 500
     """Real transitions to collect before the STA is pre-trained on them, when no pre-trained STA
@@ -145,9 +145,7 @@ class CEAConfig:
         if self.cf_reward not in CF_REWARDS:
             raise ValueError(f"cf_reward must be one of {CF_REWARDS}, got {self.cf_reward!r}")
         if not (math.isfinite(self.threshold_ratio) and 0.0 < self.threshold_ratio <= 1.0):
-            raise ValueError(
-                f"threshold_ratio must be in (0, 1] (paper: 0.1), got {self.threshold_ratio}"
-            )
+            raise ValueError(f"threshold_ratio must be in (0, 1] (paper: 0.1), got {self.threshold_ratio}")
         if self.distance not in DISTANCES:
             raise ValueError(f"distance must be one of {DISTANCES}, got {self.distance!r}")
         if self.nn_backend not in NN_BACKENDS:
@@ -155,16 +153,21 @@ class CEAConfig:
         if self.entropy_init not in INITS:
             raise ValueError(f"entropy_init must be one of {INITS}, got {self.entropy_init!r}")
         if self.entropy_estimator not in ESTIMATORS:
-            raise ValueError(
-                f"entropy_estimator must be one of {ESTIMATORS}, got {self.entropy_estimator!r}"
-            )
-        for name in ("interval_steps", "max_rows_per_round", "n_new_actions", "mc_points",
-                     "nn_block_elems"):
+            raise ValueError(f"entropy_estimator must be one of {ESTIMATORS}, got {self.entropy_estimator!r}")
+        for name in ("interval_steps", "max_rows_per_round", "n_new_actions", "mc_points", "nn_block_elems"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("rows_per_round", "grid_points", "nn_cache_mb", "pretrain_transitions", "pretrain_updates",
-                     "pretrain_updates_per_step",
-                     "entropy_steps", "finetune_every", "finetune_updates"):
+        for name in (
+            "rows_per_round",
+            "grid_points",
+            "nn_cache_mb",
+            "pretrain_transitions",
+            "pretrain_updates",
+            "pretrain_updates_per_step",
+            "entropy_steps",
+            "finetune_every",
+            "finetune_updates",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (sizes cannot be negative), got {getattr(self, name)}")
         if self.grid_points == 1:

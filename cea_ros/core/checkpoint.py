@@ -35,8 +35,9 @@ def _to_safe(x: Any, path: str) -> Any:
         return {(k if isinstance(k, (int, str)) else str(k)): _to_safe(v, f"{path}.{k}") for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_to_safe(v, f"{path}[{i}]") for i, v in enumerate(x)]
-    raise TypeError(f"checkpoint value at {path} has type {type(x).__name__}; use tensors, arrays, "
-                    "numbers, strings, lists or dicts")
+    raise TypeError(
+        f"checkpoint value at {path} has type {type(x).__name__}; use tensors, arrays, numbers, strings, lists or dicts"
+    )
 
 
 def pack_state(state: dict[str, Any]) -> bytes:
@@ -52,7 +53,7 @@ def unpack_state(data: bytes) -> dict[str, Any]:
     head = len(MAGIC) + _DIGEST
     if len(data) < head or data[: len(MAGIC)] != MAGIC:
         raise CheckpointError(f"not a cea-ros checkpoint ({len(data)} bytes, no {MAGIC!r} header)")
-    digest, payload = data[len(MAGIC): head], data[head:]
+    digest, payload = data[len(MAGIC) : head], data[head:]
     if hashlib.sha256(payload).digest() != digest:
         raise CheckpointError(f"checkpoint is truncated or corrupted (digest mismatch over {len(payload)} bytes)")
     try:

@@ -185,9 +185,7 @@ def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
     fields = {f.name: f for f in dataclasses.fields(config)}
     unknown = sorted(set(overrides) - set(fields))
     if unknown:
-        raise ValueError(
-            f"unknown {type(config).__name__} option(s) {unknown}; valid: {', '.join(fields)}"
-        )
+        raise ValueError(f"unknown {type(config).__name__} option(s) {unknown}; valid: {', '.join(fields)}")
     values = {}
     for k, v in overrides.items():
         default = getattr(config, k)

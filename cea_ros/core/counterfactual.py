@@ -84,8 +84,9 @@ def choose_estimator(dim: int, estimator: str = "auto") -> str:
     return estimator
 
 
-def trapezoid_weights(n: int, low: float = -1.0, high: float = 1.0,
-                      dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> torch.Tensor:
+def trapezoid_weights(
+    n: int, low: float = -1.0, high: float = 1.0, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+) -> torch.Tensor:
     """Trapezoid-rule weights of ``n >= 2`` equally spaced points on ``[low, high]``."""
     if n < 2:
         raise ValueError(f"the trapezoid rule needs >= 2 points, got {n}")
@@ -95,8 +96,9 @@ def trapezoid_weights(n: int, low: float = -1.0, high: float = 1.0,
     return w
 
 
-def _box(low: torch.Tensor | float, high: torch.Tensor | float, d: int,
-         like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _box(
+    low: torch.Tensor | float, high: torch.Tensor | float, d: int, like: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     lo = torch.as_tensor(low, dtype=like.dtype, device=like.device).reshape(-1).expand(d).contiguous()
     hi = torch.as_tensor(high, dtype=like.dtype, device=like.device).reshape(-1).expand(d).contiguous()
     if bool((hi <= lo).any()):
@@ -149,9 +151,14 @@ def _entropy_from_density(p: torch.Tensor, w: torch.Tensor, normalize: bool) -> 
     return h, (w / z.view(shape)) * ((s / z).view(shape) - logp)
 
 
-def kde_grid_entropy(samples: torch.Tensor, bandwidth: float, grid_points: int,
-                     low: torch.Tensor | float = -1.0, high: torch.Tensor | float = 1.0,
-                     normalize: bool = False) -> torch.Tensor:
+def kde_grid_entropy(
+    samples: torch.Tensor,
+    bandwidth: float,
+    grid_points: int,
+    low: torch.Tensor | float = -1.0,
+    high: torch.Tensor | float = 1.0,
+    normalize: bool = False,
+) -> torch.Tensor:
     """Entropy over the box ``[low, high]`` of each row's Gaussian KDE, trapezoid rule on a grid.
 
     ``samples``: ``(B, m, D)`` kernel centres; ``bandwidth``: the kernel *standard deviation*, in
@@ -160,10 +167,15 @@ def kde_grid_entropy(samples: torch.Tensor, bandwidth: float, grid_points: int,
     return _grid_entropy_and_grad(samples, bandwidth, grid_points, low, high, normalize, need_grad=False)[0]
 
 
-def _grid_entropy_and_grad(samples: torch.Tensor, bandwidth: float, grid_points: int,
-                           low: torch.Tensor | float = -1.0, high: torch.Tensor | float = 1.0,
-                           normalize: bool = False,
-                           need_grad: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+def _grid_entropy_and_grad(
+    samples: torch.Tensor,
+    bandwidth: float,
+    grid_points: int,
+    low: torch.Tensor | float = -1.0,
+    high: torch.Tensor | float = 1.0,
+    normalize: bool = False,
+    need_grad: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Grid/trapezoid entropy of each row's KDE and its analytic gradient w.r.t. the centres.
 
     With ``A = dH/dp`` on the grid, ``dH/dx_jd = (1/m) Σ_g A_g K'_d(g_d - x_jd) Π_{d' != d}
@@ -204,9 +216,14 @@ def _grid_entropy_and_grad(samples: torch.Tensor, bandwidth: float, grid_points:
     return h, grad
 
 
-def kde_mc_entropy(samples: torch.Tensor, bandwidth: float, points: torch.Tensor,
-                   low: torch.Tensor | float = -1.0, high: torch.Tensor | float = 1.0,
-                   normalize: bool = False) -> torch.Tensor:
+def kde_mc_entropy(
+    samples: torch.Tensor,
+    bandwidth: float,
+    points: torch.Tensor,
+    low: torch.Tensor | float = -1.0,
+    high: torch.Tensor | float = 1.0,
+    normalize: bool = False,
+) -> torch.Tensor:
     """Entropy over the box of each row's Gaussian KDE, Monte Carlo over ``points``.
 
     ``points``: ``(M, D)`` uniform points in ``[low, high]`` (shared by all rows); ``bandwidth``:
@@ -216,10 +233,15 @@ def kde_mc_entropy(samples: torch.Tensor, bandwidth: float, points: torch.Tensor
     return _mc_entropy_and_grad(samples, bandwidth, points, low, high, normalize, need_grad=False)[0]
 
 
-def _mc_entropy_and_grad(samples: torch.Tensor, bandwidth: float, points: torch.Tensor,
-                         low: torch.Tensor | float = -1.0, high: torch.Tensor | float = 1.0,
-                         normalize: bool = False,
-                         need_grad: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+def _mc_entropy_and_grad(
+    samples: torch.Tensor,
+    bandwidth: float,
+    points: torch.Tensor,
+    low: torch.Tensor | float = -1.0,
+    high: torch.Tensor | float = 1.0,
+    normalize: bool = False,
+    need_grad: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Monte Carlo entropy (as :func:`kde_mc_entropy`) and its analytic gradient w.r.t. the centres."""
     _, m, d = samples.shape
     lo, hi = _box(low, high, d, samples)
@@ -247,10 +269,17 @@ def uniform_points(n: int, low: torch.Tensor, high: torch.Tensor, generator: tor
     return low + (high - low) * u
 
 
-def kde_entropy(samples: torch.Tensor, bandwidth: float, low: torch.Tensor | float = -1.0,
-                high: torch.Tensor | float = 1.0, estimator: str = "auto", grid_points: int = 0,
-                mc_points: int = 1024, generator: torch.Generator | None = None,
-                normalize: bool = False) -> torch.Tensor:
+def kde_entropy(
+    samples: torch.Tensor,
+    bandwidth: float,
+    low: torch.Tensor | float = -1.0,
+    high: torch.Tensor | float = 1.0,
+    estimator: str = "auto",
+    grid_points: int = 0,
+    mc_points: int = 1024,
+    generator: torch.Generator | None = None,
+    normalize: bool = False,
+) -> torch.Tensor:
     """Estimated entropy over the box of each row's KDE with the chosen estimator, ``(B,)``.
 
     ``bandwidth`` is the kernel standard deviation. Monte Carlo draws its points from ``generator``.
@@ -324,6 +353,6 @@ def max_entropy_actions(
         # Adam, ascending; rows are independent because the batch entropy is a sum over rows
         m1.mul_(beta1).add_(grad, alpha=1 - beta1)
         m2.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        step = (m1 / (1 - beta1 ** t)) / ((m2 / (1 - beta2 ** t)).sqrt_().add_(eps))
+        step = (m1 / (1 - beta1**t)) / ((m2 / (1 - beta2**t)).sqrt_().add_(eps))
         x = torch.maximum(torch.minimum(x.add_(step, alpha=lr), hi), lo)
     return x

@@ -50,9 +50,7 @@ class DDPGAgent(OffPolicyAgent):
         device: torch.device | str = "cpu",
     ) -> None:
         if space.discrete:
-            raise ValueError(
-                "DDPG needs a box action space; this space is discrete: use an rdqn algo"
-            )
+            raise ValueError("DDPG needs a box action space; this space is discrete: use an rdqn algo")
         self.space = space
         self.config = cfg = config or DDPGConfig()
         self.device = torch.device(device)
@@ -137,9 +135,7 @@ class DDPGAgent(OffPolicyAgent):
         theirs = (state["obs_size"], [float(x) for x in state["action_low"]], [float(x) for x in state["action_high"]])
         mine = (self.space.obs_size, list(self.space.action_low), list(self.space.action_high))
         if theirs != mine:
-            raise ValueError(
-                f"state is for obs_size, low, high = {theirs}; this agent has {mine}"
-            )
+            raise ValueError(f"state is for obs_size, low, high = {theirs}; this agent has {mine}")
 
     def _learner_state(self) -> dict[str, Any]:
         return {

@@ -14,7 +14,14 @@ from cea_ros.core.rainbow import RainbowAgent
 from cea_ros.core.spaces import SpaceSpec
 
 ALGOS: tuple[str, ...] = (
-    "rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per", "ddpg", "ddpg-per", "ddpg-cea", "ddpg-cea-per",
+    "rdqn",
+    "rdqn-per",
+    "rdqn-cea",
+    "rdqn-cea-per",
+    "ddpg",
+    "ddpg-per",
+    "ddpg-cea",
+    "ddpg-cea-per",
 )
 """Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``), then ``-cea`` and/or ``-per``."""
 
@@ -70,9 +77,7 @@ def build_agent(
     """
     parts = parse_algo(algo)
     if parts.backbone == "rdqn" and not space.discrete:
-        raise ValueError(
-            f"{algo} needs a discrete action space; for this box space use one of {', '.join(BOX_ALGOS)}"
-        )
+        raise ValueError(f"{algo} needs a discrete action space; for this box space use one of {', '.join(BOX_ALGOS)}")
     if parts.backbone == "ddpg" and space.discrete:
         raise ValueError(
             f"{algo} needs a box action space; for this discrete space use one of {', '.join(DISCRETE_ALGOS)}"

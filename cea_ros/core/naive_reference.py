@@ -22,8 +22,9 @@ NAIVE_LR = 0.08
 NAIVE_VARIANCE = 0.2
 
 
-def naive_max_entropy_actions(real: torch.Tensor, low: torch.Tensor, high: torch.Tensor, n_new: int,
-                              generator: torch.Generator) -> torch.Tensor:
+def naive_max_entropy_actions(
+    real: torch.Tensor, low: torch.Tensor, high: torch.Tensor, n_new: int, generator: torch.Generator
+) -> torch.Tensor:
     """``(B, n_new, D)`` new actions, one row at a time (the published procedure, unvectorised)."""
     b, d = real.shape
     axes = [torch.linspace(float(low[i]), float(high[i]), NAIVE_GRID_POINTS) for i in range(d)]
@@ -34,7 +35,7 @@ def naive_max_entropy_actions(real: torch.Tensor, low: torch.Tensor, high: torch
         new = (torch.rand(n_new, d, generator=generator) * (high - low) + low).requires_grad_(True)
         opt = torch.optim.Adam([new], lr=NAIVE_LR)
         for _ in range(NAIVE_STEPS):
-            centres = torch.cat([real[row: row + 1], new], dim=0)
+            centres = torch.cat([real[row : row + 1], new], dim=0)
             dens = torch.zeros(mesh.shape[0])
             for c in centres:
                 gauss = torch.distributions.MultivariateNormal(c, covariance_matrix=cov)
@@ -53,8 +54,14 @@ def naive_max_entropy_actions(real: torch.Tensor, low: torch.Tensor, high: torch
     return torch.stack(out)
 
 
-def naive_augment_discrete(buffer: ReplayBuffer, sta: StateTransitionAutoencoder, sources: np.ndarray,
-                           n_actions: int, threshold_ratio: float, generator: torch.Generator) -> int:
+def naive_augment_discrete(
+    buffer: ReplayBuffer,
+    sta: StateTransitionAutoencoder,
+    sources: np.ndarray,
+    n_actions: int,
+    threshold_ratio: float,
+    generator: torch.Generator,
+) -> int:
     """One discrete CTP round, plainly; returns the number of transitions stored."""
     obs = torch.from_numpy(buffer.obs[sources])
     taken = buffer.action[sources, 0].round().astype(np.int64)
@@ -77,7 +84,13 @@ def naive_augment_discrete(buffer: ReplayBuffer, sta: StateTransitionAutoencoder
     keep = torch.argsort(nn_d)[:n_keep].tolist()  # full sort of the pair distances
     for i in keep:
         j = int(nn[i])
-        buffer.add(q_obs[i].numpy(), acts_t[i].numpy(), float(buffer.reward[j]), cf_next[i].numpy(),
-                   bool(buffer.done[j]), is_cf=True)
+        buffer.add(
+            q_obs[i].numpy(),
+            acts_t[i].numpy(),
+            float(buffer.reward[j]),
+            cf_next[i].numpy(),
+            bool(buffer.done[j]),
+            is_cf=True,
+        )
     buffer.used_for_aug[sources] = True
     return len(keep)

@@ -22,7 +22,9 @@ from cea_ros.core.agent import Transition
 class SeededLinear(nn.Module):
     """An affine layer initialised ``U(-b, b)`` from a generator, ``b = 1/sqrt(in)`` by default."""
 
-    def __init__(self, in_features: int, out_features: int, generator: torch.Generator, bound: float | None = None) -> None:
+    def __init__(
+        self, in_features: int, out_features: int, generator: torch.Generator, bound: float | None = None
+    ) -> None:
         super().__init__()
         self.weight = nn.Parameter(torch.empty(out_features, in_features))
         self.bias = nn.Parameter(torch.empty(out_features))
@@ -188,7 +190,9 @@ def finite_rows(*arrays: np.ndarray) -> np.ndarray:
 def transition_is_finite(t: Transition) -> bool:
     """True when obs, action, reward and next_obs of ``t`` hold only finite numbers."""
     return bool(
-        np.all(np.isfinite(t.obs)) and np.all(np.isfinite(t.action)) and math.isfinite(float(t.reward))
+        np.all(np.isfinite(t.obs))
+        and np.all(np.isfinite(t.action))
+        and math.isfinite(float(t.reward))
         and np.all(np.isfinite(t.next_obs))
     )
 

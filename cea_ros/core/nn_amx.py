@@ -90,8 +90,9 @@ def steps_for(obs_size: int) -> int:
     return (obs_size + 2 + 31) // 32
 
 
-def prepare_targets(block: torch.Tensor, center: torch.Tensor, valid: torch.Tensor | None,
-                    out: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def prepare_targets(
+    block: torch.Tensor, center: torch.Tensor, valid: torch.Tensor | None, out: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(rows, block_tmax)``: the AMX rows of ``block`` (``(n, 32 * steps)`` bf16) and, per block of
     :data:`BLOCK` rows (counted from the first), the largest ``|t - c|`` among its valid rows.
     Invalid or non-finite rows never match (zeros and ``|t|^2 = +inf``)."""
@@ -115,7 +116,7 @@ def prepare_targets(block: torch.Tensor, center: torch.Tensor, valid: torch.Tens
     hi = t2.to(torch.bfloat16)
     rows[:, o] = hi
     rows[:, o + 1] = t2 - hi.to(torch.float32)
-    rows[:, o + 2:] = 0
+    rows[:, o + 2 :] = 0
     if not all_ok:
         rows[~ok, o] = math.inf
     pad = torch.zeros(nb * BLOCK)
@@ -151,9 +152,13 @@ QUERY_CHUNK_BYTES = 16 << 20
 """Bound of the per-block minima table (queries x target blocks x 4 bytes) of one scan."""
 
 
-def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor | None,
-                     center: torch.Tensor | None = None, prepared: AmxTargets | None = None,
-                     ) -> tuple[torch.Tensor, torch.Tensor, int]:
+def nearest_real_amx(
+    queries: torch.Tensor,
+    targets: torch.Tensor,
+    valid: torch.Tensor | None,
+    center: torch.Tensor | None = None,
+    prepared: AmxTargets | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
     """``(target, dist2, evaluations)``: per query the float32 nearest valid target row (``-1``
     where none) and its squared distance, plus how many (query, block of 32) pairs the exact
     finish evaluated.
@@ -184,42 +189,57 @@ def nearest_real_amx(queries: torch.Tensor, targets: torch.Tensor, valid: torch.
         if prepared.n == n_t and prepared.rows.shape[0] >= n_blocks * BLOCK:
             cached = n_blocks  # its last block is padded with rows that never match
         btmax[:cached] = prepared.block_tmax[:cached]
-    tail = (torch.empty(min(TAIL_ROWS, (n_t - cached * BLOCK + BLOCK - 1) // BLOCK * BLOCK), 32 * steps,
-                        dtype=torch.bfloat16) if cached * BLOCK < n_t else None)
+    tail = (
+        torch.empty(
+            min(TAIL_ROWS, (n_t - cached * BLOCK + BLOCK - 1) // BLOCK * BLOCK), 32 * steps, dtype=torch.bfloat16
+        )
+        if cached * BLOCK < n_t
+        else None
+    )
 
     def scan(qtiles: torch.Tensor, n_pad: int, bmin: torch.Tensor) -> None:
         """Every block's minimum for one chunk of queries; rows past the cache prepared in turn
         into one reused ``tail`` buffer (memory independent of N)."""
         if cached:
-            _lib.nn_amx_scan(prepared.rows.data_ptr(), cached * BLOCK, steps, qtiles.data_ptr(), n_pad,
-                             bmin.data_ptr())
+            _lib.nn_amx_scan(prepared.rows.data_ptr(), cached * BLOCK, steps, qtiles.data_ptr(), n_pad, bmin.data_ptr())
         for j in range(cached * BLOCK, n_t, TAIL_ROWS):
             k = min(TAIL_ROWS, n_t - j)
             kb = (k + BLOCK - 1) // BLOCK
-            v = None if vmask is None else vmask[j: j + k]
-            _, bt = prepare_targets(tgt[j: j + k], center, v, out=tail[:k])
-            fill_invalid(tail[k: kb * BLOCK], o)
-            btmax[j // BLOCK: j // BLOCK + kb] = bt
-            _lib.nn_amx_scan(tail.data_ptr(), kb * BLOCK, steps, qtiles.data_ptr(), n_pad,
-                             bmin[j // BLOCK].data_ptr())
+            v = None if vmask is None else vmask[j : j + k]
+            _, bt = prepare_targets(tgt[j : j + k], center, v, out=tail[:k])
+            fill_invalid(tail[k : kb * BLOCK], o)
+            btmax[j // BLOCK : j // BLOCK + kb] = bt
+            _lib.nn_amx_scan(tail.data_ptr(), kb * BLOCK, steps, qtiles.data_ptr(), n_pad, bmin[j // BLOCK].data_ptr())
 
     target = torch.full((n_q,), -1, dtype=torch.long)
     dist2 = torch.full((n_q,), math.inf)
     chunk = max(BLOCK, QUERY_CHUNK_BYTES // (4 * max(1, n_blocks)) // BLOCK * BLOCK)
     evals = 0
     for q0 in range(0, n_q, chunk):
-        q = queries[q0: q0 + chunk]
+        q = queries[q0 : q0 + chunk]
         nq = q.shape[0]
         n_pad = (nq + BLOCK - 1) // BLOCK * BLOCK
         qtiles = torch.empty(n_pad * 32 * steps, dtype=torch.bfloat16)
         qnorm = torch.empty(nq)
-        _lib.nn_amx_queries(q.data_ptr(), nq, o, center.data_ptr(), steps, n_pad, qtiles.data_ptr(),
-                            qnorm.data_ptr())
+        _lib.nn_amx_queries(q.data_ptr(), nq, o, center.data_ptr(), steps, n_pad, qtiles.data_ptr(), qnorm.data_ptr())
         bmin = torch.empty(max(1, n_blocks), n_pad)
         scan(qtiles, n_pad, bmin)
         work = torch.empty(2 * nq)
         evals += _lib.nn_amx_select(
-            bmin.data_ptr(), n_blocks, n_pad, btmax.data_ptr(), qnorm.data_ptr(), nq, o, steps,
-            tgt.data_ptr(), None if vmask is None else vmask.data_ptr(), n_t, q.data_ptr(),
-            target[q0:].data_ptr(), dist2[q0:].data_ptr(), work.data_ptr())
+            bmin.data_ptr(),
+            n_blocks,
+            n_pad,
+            btmax.data_ptr(),
+            qnorm.data_ptr(),
+            nq,
+            o,
+            steps,
+            tgt.data_ptr(),
+            None if vmask is None else vmask.data_ptr(),
+            n_t,
+            q.data_ptr(),
+            target[q0:].data_ptr(),
+            dist2[q0:].data_ptr(),
+            work.data_ptr(),
+        )
     return target, dist2, int(evals)

@@ -81,9 +81,7 @@ class RainbowAgent(OffPolicyAgent):
         device: torch.device | str = "cpu",
     ) -> None:
         if not space.discrete:
-            raise ValueError(
-                "Rainbow DQN needs a discrete action space; this space is a box: use a ddpg algo"
-            )
+            raise ValueError("Rainbow DQN needs a discrete action space; this space is a box: use a ddpg algo")
         self.space = space
         self.config = cfg = config or RainbowConfig()
         self.device = torch.device(device)
@@ -210,7 +208,9 @@ class RainbowAgent(OffPolicyAgent):
         return {"loss": float(loss.item()), "q_mean": float(q_taken.item())}
 
     @torch.no_grad()
-    def _projected_target(self, rew: torch.Tensor, nxt: torch.Tensor, done: torch.Tensor, disc: torch.Tensor) -> torch.Tensor:
+    def _projected_target(
+        self, rew: torch.Tensor, nxt: torch.Tensor, done: torch.Tensor, disc: torch.Tensor
+    ) -> torch.Tensor:
         """Double-Q C51 target: next action by the online net (among the actions feasible in the
         next state), its distribution by the target net."""
         n = len(rew)

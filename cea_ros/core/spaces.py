@@ -44,8 +44,11 @@ class SpaceSpec:
                 raise ValueError("box bounds need low < high in every dimension")
         else:
             raise ValueError(f"action_kind must be 'discrete' or 'box', got {self.action_kind!r}")
-        if self.action_mask and (self.action_kind != "discrete" or len(self.action_mask) != self.action_n
-                                 or not all(0 <= i < self.obs_size for i in self.action_mask)):
+        if self.action_mask and (
+            self.action_kind != "discrete"
+            or len(self.action_mask) != self.action_n
+            or not all(0 <= i < self.obs_size for i in self.action_mask)
+        ):
             raise ValueError(
                 f"action_mask must hold one observation index in [0, {self.obs_size}) per discrete action, "
                 f"got {self.action_mask}"

@@ -112,7 +112,7 @@ class StateTransitionAutoencoder(nn.Module):
     def encode(self, d_std: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(μ, log σ²)`` of ``q(z | d, c)`` for a standardised ``d``."""
         out = self.encoder(torch.cat([d_std, cond], dim=1))
-        mu, logvar = out[:, : self.latent], out[:, self.latent:]
+        mu, logvar = out[:, : self.latent], out[:, self.latent :]
         return mu, logvar.clamp(-20.0, 10.0)
 
     def decode(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -126,8 +126,9 @@ class StateTransitionAutoencoder(nn.Module):
     def _unstandardize(self, d: torch.Tensor) -> torch.Tensor:
         return d * self.d_std + self.d_mean
 
-    def loss(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
-             generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def loss(
+        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(loss, reconstruction, kl)``, each averaged over the batch (see the module docstring)."""
         d = self._standardize((next_obs - obs).to(torch.float32))
         cond = self.condition(obs, action)
@@ -146,8 +147,9 @@ class StateTransitionAutoencoder(nn.Module):
         self.d_mean.copy_(d.mean(0))
         self.d_std.copy_(d.std(0, unbiased=False).clamp_min(1e-6))
 
-    def train_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
-                   generator: torch.Generator) -> dict[str, float]:
+    def train_step(
+        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, generator: torch.Generator
+    ) -> dict[str, float]:
         """One Adam step on a batch; returns ``sta_loss``, ``sta_recon``, ``sta_kl``."""
         self.train()
         loss, recon, kl = self.loss(obs, action, next_obs, generator)
@@ -157,8 +159,9 @@ class StateTransitionAutoencoder(nn.Module):
         self.updates += 1
         return {"sta_loss": float(loss.detach()), "sta_recon": float(recon.detach()), "sta_kl": float(kl.detach())}
 
-    def fit(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, updates: int,
-            generator: torch.Generator) -> dict[str, float]:
+    def fit(
+        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, updates: int, generator: torch.Generator
+    ) -> dict[str, float]:
         """Pre-train: ``updates`` Adam steps on minibatches drawn (with ``generator``) from the data.
 
         Fits the standardisation first when configured. Returns the mean of the last 10% of losses.
@@ -215,13 +218,19 @@ class StateTransitionAutoencoder(nn.Module):
             if payload["format"] != STA_FORMAT:
                 raise ValueError(f"STA payload format {payload['format']!r}, expected {STA_FORMAT!r}")
             mine = {
-                "obs_size": self.obs_size, "action_kind": self.space.action_kind,
-                "action_features": self.action_features, "latent": self.latent,
-                "hidden": self.config.hidden, "condition_on_state": self.config.condition_on_state,
+                "obs_size": self.obs_size,
+                "action_kind": self.space.action_kind,
+                "action_features": self.action_features,
+                "latent": self.latent,
+                "hidden": self.config.hidden,
+                "condition_on_state": self.config.condition_on_state,
                 "standardize": self.config.standardize,
             }
-            diff = {k: (payload.get(k), v) for k, v in mine.items()
-                    if payload.get(k) != v and (k in payload or k != "standardize")}  # older files lack it
+            diff = {
+                k: (payload.get(k), v)
+                for k, v in mine.items()
+                if payload.get(k) != v and (k in payload or k != "standardize")
+            }  # older files lack it
             if diff:
                 raise ValueError(
                     "pre-trained STA does not fit this space/config (saved, here): "
@@ -316,8 +325,14 @@ def probe_actions(space: SpaceSpec, per_dim: int = 3) -> torch.Tensor:
     return torch.cartesian_prod(*axes).reshape(-1, space.action_size).to(torch.float32)
 
 
-def sta_quality(sta: StateTransitionAutoencoder, obs: torch.Tensor, action: torch.Tensor,
-                next_obs: torch.Tensor, generator: torch.Generator, max_states: int = 200) -> dict[str, float]:
+def sta_quality(
+    sta: StateTransitionAutoencoder,
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    next_obs: torch.Tensor,
+    generator: torch.Generator,
+    max_states: int = 200,
+) -> dict[str, float]:
     """Held-out quality of an STA: reconstruction error and the silhouette of generated ``d``.
 
     ``recon_mse``: mean squared error per component of ``d`` reconstructed through the encoder

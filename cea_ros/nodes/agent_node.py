@@ -229,10 +229,15 @@ class AgentNode(Node):
         """The agent's whole state, serialised (the learning in flight is finished first)."""
         assert self.agent is not None and self.spec is not None
         self.wait_for_learning()
-        return pack_state({
-            "format": 1, "algo": self.algo_name, "spec": self.spec.to_json(), "agent": self.agent.state_dict(),
-            "node": {"actions": self.actions_sent, "transitions": self.transitions},
-        })
+        return pack_state(
+            {
+                "format": 1,
+                "algo": self.algo_name,
+                "spec": self.spec.to_json(),
+                "agent": self.agent.state_dict(),
+                "node": {"actions": self.actions_sent, "transitions": self.transitions},
+            }
+        )
 
     def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         if self.agent is None or self.spec is None:
@@ -266,7 +271,9 @@ class AgentNode(Node):
                     f"{self.spec.action_n or self.spec.action_size})"
                 )
             if state["algo"] != self.algo_name:
-                raise CheckpointError(f"the checkpoint is of algo {state['algo']!r}, this agent runs {self.algo_name!r}")
+                raise CheckpointError(
+                    f"the checkpoint is of algo {state['algo']!r}, this agent runs {self.algo_name!r}"
+                )
             self.wait_for_learning()
             self.agent.load_state_dict(state["agent"])
         except (CheckpointError, ContractError, KeyError, ValueError) as exc:
@@ -282,15 +289,17 @@ class AgentNode(Node):
         t0 = time.perf_counter()
         if self.spec is None or self.agent is None:
             self.drops_no_spec += 1
-            self.get_logger().warning(f"observation before the spec: waiting for {self.topics.spec}",
-                                      throttle_duration_sec=2.0)
+            self.get_logger().warning(
+                f"observation before the spec: waiting for {self.topics.spec}", throttle_duration_sec=2.0
+            )
             return
         if self.cfg.wait_for_restore and not self.restored:
             self.drops_waiting_restore += 1
             self.get_logger().warning(
                 f"not acting: waiting for a checkpoint on {self.topics.agent_restore}"
                 + (f" (last one refused: {self.restore_error})" if self.restore_error else ""),
-                throttle_duration_sec=2.0)
+                throttle_duration_sec=2.0,
+            )
             return
         try:
             obs = codecs.decode_observation(msg, self.spec)
@@ -303,8 +312,10 @@ class AgentNode(Node):
             self._act_pub.publish(self._answer[1])
             return
         if self._latest is not None and obs.id <= self._latest:
-            self._drop("stale" if obs.id < self._latest else "duplicate",
-                       f"observation {obs.id} is not newer than {self._latest}")
+            self._drop(
+                "stale" if obs.id < self._latest else "duplicate",
+                f"observation {obs.id} is not newer than {self._latest}",
+            )
             return
         self._latest = obs.id
         evaluating = False
@@ -399,6 +410,7 @@ class AgentNode(Node):
     def _forget_before(self, sid: StepId) -> None:
         def old(i: StepId) -> bool:
             return i.episode < sid.episode or i.step < sid.step - PAIRING_WINDOW
+
         for d in (self._obs, self._rewards):
             for k in [k for k in d if old(k)]:
                 del d[k]
@@ -419,7 +431,8 @@ class AgentNode(Node):
             state = f"waiting for {self.topics.spec} ({time.monotonic() - self._created_at:.0f} s)"
         elif self.cfg.wait_for_restore and not self.restored:
             state = f"waiting for {self.topics.agent_restore}" + (
-                f" (refused: {self.restore_error})" if self.restore_error else "")
+                f" (refused: {self.restore_error})" if self.restore_error else ""
+            )
         else:
             state = "running"
         d: dict[str, float | int | str] = {
@@ -444,8 +457,9 @@ class AgentNode(Node):
 
     def publish_stats(self) -> None:
         """Publish the stats topic now."""
-        msg = codecs.encode_stats("agent", self.stats(), self.get_clock().now().to_msg(),
-                                  level=0 if self.spec is not None else 1)
+        msg = codecs.encode_stats(
+            "agent", self.stats(), self.get_clock().now().to_msg(), level=0 if self.spec is not None else 1
+        )
         self._stats_pub.publish(msg)
 
 

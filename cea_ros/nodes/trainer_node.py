@@ -251,8 +251,11 @@ class TrainerNode(Node):
         self._asked_at = time.monotonic()
         # The counters when asked, not when the state arrives: the bridge may have moved on meanwhile
         # (it runs on its own thread or process), and the checkpoint is named and resumed by them.
-        self._asked_meta = {"steps": self.steps, "episodes": self.episodes,
-                            "next_episode": (self._last.episode + 1) if self._last else self.next_episode}
+        self._asked_meta = {
+            "steps": self.steps,
+            "episodes": self.episodes,
+            "next_episode": (self._last.episode + 1) if self._last else self.next_episode,
+        }
         fut = self._save.call_async(Trigger.Request())
         fut.add_done_callback(self._on_save_answer)
         return True
@@ -263,7 +266,8 @@ class TrainerNode(Node):
             self.checkpoint_errors += 1
             self.get_logger().error(
                 f"no agent state on {self.topics.agent_state} {self.cfg.checkpoint_timeout_s} s after asking; "
-                "checkpoint skipped (is the agent alive?)")
+                "checkpoint skipped (is the agent alive?)"
+            )
             self._settled()
 
     def _settled(self) -> None:
@@ -293,10 +297,19 @@ class TrainerNode(Node):
             state["trainer"] = meta
             data = pack_state(state)
             metric = self._best_value()
-            self.store.save(meta["steps"], data, {**meta, "algo": state.get("algo"), "env": self.spec.env if self.spec else None,
-                                               "versions": package_versions(),
-                                               "trainer_config": dataclasses.asdict(self.cfg)},
-                            metric=metric, higher_is_better=self.cfg.best_mode == "max")
+            self.store.save(
+                meta["steps"],
+                data,
+                {
+                    **meta,
+                    "algo": state.get("algo"),
+                    "env": self.spec.env if self.spec else None,
+                    "versions": package_versions(),
+                    "trainer_config": dataclasses.asdict(self.cfg),
+                },
+                metric=metric,
+                higher_is_better=self.cfg.best_mode == "max",
+            )
             self.checkpoints_written += 1
         except (CheckpointError, OSError) as exc:
             self.checkpoint_errors += 1
@@ -333,7 +346,8 @@ class TrainerNode(Node):
             if rew.step != 0:
                 self._acc.partial = True
                 self.get_logger().warning(
-                    f"joined episode {rew.episode} at step {rew.step}: it is not recorded in metrics.csv")
+                    f"joined episode {rew.episode} at step {rew.step}: it is not recorded in metrics.csv"
+                )
         self._acc_eval = self._eval.is_eval(rew.episode)  # every step, as the agent does
         self._last = rew.id
         self.steps += 1
@@ -362,8 +376,12 @@ class TrainerNode(Node):
         for name in self.spec.episode_metrics:  # episode-valued metrics: the value on the last step
             metrics[name] = last_metrics.get(name, float("nan"))
         row = {
-            "episode": acc.episode, "step": self.steps, "return": acc.ret, "length": acc.length,
-            "wall_s": round(time.monotonic() - self._episode_started, 4), "fallbacks": acc.fallbacks,
+            "episode": acc.episode,
+            "step": self.steps,
+            "return": acc.ret,
+            "length": acc.length,
+            "wall_s": round(time.monotonic() - self._episode_started, 4),
+            "fallbacks": acc.fallbacks,
             **metrics,
         }
         if evaluating and self.eval_csv is not None:  # greedy evaluation: logged apart
@@ -432,6 +450,7 @@ def main(args: list[str] | None = None) -> int:
 
     On SIGINT / SIGTERM it writes summary.json before exiting.
     """
+
     def on_exit(node: TrainerNode, spin_until: Any) -> None:
         if node.cfg.final_checkpoint and not node.done and node.request_checkpoint(final=True):
             spin_until(lambda: node.done, 30.0)

@@ -93,14 +93,26 @@ def _gym(name: str) -> Callable[[BackendOptions], SimBackend]:
 def _sumo(o: BackendOptions) -> SimBackend:
     from sim_bridge.backends.sumo import SumoBackend, scenario_config
 
-    return SumoBackend(scenario_config(
-        net=o.net, route=o.route, begin=o.begin, seconds=o.seconds, episode_steps=o.episode_steps,
-        scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed,
-        demand_scale=o.demand_scale, demand_per_episode=o.demand_per_episode,
-        reward=o.reward, use_libsumo=o.use_libsumo, controller_obs=o.controller_obs,
-        observation=o.observation, detection_m=float(o.detection_m), action_mask=o.action_mask,
-        min_phase=o.min_phase,
-    ))
+    return SumoBackend(
+        scenario_config(
+            net=o.net,
+            route=o.route,
+            begin=o.begin,
+            seconds=o.seconds,
+            episode_steps=o.episode_steps,
+            scenario_dir=o.scenario_dir,
+            scenario_seed=o.scenario_seed,
+            demand_scale=o.demand_scale,
+            demand_per_episode=o.demand_per_episode,
+            reward=o.reward,
+            use_libsumo=o.use_libsumo,
+            controller_obs=o.controller_obs,
+            observation=o.observation,
+            detection_m=float(o.detection_m),
+            action_mask=o.action_mask,
+            min_phase=o.min_phase,
+        )
+    )
 
 
 def _highway(o: BackendOptions) -> SimBackend:
@@ -122,7 +134,10 @@ BACKENDS: dict[str, Callable[[BackendOptions], SimBackend]] = {
 ENV_NAMES: tuple[str, ...] = tuple(BACKENDS)
 
 DEFAULT_NS: dict[str, str] = {
-    "fake": "fake", "cartpole": "cartpole", "pendulum": "pendulum", "lunar": "lunar",
+    "fake": "fake",
+    "cartpole": "cartpole",
+    "pendulum": "pendulum",
+    "lunar": "lunar",
     "sumo": "center",  # the project's intersection; a net by path: its light's id, spec.extra["ts_id"]
     "highway": "ego",
 }
@@ -140,10 +155,19 @@ def check_backend(env: str, options: BackendOptions | None = None) -> None:
     if env == "sumo":
         from sim_bridge.backends.sumo import check_scenario_files, scenario_config
 
-        check_scenario_files(scenario_config(net=o.net, route=o.route, begin=o.begin, seconds=o.seconds,
-                                             scenario_dir=o.scenario_dir, scenario_seed=o.scenario_seed,
-                                             demand_scale=o.demand_scale, demand_per_episode=o.demand_per_episode,
-                                             min_phase=o.min_phase))
+        check_scenario_files(
+            scenario_config(
+                net=o.net,
+                route=o.route,
+                begin=o.begin,
+                seconds=o.seconds,
+                scenario_dir=o.scenario_dir,
+                scenario_seed=o.scenario_seed,
+                demand_scale=o.demand_scale,
+                demand_per_episode=o.demand_per_episode,
+                min_phase=o.min_phase,
+            )
+        )
 
 
 def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:
@@ -153,5 +177,14 @@ def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:
     return BACKENDS[env](options or BackendOptions())
 
 
-__all__ = ["BACKENDS", "DEFAULT_NS", "ENV_NAMES", "BackendError", "BackendOptions", "SimBackend", "StepResult", "check_backend",
-           "make_backend"]
+__all__ = [
+    "BACKENDS",
+    "DEFAULT_NS",
+    "ENV_NAMES",
+    "BackendError",
+    "BackendOptions",
+    "SimBackend",
+    "StepResult",
+    "check_backend",
+    "make_backend",
+]

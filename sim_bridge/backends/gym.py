@@ -38,15 +38,22 @@ class GymBackend:
         period = float(getattr(unwrapped, "tau", getattr(unwrapped, "dt", 1.0 / 50)))
         if isinstance(space, gym.spaces.Discrete):
             self._spec = EnvSpec(
-                env=name, obs_labels=labels, action_kind="discrete", action_n=int(space.n),
-                reward_name="env", decision_period_s=period,
+                env=name,
+                obs_labels=labels,
+                action_kind="discrete",
+                action_n=int(space.n),
+                reward_name="env",
+                decision_period_s=period,
             )
         else:
             self._spec = EnvSpec(
-                env=name, obs_labels=labels, action_kind="box",
+                env=name,
+                obs_labels=labels,
+                action_kind="box",
                 action_low=tuple(float(x) for x in space.low),
                 action_high=tuple(float(x) for x in space.high),
-                reward_name="env", decision_period_s=period,
+                reward_name="env",
+                decision_period_s=period,
             )
         self._t = 0
 

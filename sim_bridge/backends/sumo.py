@@ -197,7 +197,9 @@ class SumoConfig:
             raise ValueError(f"reward {self.reward!r} is not one of {', '.join(REWARDS)}")
         if self.observation not in features.OBSERVATIONS:
             raise ValueError(f"observation {self.observation!r} is not one of {', '.join(features.OBSERVATIONS)}")
-        if not (isinstance(self.detection_m, (int, float)) and math.isfinite(self.detection_m) and self.detection_m > 0):
+        if not (
+            isinstance(self.detection_m, (int, float)) and math.isfinite(self.detection_m) and self.detection_m > 0
+        ):
             raise ValueError(f"detection_m must be > 0 m, got {self.detection_m!r}")
         if self.min_phase and self.min_phase < self.yellow_time + self.min_green:
             raise ValueError(
@@ -237,7 +239,9 @@ def _xml_root_tag(path: str, what: str, flag: str, valid: str) -> str:
     except ET.ParseError as exc:
         raise ValueError(f"{what} file {path!r} is not well-formed XML ({exc}); pass {flag} a valid {valid}") from None
     except OSError as exc:
-        raise ValueError(f"{what} file {path!r} cannot be read ({exc.strerror}); pass {flag} a readable {valid}") from None
+        raise ValueError(
+            f"{what} file {path!r} cannot be read ({exc.strerror}); pass {flag} a readable {valid}"
+        ) from None
     return root_tag
 
 
@@ -285,7 +289,9 @@ def is_green(state: str) -> bool:
     return "y" not in state and state.count("r") + state.count("s") != len(state)
 
 
-def program_slots(program: list[tuple[str, float]], delta_time: int, yellow_time: int, min_green: int) -> tuple[int, ...]:
+def program_slots(
+    program: list[tuple[str, float]], delta_time: int, yellow_time: int, min_green: int
+) -> tuple[int, ...]:
     """Seconds each green phase keeps the signal in the static program, on the decision grid.
 
     A green's slot is its duration plus the non-green phases after it (up to the next green,
@@ -357,12 +363,12 @@ def scenario_config(
         missing = "--route" if net else "--net"
         raise ValueError(f"a SUMO scenario by path needs both --net and --route; {missing} is missing")
     if begin < -1 or seconds < 0 or episode_steps < 0:
-        raise ValueError(f"begin must be >= 0 (-1: default), seconds >= 0 (0: default); got begin {begin}, seconds {seconds}")
+        raise ValueError(
+            f"begin must be >= 0 (-1: default), seconds >= 0 (0: default); got begin {begin}, seconds {seconds}"
+        )
     delta = int(options.get("delta_time", 5))
     if episode_steps and seconds and seconds != episode_steps * delta:
-        raise ValueError(
-            f"episode_steps {episode_steps} x delta_time {delta} s != seconds {seconds}; give one of them"
-        )
+        raise ValueError(f"episode_steps {episode_steps} x delta_time {delta} s != seconds {seconds}; give one of them")
     if not net:
         from sim_bridge.scenarios.intersection import (
             EPISODE_BEGIN_S,
@@ -381,8 +387,10 @@ def scenario_config(
         default_begin, default_seconds = EPISODE_BEGIN_S, EPISODE_SECONDS
     else:
         if demand_scale != 1.0 or demand_per_episode:
-            raise ValueError("demand_scale and demand_per_episode apply to the project's intersection only; "
-                             "for a net given by path, scale or vary its route file")
+            raise ValueError(
+                "demand_scale and demand_per_episode apply to the project's intersection only; "
+                "for a net given by path, scale or vary its route file"
+            )
         net = str(Path(net).expanduser().resolve())
         route = ",".join(str(Path(r.strip()).expanduser().resolve()) for r in route.split(",") if r.strip())
         default_begin, default_seconds = 0, 2000
@@ -410,10 +418,14 @@ class _EpisodeSession:
         self.cfg = cfg
         self.tripinfo = tripinfo
         extra = [
-            "--tripinfo-output", tripinfo,
-            "--tripinfo-output.write-unfinished", "true",
-            "--tripinfo-output.write-undeparted", "true",
-            "--no-step-log", "true",
+            "--tripinfo-output",
+            tripinfo,
+            "--tripinfo-output.write-unfinished",
+            "true",
+            "--tripinfo-output.write-undeparted",
+            "true",
+            "--no-step-log",
+            "true",
         ]
         self.env = _CountingEnv(
             net_file=cfg.net,
@@ -490,11 +502,16 @@ class _EpisodeSession:
         self.phase_lanes = self._phase_lanes()
         links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
         self.movements = features.phase_movements(
-            [[(c[0], c[1]) for c in link] for link in links], [p.state for p in self.ts.green_phases])
+            [[(c[0], c[1]) for c in link] for link in links], [p.state for p in self.ts.green_phases]
+        )
         self.lane_lengths = [float(self.env.sumo.lane.getLength(l)) for l in self.ts.lanes]
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
-        return {"obs": self._observation(obs), "program": self._program(), "time": self.env.sim_step,
-                "describe": self.describe()}
+        return {
+            "obs": self._observation(obs),
+            "program": self._program(),
+            "time": self.env.sim_step,
+            "describe": self.describe(),
+        }
 
     def _program(self) -> int:
         ts = self.ts
@@ -507,8 +524,11 @@ class _EpisodeSession:
         if cfg.observation == "traffic":  # the one-hot and min-green flag of sumo-rl, then ours
             n = ts.num_green_phases
             elapsed = min(1.0, float(ts.time_since_last_phase_change) / features.ELAPSED_SCALE_S)
-            parts = [obs[: n + 1], [elapsed],
-                     features.traffic_features(self.env.sumo, ts.lanes, self.lane_lengths, cfg.detection_m)]
+            parts = [
+                obs[: n + 1],
+                [elapsed],
+                features.traffic_features(self.env.sumo, ts.lanes, self.lane_lengths, cfg.detection_m),
+            ]
         if cfg.action_mask:
             parts.append(self._feasible())
         if cfg.controller_obs:
@@ -565,8 +585,13 @@ class _EpisodeSession:
         self._truncated = bool(truncated)
         if self.cfg.reward in features.LEVEL_REWARDS:
             reward = features.level_reward(self.cfg.reward, self.env.sumo, self.ts.lanes)
-        return {"obs": self._observation(obs), "reward": float(reward), "truncated": bool(truncated),
-                "program": self._program(), "time": float(self.env.sim_step)}
+        return {
+            "obs": self._observation(obs),
+            "reward": float(reward),
+            "truncated": bool(truncated),
+            "program": self._program(),
+            "time": float(self.env.sim_step),
+        }
 
     def step_metrics(self) -> dict[str, Any]:
         """The second part: the traffic metrics of the step just taken (and at the episode's end
@@ -753,10 +778,20 @@ class _Zygote:
         parent_sock, child_sock = socket.socketpair()
         with open(self.log_path, "wb") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "sim_bridge.backends.sumo", "--zygote", str(child_sock.fileno()),
-                 "libsumo" if cfg.use_libsumo else "traci"],
-                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                pass_fds=(child_sock.fileno(),), cwd=str(work_dir), env=_child_env(cfg),
+                [
+                    sys.executable,
+                    "-m",
+                    "sim_bridge.backends.sumo",
+                    "--zygote",
+                    str(child_sock.fileno()),
+                    "libsumo" if cfg.use_libsumo else "traci",
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                pass_fds=(child_sock.fileno(),),
+                cwd=str(work_dir),
+                env=_child_env(cfg),
             )
         child_sock.close()
         self.conn = Connection(parent_sock.detach())
@@ -971,7 +1006,9 @@ class SumoBackend:
             worker.stop()
         info = dict(reply["describe"])
         if len(self._labels(info)) != len(reply["obs"]):
-            raise ValueError(f"unexpected observation size {len(reply['obs'])} from sumo-rl for net {self.config.net!r}")
+            raise ValueError(
+                f"unexpected observation size {len(reply['obs'])} from sumo-rl for net {self.config.net!r}"
+            )
         return info
 
     def _labels(self, info: dict[str, Any]) -> list[str]:
@@ -1176,8 +1213,9 @@ class SumoBackend:
         if any(not 0 <= a < self._spec.action_n for a in acts):
             raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
         try:
-            reply = self._current.request(("outcomes", acts), self.config.timeout_s * max(1, len(acts)),
-                                          f"probing at t={self._time:.0f} s")
+            reply = self._current.request(
+                ("outcomes", acts), self.config.timeout_s * max(1, len(acts)), f"probing at t={self._time:.0f} s"
+            )
         except BackendError:
             self._lose_worker()
             raise
@@ -1185,9 +1223,15 @@ class SumoBackend:
         results = []
         for r in reply["outcomes"]:
             obs = np.asarray(r["obs"], dtype=np.float64)
-            results.append(StepResult(observation=obs, reward=float(r["reward"]), terminated=False,
-                                      truncated=bool(r["truncated"]),
-                                      executed_action=np.array([float(np.argmax(obs[:n]))])))
+            results.append(
+                StepResult(
+                    observation=obs,
+                    reward=float(r["reward"]),
+                    terminated=False,
+                    truncated=bool(r["truncated"]),
+                    executed_action=np.array([float(np.argmax(obs[:n]))]),
+                )
+            )
         return results
 
     def fallback_action(self) -> np.ndarray:

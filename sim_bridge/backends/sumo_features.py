@@ -47,8 +47,11 @@ HALTING_SPEED = 0.1
 
 def traffic_labels(lanes: Sequence[str]) -> list[str]:
     """Labels of the per-lane part of the ``traffic`` observation, in order."""
-    return ([f"queue:{lane}" for lane in lanes] + [f"approach:{lane}" for lane in lanes]
-            + [f"wait:{lane}" for lane in lanes])
+    return (
+        [f"queue:{lane}" for lane in lanes]
+        + [f"approach:{lane}" for lane in lanes]
+        + [f"wait:{lane}" for lane in lanes]
+    )
 
 
 def traffic_features(sumo: Any, lanes: Sequence[str], lengths: Sequence[float], detection_m: float) -> np.ndarray:
@@ -87,7 +90,9 @@ def level_reward(name: str, sumo: Any, lanes: Sequence[str]) -> float:
     raise ValueError(f"unknown level reward {name!r}; valid: {', '.join(LEVEL_REWARDS)}")
 
 
-def phase_movements(links: Sequence[Sequence[tuple[str, str]]], green_states: Sequence[str]) -> list[list[tuple[str, str]]]:
+def phase_movements(
+    links: Sequence[Sequence[tuple[str, str]]], green_states: Sequence[str]
+) -> list[list[tuple[str, str]]]:
     """Per green phase, the movements it serves: distinct ``(incoming lane, outgoing lane)`` pairs
     of the signal links that are green (``G``/``g``) in it."""
     out = []

@@ -187,9 +187,7 @@ def _connections_xml(cfg: IntersectionConfig) -> str:
     rows = []
     for arm, turn, fl, tl in links(cfg):
         to_arm = ARMS[_turn_targets(arm)[turn]]
-        rows.append(
-            f'    <connection from="{ARMS[arm]}_in" to="{to_arm}_out" fromLane="{fl}" toLane="{tl}"/>'
-        )
+        rows.append(f'    <connection from="{ARMS[arm]}_in" to="{to_arm}_out" fromLane="{fl}" toLane="{tl}"/>')
     return "<connections>\n" + "\n".join(rows) + "\n</connections>\n"
 
 
@@ -274,13 +272,20 @@ def run_netconvert(paths: dict[str, Path], net: Path) -> None:
     """Build ``net`` from the descriptions with SUMO's netconvert; RuntimeError with its message."""
     cmd = [
         netconvert_binary(),
-        "--node-files", str(paths["nod"]),
-        "--edge-files", str(paths["edg"]),
-        "--connection-files", str(paths["con"]),
-        "--tllogic-files", str(paths["tll"]),
-        "--no-turnarounds", "true",
-        "--offset.disable-normalization", "true",
-        "--output-file", str(net),
+        "--node-files",
+        str(paths["nod"]),
+        "--edge-files",
+        str(paths["edg"]),
+        "--connection-files",
+        str(paths["con"]),
+        "--tllogic-files",
+        str(paths["tll"]),
+        "--no-turnarounds",
+        "true",
+        "--offset.disable-normalization",
+        "true",
+        "--output-file",
+        str(net),
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0 or not net.exists():

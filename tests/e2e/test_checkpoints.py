@@ -22,8 +22,9 @@ SCRIPT = [sys.executable, str(ROOT / "scripts" / "run_stack.py")]
 
 
 def run(args: list[str], timeout: float = 180) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(SCRIPT + args + ["--no-progress"], capture_output=True, text=True, timeout=timeout,
-                          env=os.environ.copy())
+    return subprocess.run(
+        SCRIPT + args + ["--no-progress"], capture_output=True, text=True, timeout=timeout, env=os.environ.copy()
+    )
 
 
 def summary(run_dir: Path) -> dict:
@@ -63,8 +64,12 @@ def test_two_runs_with_resume_continue_the_counters(tmp_path: Path, algo: str) -
 
 def test_a_truncated_newest_checkpoint_is_refused_and_the_previous_one_used(tmp_path: Path) -> None:
     d = tmp_path / "run"
-    assert run(["--env", "fake", "--algo", "random", "--steps", "300", "--run-dir", str(d),
-                "--checkpoint-every", "100"]).returncode == 0
+    assert (
+        run(
+            ["--env", "fake", "--algo", "random", "--steps", "300", "--run-dir", str(d), "--checkpoint-every", "100"]
+        ).returncode
+        == 0
+    )
     newest = d / "checkpoints" / "step-000000300.ckpt"
     newest.write_bytes(newest.read_bytes()[:-7])
     r = run(["--env", "fake", "--algo", "random", "--steps", "100", "--resume", str(d)])
@@ -88,12 +93,44 @@ def test_a_checkpoint_of_another_env_is_refused(tmp_path: Path) -> None:
     # --live against a cartpole bridge: the agent refuses the fake checkpoint and never acts; the
     # bridge carries on with its fallback, and the run says why the agent waits.
     bridge = subprocess.Popen(
-        [sys.executable, "-m", "sim_bridge.node", "--ros-args", "-p", "env:=cartpole", "-p", "mode:=live",
-         "-p", "live_deadline_s:=0.05", "-p", "max_steps:=400", "-p", "wait_for_agent_s:=20.0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge.node",
+            "--ros-args",
+            "-p",
+            "env:=cartpole",
+            "-p",
+            "mode:=live",
+            "-p",
+            "live_deadline_s:=0.05",
+            "-p",
+            "max_steps:=400",
+            "-p",
+            "wait_for_agent_s:=20.0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
+    )
     try:
-        r = run(["--live", "--checkpoint", str(d / "checkpoints" / "step-000000060.ckpt"), "--ns", "cartpole",
-                 "--algo", "random", "--steps", "20", "--run-dir", str(tmp_path / "live")], timeout=120)
+        r = run(
+            [
+                "--live",
+                "--checkpoint",
+                str(d / "checkpoints" / "step-000000060.ckpt"),
+                "--ns",
+                "cartpole",
+                "--algo",
+                "random",
+                "--steps",
+                "20",
+                "--run-dir",
+                str(tmp_path / "live"),
+            ],
+            timeout=120,
+        )
     finally:
         bridge.kill()
         bridge.wait()
@@ -106,10 +143,30 @@ def test_a_checkpoint_of_another_env_is_refused(tmp_path: Path) -> None:
 def test_kill_9_of_the_agent_then_resume(tmp_path: Path) -> None:
     d = tmp_path / "run"
     proc = subprocess.Popen(
-        SCRIPT + ["--env", "fake", "--steps", "1000000", "--run-dir", str(d), "--processes", "--checkpoint-every", "50",
-                  "--no-progress", "--ros-args", "-p", "fallback_after_s:=0.05", "-p", "resend_after_s:=0.02",
-                  "-p", "checkpoint_timeout_s:=2.0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+        SCRIPT
+        + [
+            "--env",
+            "fake",
+            "--steps",
+            "1000000",
+            "--run-dir",
+            str(d),
+            "--processes",
+            "--checkpoint-every",
+            "50",
+            "--no-progress",
+            "--ros-args",
+            "-p",
+            "fallback_after_s:=0.05",
+            "-p",
+            "resend_after_s:=0.02",
+            "-p",
+            "checkpoint_timeout_s:=2.0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
     )
     try:
         deadline = time.monotonic() + 60

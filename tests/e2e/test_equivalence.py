@@ -22,13 +22,50 @@ def returns(run_dir: Path) -> list[str]:
 def test_stack_and_direct_loop_learn_the_same(tmp_path: Path, env: str, algo: str, steps: int) -> None:
     sets = ["--set", "warmup=100"]  # learning starts inside the short run
     stack, direct = tmp_path / "stack", tmp_path / "direct"
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "run_stack.py"), "--env", env, "--algo", algo,
-                        "--steps", str(steps), "--seed", "5", "--run-dir", str(stack), "--no-progress", *sets],
-                       capture_output=True, text=True, timeout=300, env=os.environ.copy())
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "scripts" / "run_stack.py"),
+            "--env",
+            env,
+            "--algo",
+            algo,
+            "--steps",
+            str(steps),
+            "--seed",
+            "5",
+            "--run-dir",
+            str(stack),
+            "--no-progress",
+            *sets,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=os.environ.copy(),
+    )
     assert r.returncode == 0, r.stderr[-3000:]
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "train_direct.py"), "--env", env, "--algo", algo,
-                        "--steps", str(steps), "--seed", "5", "--run-dir", str(direct), *sets],
-                       capture_output=True, text=True, timeout=300, env=os.environ.copy())
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "scripts" / "train_direct.py"),
+            "--env",
+            env,
+            "--algo",
+            algo,
+            "--steps",
+            str(steps),
+            "--seed",
+            "5",
+            "--run-dir",
+            str(direct),
+            *sets,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=os.environ.copy(),
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     a, b = returns(stack), returns(direct)
     assert len(a) >= 3 and a == b

@@ -48,8 +48,12 @@ def _last_json(text: str) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def scenario() -> dict[str, Any]:
     """The project's default intersection (net/route paths), as make_scenario.py prints them."""
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_scenario.py"), "--json"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "make_scenario.py"), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     return dict(json.loads(r.stdout))
 
@@ -59,10 +63,30 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small rdqn-cea checkpoint trained through the stack on the default sumo scenario (150 s
     episodes), then evaluated beside the program on one evaluation seed (``--final-eval 1``)."""
     run_dir = tmp_path_factory.mktemp("live") / "train"
-    r = subprocess.run([sys.executable, str(STACK), "--env", "sumo", "--algo", "rdqn-cea", "--steps", "60",
-                        "--seconds", "150", "--final-eval", "1",
-                        "--run-dir", str(run_dir), "--no-progress", "--set", "warmup=16"],
-                       capture_output=True, text=True, timeout=180)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(STACK),
+            "--env",
+            "sumo",
+            "--algo",
+            "rdqn-cea",
+            "--steps",
+            "60",
+            "--seconds",
+            "150",
+            "--final-eval",
+            "1",
+            "--run-dir",
+            str(run_dir),
+            "--no-progress",
+            "--set",
+            "warmup=16",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "greedy evaluation on demand seeds 10000..10000" in r.stdout, r.stdout[-2000:]
     best = run_dir / "checkpoints" / "best.ckpt"
@@ -85,21 +109,38 @@ def test_training_ends_with_a_greedy_evaluation_beside_the_program(checkpoint: P
 
 def start_sim(scenario: dict[str, Any], ns: str, decisions: int, log: Path, *extra: str) -> subprocess.Popen[str]:
     """Start the stand-alone controller (stdout piped; stderr into ``log``)."""
-    cmd = [sys.executable, str(SIM), "--net", scenario["net"], "--route", scenario["route"], "--ns", ns,
-           "--decisions", str(decisions), *extra]
+    cmd = [
+        sys.executable,
+        str(SIM),
+        "--net",
+        scenario["net"],
+        "--route",
+        scenario["route"],
+        "--ns",
+        ns,
+        "--decisions",
+        str(decisions),
+        *extra,
+    ]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log.open("w"), text=True, env=os.environ.copy())
 
 
-def run_live(sim: subprocess.Popen[str], stack_args: list[str], run_dir: Path, sim_timeout: float = 75) -> dict[str, Any]:
+def run_live(
+    sim: subprocess.Popen[str], stack_args: list[str], run_dir: Path, sim_timeout: float = 75
+) -> dict[str, Any]:
     """Run ``run_stack.py --live`` beside the running controller; return the controller's exit JSON.
 
     The stack exits by itself after its ``--steps``; if the controller stopped first, it is
     stopped with SIGTERM (it writes summary.json either way).
     """
     log = run_dir.parent / f"{run_dir.name}.stack.log"
-    stack = subprocess.Popen([sys.executable, str(STACK), "--live", *stack_args, "--run-dir", str(run_dir),
-                              "--no-progress"], stdout=log.open("w"), stderr=subprocess.STDOUT, text=True,
-                             env=os.environ.copy())
+    stack = subprocess.Popen(
+        [sys.executable, str(STACK), "--live", *stack_args, "--run-dir", str(run_dir), "--no-progress"],
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=os.environ.copy(),
+    )
     try:
         deadline = time.monotonic() + sim_timeout
         while sim.poll() is None and time.monotonic() < deadline:
@@ -130,27 +171,31 @@ def check_applied(result: dict[str, Any], decisions: int, run_dir: Path) -> dict
     return dict(summary)
 
 
-def test_live_agent_drives_the_controller_in_its_namespace(tmp_path: Path, scenario: dict[str, Any],
-                                                           checkpoint: Path) -> None:
+def test_live_agent_drives_the_controller_in_its_namespace(
+    tmp_path: Path, scenario: dict[str, Any], checkpoint: Path
+) -> None:
     sim = start_sim(scenario, "junction7", 40, tmp_path / "sim.log", "--wait-peers", "60")
     try:
-        result = run_live(sim, ["--checkpoint", str(checkpoint), "--ns", "junction7", "--steps", "30"],
-                          tmp_path / "live")
+        result = run_live(
+            sim, ["--checkpoint", str(checkpoint), "--ns", "junction7", "--steps", "30"], tmp_path / "live"
+        )
     finally:
         _kill(sim)
     summary = check_applied(result, 40, tmp_path / "live")
     assert summary["ns"] == "/junction7"
 
 
-def test_a_remap_points_the_agent_at_another_namespace(tmp_path: Path, scenario: dict[str, Any],
-                                                       checkpoint: Path) -> None:
+def test_a_remap_points_the_agent_at_another_namespace(
+    tmp_path: Path, scenario: dict[str, Any], checkpoint: Path
+) -> None:
     remaps = []
     for topic in ("spec", "observation", "reward", "action", "stats"):  # agent/* stay under /center
         remaps += ["--remap", f"/center/{topic}:=/junction9/{topic}"]
     sim = start_sim(scenario, "junction9", 40, tmp_path / "sim.log", "--wait-peers", "60")
     try:
-        result = run_live(sim, ["--checkpoint", str(checkpoint), "--ns", "center", "--steps", "30", *remaps],
-                          tmp_path / "live")
+        result = run_live(
+            sim, ["--checkpoint", str(checkpoint), "--ns", "center", "--steps", "30", *remaps], tmp_path / "live"
+        )
     finally:
         _kill(sim)
     summary = check_applied(result, 40, tmp_path / "live")
@@ -212,8 +257,9 @@ def listener(ros_context: object) -> Iterator[Any]:
         node.destroy_node()
 
 
-def test_it_speaks_the_contract_and_drops_bad_actions(tmp_path: Path, scenario: dict[str, Any],
-                                                       checkpoint: Path, listener: Any) -> None:
+def test_it_speaks_the_contract_and_drops_bad_actions(
+    tmp_path: Path, scenario: dict[str, Any], checkpoint: Path, listener: Any
+) -> None:
     """The project's decoders accept every message; bad actions are dropped; the fallback is the
     net's program (33 + 2 s, 13 + 2 s greens: 7 decisions of phase 0, 3 of phase 1, then phase 2)."""
     import numpy as np

@@ -31,8 +31,7 @@ def test_processes_mode_runs_and_matches_one_process(tmp_path: Path) -> None:
     one, many = tmp_path / "one", tmp_path / "many"
     r1 = run(["--env", "fake", "--steps", "200", "--seed", "4", "--run-dir", str(one), "--no-progress"])
     assert r1.returncode == 0, r1.stderr[-2000:]
-    r2 = run(["--env", "fake", "--steps", "200", "--seed", "4", "--run-dir", str(many), "--processes",
-              "--no-progress"])
+    r2 = run(["--env", "fake", "--steps", "200", "--seed", "4", "--run-dir", str(many), "--processes", "--no-progress"])
     assert r2.returncode == 0, r2.stderr[-2000:]
     assert f"run directory: {many}" in r2.stdout
     rows1, rows2 = read_rows(one), read_rows(many)
@@ -78,8 +77,10 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
     ex.add_node(node)
 
     def moved() -> bool:
-        return (int(stats.get("bridge", {}).get("dropped_ahead", 0)) > 0
-                and int(stats.get("agent", {}).get("dropped_malformed", 0)) > 0)
+        return (
+            int(stats.get("bridge", {}).get("dropped_ahead", 0)) > 0
+            and int(stats.get("agent", {}).get("dropped_malformed", 0)) > 0
+        )
 
     try:
         end = time.monotonic() + timeout
@@ -101,9 +102,23 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
 def test_hostile_messages_move_drop_counters_and_the_run_finishes(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
-        SCRIPT + ["--env", "fake", "--algo", "random", "--steps", "10000", "--run-dir", str(run_dir), "--processes",
-                  "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+        SCRIPT
+        + [
+            "--env",
+            "fake",
+            "--algo",
+            "random",
+            "--steps",
+            "10000",
+            "--run-dir",
+            str(run_dir),
+            "--processes",
+            "--no-progress",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
     )
     try:
         seen = _publish_garbage_until_dropped("fake", timeout=30.0)
@@ -124,8 +139,12 @@ def test_hostile_messages_move_drop_counters_and_the_run_finishes(tmp_path: Path
 def test_sigterm_stops_cleanly_and_writes_metrics(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
-        SCRIPT + ["--env", "fake", "--algo", "random", "--steps", "10000000", "--run-dir", str(run_dir), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+        SCRIPT
+        + ["--env", "fake", "--algo", "random", "--steps", "10000000", "--run-dir", str(run_dir), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
     )
     try:
         deadline = time.monotonic() + 60
@@ -155,21 +174,44 @@ def test_gym_envs_run_through_the_stack(tmp_path: Path, env: str) -> None:
     assert s["steps"] == 300 and s["env"] == env and s["bridge"]["fallbacks"] == 0
 
 
-@pytest.mark.parametrize("entry, args, needle", [
-    ("sim_bridge.node", ["-p", "env:=nosuch"], "choose one of: fake"),
-    ("cea_ros.nodes.agent_node", ["-p", "seed:=abc", "-p", "ns:=x"], "expecting type 'INTEGER'"),
-    ("cea_ros.nodes.trainer_node", [], "ns is empty"),
-    ("cea_ros.nodes.agent_node", ["-p", "ns:="], "bad ROS arguments"),
-])
+@pytest.mark.parametrize(
+    "entry, args, needle",
+    [
+        ("sim_bridge.node", ["-p", "env:=nosuch"], "choose one of: fake"),
+        ("cea_ros.nodes.agent_node", ["-p", "seed:=abc", "-p", "ns:=x"], "expecting type 'INTEGER'"),
+        ("cea_ros.nodes.trainer_node", [], "ns is empty"),
+        ("cea_ros.nodes.agent_node", ["-p", "ns:="], "bad ROS arguments"),
+    ],
+)
 def test_node_entry_points_reject_bad_parameters_with_exit_2(entry: str, args: list[str], needle: str) -> None:
-    r = subprocess.run([sys.executable, "-m", entry, "--ros-args", *args], capture_output=True, text=True,
-                       timeout=60, env=os.environ.copy())
+    r = subprocess.run(
+        [sys.executable, "-m", entry, "--ros-args", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=os.environ.copy(),
+    )
     assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_eval_every_runs_greedy_episodes_logged_apart(tmp_path: Path) -> None:
-    r = run(["--env", "cartpole", "--algo", "rdqn", "--steps", "600", "--eval-every", "200", "--run-dir",
-             str(tmp_path), "--no-progress", "--set", "warmup=100"])
+    r = run(
+        [
+            "--env",
+            "cartpole",
+            "--algo",
+            "rdqn",
+            "--steps",
+            "600",
+            "--eval-every",
+            "200",
+            "--run-dir",
+            str(tmp_path),
+            "--no-progress",
+            "--set",
+            "warmup=100",
+        ]
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((tmp_path / "summary.json").read_text())
     with (tmp_path / "eval.csv").open() as f:

@@ -66,8 +66,12 @@ class Probe:
         self.obs: list[list[float]] = []
         self.rewards: list[list[float]] = []
         self.stats: dict[str, dict[str, str]] = {}
-        self.node.create_subscription(Float64MultiArray, T.observation, lambda m: self.obs.append(list(m.data)), HOT_QOS)
-        self.node.create_subscription(Float64MultiArray, T.reward, lambda m: self.rewards.append(list(m.data)), REWARD_QOS)
+        self.node.create_subscription(
+            Float64MultiArray, T.observation, lambda m: self.obs.append(list(m.data)), HOT_QOS
+        )
+        self.node.create_subscription(
+            Float64MultiArray, T.reward, lambda m: self.rewards.append(list(m.data)), REWARD_QOS
+        )
         self.node.create_subscription(DiagnosticArray, T.stats, self._on_stats, STATS_QOS)
         self.act_pub = self.node.create_publisher(Float64MultiArray, T.action, HOT_QOS)
         self.obs_pub = self.node.create_publisher(Float64MultiArray, T.observation, HOT_QOS)
@@ -95,16 +99,20 @@ def teardown(ex, *nodes) -> None:
 
 
 @pytest.mark.parametrize("executor, background", [("events", False), ("single", False), ("events", True)])
-def test_lockstep_pairs_every_observation_with_its_action(ros_context, tmp_path, executor: str,
-                                                          background: bool) -> None:
+def test_lockstep_pairs_every_observation_with_its_action(
+    ros_context, tmp_path, executor: str, background: bool
+) -> None:
     agents: list[GreedyL1Agent] = []
 
     def factory(space: SpaceSpec, seed: int) -> GreedyL1Agent:
         agents.append(GreedyL1Agent(space, seed))
         return agents[-1]
 
-    bridge = BridgeNode(FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 60, "seed": 3, "min_reward_readers": 3},
-                        context=ros_context)
+    bridge = BridgeNode(
+        FakeBackend(episode_steps=10),
+        {"ns": NS, "max_steps": 60, "seed": 3, "min_reward_readers": 3},
+        context=ros_context,
+    )
     agent = AgentNode(factory, {"ns": NS, "learn_in_background": background}, context=ros_context)
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
     probe = Probe(ros_context)
@@ -161,9 +169,11 @@ def test_timeout_resends_then_falls_back(ros_context) -> None:
 
 
 def test_bad_actions_are_dropped_and_counted_and_the_run_goes_on(ros_context) -> None:
-    bridge = BridgeNode(FakeBackend(episode_steps=5),
-                        {"ns": NS, "wait_for_agent_s": 0.0, "resend_after_s": 5.0, "fallback_after_s": 30.0},
-                        context=ros_context)
+    bridge = BridgeNode(
+        FakeBackend(episode_steps=5),
+        {"ns": NS, "wait_for_agent_s": 0.0, "resend_after_s": 5.0, "fallback_after_s": 30.0},
+        context=ros_context,
+    )
     probe = Probe(ros_context)
     ex = make_executor(ros_context, bridge, probe.node)
     try:
@@ -197,8 +207,11 @@ class MaskedFake(FakeBackend):
 
 
 def test_an_infeasible_action_from_a_peer_is_counted_and_taken(ros_context) -> None:
-    bridge = BridgeNode(MaskedFake(), {"ns": NS, "wait_for_agent_s": 0.0, "resend_after_s": 5.0,
-                                        "fallback_after_s": 30.0}, context=ros_context)
+    bridge = BridgeNode(
+        MaskedFake(),
+        {"ns": NS, "wait_for_agent_s": 0.0, "resend_after_s": 5.0, "fallback_after_s": 30.0},
+        context=ros_context,
+    )
     probe = Probe(ros_context)
     ex = make_executor(ros_context, bridge, probe.node)
     try:
@@ -221,8 +234,9 @@ def test_an_infeasible_action_from_a_peer_is_counted_and_taken(ros_context) -> N
 
 def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(ros_context) -> None:
     # A bridge that never starts (it waits for 99 reward readers): it only publishes the spec.
-    bridge = BridgeNode(FakeBackend(), {"ns": NS, "wait_for_agent_s": 600.0, "min_reward_readers": 99},
-                        context=ros_context)
+    bridge = BridgeNode(
+        FakeBackend(), {"ns": NS, "wait_for_agent_s": 600.0, "min_reward_readers": 99}, context=ros_context
+    )
     agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     probe = Probe(ros_context)
     actions: list[list[float]] = []
@@ -236,14 +250,14 @@ def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(r
 
     try:
         assert spin_until(ex, lambda: agent.spec is not None and probe.obs_pub.get_subscription_count() > 0, 10)
-        probe.obs_pub.publish(obs([0, 0, 0, 0, float("nan"), 0, 0, 0]))   # NaN
-        probe.obs_pub.publish(obs([0, 0, 0, 0, 1, 2]))                     # wrong size
+        probe.obs_pub.publish(obs([0, 0, 0, 0, float("nan"), 0, 0, 0]))  # NaN
+        probe.obs_pub.publish(obs([0, 0, 0, 0, 1, 2]))  # wrong size
         assert spin_until(ex, lambda: agent.drops["malformed"] == 2, 5)
         probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4]))
         assert spin_until(ex, lambda: len(actions) == 1, 5)
-        probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4]))               # a re-send of the same step
+        probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4]))  # a re-send of the same step
         assert spin_until(ex, lambda: len(actions) == 2, 5)
-        probe.obs_pub.publish(obs([5, 2, 0, 0, 1, 2, 3, 4]))               # older than the newest
+        probe.obs_pub.publish(obs([5, 2, 0, 0, 1, 2, 3, 4]))  # older than the newest
         assert spin_until(ex, lambda: agent.drops["stale"] == 1, 5)
     finally:
         teardown(ex, bridge, agent, probe.node)
@@ -253,8 +267,11 @@ def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(r
 
 
 def test_simulator_fault_truncates_the_episode_and_the_run_continues(ros_context, tmp_path) -> None:
-    bridge = BridgeNode(FakeBackend(episode_steps=10, fail_at_step=4), {"ns": NS, "max_steps": 25, "min_reward_readers": 2},
-                        context=ros_context)
+    bridge = BridgeNode(
+        FakeBackend(episode_steps=10, fail_at_step=4),
+        {"ns": NS, "max_steps": 25, "min_reward_readers": 2},
+        context=ros_context,
+    )
     agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
     ex = make_executor(ros_context, bridge, agent, trainer)
@@ -316,8 +333,9 @@ def test_split_backend_publishes_the_observation_before_the_reward_and_loses_non
     bridge = BridgeNode(backend, {"ns": NS, "max_steps": 30, "seed": 3, "min_reward_readers": 3}, context=ros_context)
     backend.bridge = bridge
     agents: list[GreedyL1Agent] = []
-    agent = AgentNode(lambda space, seed: agents.append(GreedyL1Agent(space, seed)) or agents[-1], {"ns": NS},
-                      context=ros_context)
+    agent = AgentNode(
+        lambda space, seed: agents.append(GreedyL1Agent(space, seed)) or agents[-1], {"ns": NS}, context=ros_context
+    )
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
     probe = Probe(ros_context)
     ex = make_executor(ros_context, bridge, agent, trainer, probe.node, kind="events")
@@ -364,8 +382,12 @@ def test_split_backend_fault_after_the_observation_ends_the_episode(ros_context,
 
 def test_use_sim_time_follows_the_bridge_clock(ros_context) -> None:
     bridge = BridgeNode(FakeBackend(episode_steps=50), {"ns": NS, "max_steps": 30}, context=ros_context)
-    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context,
-                      parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+    agent = AgentNode(
+        None,
+        {"ns": NS, "algo": "random"},
+        context=ros_context,
+        parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)],
+    )
     ex = make_executor(ros_context, bridge, agent)
     try:
         assert spin_until(ex, lambda: bridge.finished, 20)
@@ -375,8 +397,11 @@ def test_use_sim_time_follows_the_bridge_clock(ros_context) -> None:
 
 
 def test_live_mode_without_agent_runs_on_fallbacks(ros_context) -> None:
-    bridge = BridgeNode(FakeBackend(), {"ns": NS, "mode": "live", "live_deadline_s": 0.01,
-                                        "wait_for_agent_s": 0.0, "max_steps": 15}, context=ros_context)
+    bridge = BridgeNode(
+        FakeBackend(),
+        {"ns": NS, "mode": "live", "live_deadline_s": 0.01, "wait_for_agent_s": 0.0, "max_steps": 15},
+        context=ros_context,
+    )
     ex = make_executor(ros_context, bridge)
     try:
         assert spin_until(ex, lambda: bridge.finished, 10)
@@ -401,11 +426,14 @@ def test_clean_shutdown_closes_the_backend(ros_context) -> None:
     assert closed == [True] and bridge.total_steps > 5
 
 
-@pytest.mark.parametrize("config, match", [
-    ({"env": "nosuch"}, "choose one of: fake"),
-    ({"mode": "turbo"}, "lockstep, live"),
-    ({"resend_after_s": 2.0, "fallback_after_s": 1.0}, "fallback_after_s"),
-])
+@pytest.mark.parametrize(
+    "config, match",
+    [
+        ({"env": "nosuch"}, "choose one of: fake"),
+        ({"mode": "turbo"}, "lockstep, live"),
+        ({"resend_after_s": 2.0, "fallback_after_s": 1.0}, "fallback_after_s"),
+    ],
+)
 def test_bad_bridge_parameters_say_what_is_valid(ros_context, config, match) -> None:
     with pytest.raises(ValueError, match=match):
         BridgeNode(FakeBackend(), config, context=ros_context)
@@ -424,8 +452,18 @@ def test_live_sumo_without_agent_keeps_the_signal_program(ros_context) -> None:
     from sim_bridge.backends import BackendOptions, make_backend
 
     backend = make_backend("sumo", BackendOptions(seconds=100))
-    bridge = BridgeNode(backend, {"env": "sumo", "ns": "center", "mode": "live", "live_deadline_s": 0.01,
-                                  "wait_for_agent_s": 0.0, "max_steps": 12}, context=ros_context)
+    bridge = BridgeNode(
+        backend,
+        {
+            "env": "sumo",
+            "ns": "center",
+            "mode": "live",
+            "live_deadline_s": 0.01,
+            "wait_for_agent_s": 0.0,
+            "max_steps": 12,
+        },
+        context=ros_context,
+    )
     rewards: list[list[float]] = []
     import rclpy
 
@@ -447,8 +485,9 @@ def test_live_sumo_without_agent_keeps_the_signal_program(ros_context) -> None:
 def test_final_checkpoint_asked_while_a_periodic_one_is_in_flight_is_still_written(ros_context, tmp_path) -> None:
     # The periodic checkpoint at step 40 is asked for as the run finishes at step 40: the final
     # one, asked for while it is in flight, must follow it (it was once dropped: the run hung).
-    bridge = BridgeNode(FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 40, "min_reward_readers": 2},
-                        context=ros_context)
+    bridge = BridgeNode(
+        FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 40, "min_reward_readers": 2}, context=ros_context
+    )
     agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path), "checkpoint_every": 40}, context=ros_context)
     ex = make_executor(ros_context, bridge, agent, trainer)

@@ -19,8 +19,11 @@ def saved(state: Any) -> Any:
 def assert_same(a: Any, b: Any, path: str = "state") -> None:
     """Exact equality of two state trees: types (a list and a tuple count as the same sequence —
     the checkpoint format stores tuples as lists), tensor dtypes and values, dict key order."""
-    same_kind = type(a) is type(b) or all(isinstance(x, dict) for x in (a, b)) or all(
-        isinstance(x, (list, tuple)) for x in (a, b))
+    same_kind = (
+        type(a) is type(b)
+        or all(isinstance(x, dict) for x in (a, b))
+        or all(isinstance(x, (list, tuple)) for x in (a, b))
+    )
     assert same_kind, path
     if isinstance(a, torch.Tensor):
         assert a.dtype == b.dtype and torch.equal(a, b), path

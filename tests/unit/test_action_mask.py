@@ -19,13 +19,13 @@ from msgs_py.spec import EnvSpec
 
 # obs = [x, mask0, mask1, mask2]
 SPACE = SpaceSpec(obs_size=4, action_kind="discrete", action_n=3, action_mask=(1, 2, 3))
-SMALL = RainbowConfig(hidden=16, atoms=11, v_min=-5.0, v_max=5.0, memory_size=64, batch_size=8, warmup=8,
-                      n_step=1)
+SMALL = RainbowConfig(hidden=16, atoms=11, v_min=-5.0, v_max=5.0, memory_size=64, batch_size=8, warmup=8, n_step=1)
 
 
 def test_spec_carries_the_mask_and_refuses_a_bad_one() -> None:
-    spec = EnvSpec(env="t", obs_labels=("x", "m0", "m1", "m2"), action_kind="discrete", action_n=3,
-                   action_mask=(1, 2, 3))
+    spec = EnvSpec(
+        env="t", obs_labels=("x", "m0", "m1", "m2"), action_kind="discrete", action_n=3, action_mask=(1, 2, 3)
+    )
     assert EnvSpec.from_json(spec.to_json()).action_mask == (1, 2, 3)
     old = EnvSpec(env="t", obs_labels=("x",), action_kind="discrete", action_n=2)
     assert EnvSpec.from_json(old.to_json()).action_mask == ()

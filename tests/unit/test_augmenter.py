@@ -49,8 +49,9 @@ def grid_moves(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     return MOVES[action[:, 0].round().long()]
 
 
-def augmenter(buf: ReplayBuffer, sta: StateTransitionAutoencoder, space: SpaceSpec = GRID,
-              **overrides: object) -> CounterfactualAugmenter:
+def augmenter(
+    buf: ReplayBuffer, sta: StateTransitionAutoencoder, space: SpaceSpec = GRID, **overrides: object
+) -> CounterfactualAugmenter:
     cfg = cea_config_from_overrides({"pretrain_transitions": 0, **overrides})
     return CounterfactualAugmenter(space, buf, sta, cfg, torch.Generator().manual_seed(0))
 
@@ -103,8 +104,9 @@ def test_ctp_with_a_wrong_model_gets_wrong_rewards() -> None:
 
 def test_ctp_with_a_trained_sta_copies_the_true_rewards() -> None:
     buf = chest_buffer(actions_per_cell=3)
-    aug = build_augmenter(GRID, buf, seed=3, overrides={"pretrain_transitions": 1, "pretrain_updates": 800,
-                                                         "threshold_ratio": 0.3})
+    aug = build_augmenter(
+        GRID, buf, seed=3, overrides={"pretrain_transitions": 1, "pretrain_updates": 800, "threshold_ratio": 0.3}
+    )
     aug.pretrain_from_buffer()
     aug.augment()
     cf = np.flatnonzero(buf.is_cf[: len(buf)])
@@ -123,9 +125,14 @@ def _mixed_buffer() -> ReplayBuffer:
     act = rng.integers(0, 4, (30, 1)).astype(np.float32)
     nxt = obs + MOVES.numpy()[act[:, 0].astype(int)]
     buf.add_batch(obs, act, chest_reward(nxt), nxt, np.zeros(30, np.float32))
-    buf.add_batch(np.full((10, 2), 50.0, np.float32), np.zeros((10, 1), np.float32),
-                  np.full(10, 999.0, np.float32),
-                  np.full((10, 2), 50.0, np.float32), np.zeros(10, np.float32), is_cf=True)
+    buf.add_batch(
+        np.full((10, 2), 50.0, np.float32),
+        np.zeros((10, 1), np.float32),
+        np.full(10, 999.0, np.float32),
+        np.full((10, 2), 50.0, np.float32),
+        np.zeros(10, np.float32),
+        is_cf=True,
+    )
     return buf
 
 
@@ -205,8 +212,9 @@ NEEDS_AMX = pytest.mark.skipif(not nn_amx.available(), reason=nn_amx.unavailable
 AMX = pytest.param("amx", marks=NEEDS_AMX)
 
 
-@pytest.mark.parametrize("metric,p,backend", [("l2", 2.0, "torch"), ("l1", 1.0, "torch"),
-                                             pytest.param("l2", 2.0, "amx", marks=NEEDS_AMX)])
+@pytest.mark.parametrize(
+    "metric,p,backend", [("l2", 2.0, "torch"), ("l1", 1.0, "torch"), pytest.param("l2", 2.0, "amx", marks=NEEDS_AMX)]
+)
 def test_chunked_nearest_neighbour_equals_brute_force(metric: str, p: float, backend: str) -> None:
     g = torch.Generator().manual_seed(0)
     q = torch.randn(333, 7, generator=g)
@@ -238,9 +246,15 @@ def _brute_nearest(q: torch.Tensor, buf: ReplayBuffer) -> torch.Tensor:
     return d.argmin(1)
 
 
-@pytest.mark.parametrize("kind,max_bytes", [  # all rows cached; only the first 40
-    ("torch", 1 << 20), ("torch", 24 * 40 * 4),
-    pytest.param("amx", 1 << 20, marks=NEEDS_AMX), pytest.param("amx", 32 * 2 * 40, marks=NEEDS_AMX)])
+@pytest.mark.parametrize(
+    "kind,max_bytes",
+    [  # all rows cached; only the first 40
+        ("torch", 1 << 20),
+        ("torch", 24 * 40 * 4),
+        pytest.param("amx", 1 << 20, marks=NEEDS_AMX),
+        pytest.param("amx", 32 * 2 * 40, marks=NEEDS_AMX),
+    ],
+)
 def test_target_cache_across_rounds_equals_brute_force(kind: str, max_bytes: int) -> None:
     """Rounds with rows appended in between (real, counterfactual, NaN), a truncate, a restore
     and drifting queries: the cached search finds the brute-force neighbours every time, the
@@ -291,18 +305,24 @@ def test_augmenter_uses_its_target_cache_and_gives_the_same_pairs(backend: str) 
     for mb, be in ((0, "torch"), (0, backend), (64, backend)):
         rng = np.random.default_rng(3)
         buf = ReplayBuffer(5000, 9, 1, seed=0)
-        aug = build_augmenter(space, buf, seed=0,
-                              overrides={"pretrain_transitions": 0, "nn_cache_mb": mb, "nn_backend": be})
+        aug = build_augmenter(
+            space, buf, seed=0, overrides={"pretrain_transitions": 0, "nn_cache_mb": mb, "nn_backend": be}
+        )
         assert aug.nn_backend == be
         stored = []
         for _ in range(4):  # rounds with real rows appended between them
             k = 300
             x = rng.random((k, 9), dtype=np.float32)
-            buf.add_batch(x, rng.integers(0, 4, (k, 1)).astype(np.float32), rng.random(k, dtype=np.float32),
-                          np.clip(x + 0.1 * rng.standard_normal((k, 9), dtype=np.float32), 0, 1), np.zeros(k))
+            buf.add_batch(
+                x,
+                rng.integers(0, 4, (k, 1)).astype(np.float32),
+                rng.random(k, dtype=np.float32),
+                np.clip(x + 0.1 * rng.standard_normal((k, 9), dtype=np.float32), 0, 1),
+                np.zeros(k),
+            )
             start = len(buf)
             aug.augment()
-            stored.append(np.concatenate([buf.obs[start:len(buf)], buf.reward[start:len(buf), None]], 1))
+            stored.append(np.concatenate([buf.obs[start : len(buf)], buf.reward[start : len(buf), None]], 1))
         pairs.append(stored)
         assert (aug.target_cache is None) == (mb == 0)
         assert sum(len(x) for x in stored) > 100
@@ -330,8 +350,12 @@ def _grid_step(rng: np.random.Generator) -> Transition:
 def test_schedule_pretrains_then_augments_every_k_steps() -> None:
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(2000, 2, 1, seed=0)
-    aug = build_augmenter(GRID, buf, seed=0, overrides={
-        "pretrain_transitions": 40, "pretrain_updates": 5, "interval_steps": 16, "threshold_ratio": 0.2})
+    aug = build_augmenter(
+        GRID,
+        buf,
+        seed=0,
+        overrides={"pretrain_transitions": 40, "pretrain_updates": 5, "interval_steps": 16, "threshold_ratio": 0.2},
+    )
     rounds, pretrained = [], []
     for step in range(1, 121):
         t = _grid_step(rng)
@@ -351,8 +375,7 @@ def test_schedule_pretrains_then_augments_every_k_steps() -> None:
 def test_pretraining_is_spread_over_steps_and_survives_a_checkpoint() -> None:
     """25 updates at 10 per step: steps 40, 41 train 10 each, step 42 the last 5 and the STA is ready;
     a state saved between two slices resumes the same pre-training (same losses, same weights)."""
-    ov = {"pretrain_transitions": 40, "pretrain_updates": 25, "pretrain_updates_per_step": 10,
-          "interval_steps": 1000}
+    ov = {"pretrain_transitions": 40, "pretrain_updates": 25, "pretrain_updates_per_step": 10, "interval_steps": 1000}
 
     def make() -> tuple[ReplayBuffer, CounterfactualAugmenter]:
         buf = ReplayBuffer(200, 2, 1, seed=0)
@@ -389,8 +412,12 @@ def test_pretraining_is_spread_over_steps_and_survives_a_checkpoint() -> None:
 def test_nan_transitions_are_reported_and_never_used() -> None:
     rng = np.random.default_rng(1)
     buf = ReplayBuffer(500, 2, 1, seed=0)
-    aug = build_augmenter(GRID, buf, seed=0, overrides={"pretrain_transitions": 30, "pretrain_updates": 3,
-                                                        "interval_steps": 50, "threshold_ratio": 1.0})
+    aug = build_augmenter(
+        GRID,
+        buf,
+        seed=0,
+        overrides={"pretrain_transitions": 30, "pretrain_updates": 3, "interval_steps": 50, "threshold_ratio": 1.0},
+    )
     nan_rows = []
     for step in range(50):
         t = _grid_step(rng)
@@ -418,9 +445,20 @@ def test_action_determined_components_come_from_the_counterfactual_action() -> N
         s2 = np.concatenate([np.eye(2)[a], [s[2] * 0.5]]).astype(np.float32)
         buf.add(s, np.array([a], np.float32), 0.0, s2, False)
     garbage = OracleSTA(space, lambda o, a: torch.full_like(o, 0.3))  # predicts nonsense for the phase
-    on = CounterfactualAugmenter(space, buf, garbage, cea_config_from_overrides(
-        {"pretrain_transitions": 1, "pretrain_updates": 0, "threshold_ratio": 1.0,
-         "sta": {"set_action_determined": True}}), torch.Generator().manual_seed(0))
+    on = CounterfactualAugmenter(
+        space,
+        buf,
+        garbage,
+        cea_config_from_overrides(
+            {
+                "pretrain_transitions": 1,
+                "pretrain_updates": 0,
+                "threshold_ratio": 1.0,
+                "sta": {"set_action_determined": True},
+            }
+        ),
+        torch.Generator().manual_seed(0),
+    )
     on.pretrain_from_buffer()  # learns the action -> phase map from the buffer
     on.augment()
     cf = np.flatnonzero(buf.is_cf[: len(buf)])
@@ -437,8 +475,13 @@ def test_continuous_round_uses_max_entropy_actions() -> None:
     obs = rng.random((40, 2)).astype(np.float32)
     act = rng.uniform(-2, 2, (40, 1)).astype(np.float32)
     buf.add_batch(obs, act, np.zeros(40, np.float32), obs + act * [1.0, 0.0], np.zeros(40, np.float32))
-    aug = augmenter(buf, OracleSTA(space, lambda o, a: torch.cat([a, torch.zeros_like(a)], 1)), space,
-                    threshold_ratio=1.0, n_new_actions=3)
+    aug = augmenter(
+        buf,
+        OracleSTA(space, lambda o, a: torch.cat([a, torch.zeros_like(a)], 1)),
+        space,
+        threshold_ratio=1.0,
+        n_new_actions=3,
+    )
     out = aug.augment()
     assert out["n_queries"] == 120 and out["n_cf_added"] == 120
     cf_act = buf.action[40:160, 0].reshape(40, 3)
@@ -493,29 +536,34 @@ def test_load_sta_skips_pretraining() -> None:
     assert aug.sta_ready
     x = torch.zeros(2, 2)
     act = torch.zeros(2, 1)
-    assert torch.equal(aug.sta.sample(x, act, torch.Generator().manual_seed(0)),
-                       src.sta.sample(x, act, torch.Generator().manual_seed(0)))
+    assert torch.equal(
+        aug.sta.sample(x, act, torch.Generator().manual_seed(0)),
+        src.sta.sample(x, act, torch.Generator().manual_seed(0)),
+    )
 
 
 # --- configuration ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("bad,match", [
-    ({"threshold_ratio": 0.0}, r"\(0, 1\]"),
-    ({"threshold_ratio": 1.5}, r"\(0, 1\]"),
-    ({"threshold_ratio": float("nan")}, r"\(0, 1\]"),
-    ({"interval_steps": 0}, ">= 1"),
-    ({"rows_per_round": -1}, "negative"),
-    ({"pretrain_transitions": -5}, "negative"),
-    ({"bandwidth": 0.0}, "standard deviation"),
-    ({"bandwidth": -1.0}, "> 0"),
-    ({"distance": "cosine"}, "l2"),
-    ({"entropy_estimator": "kde"}, "grid"),
-    ({"max_cf_fraction": 0.0}, r"\(0, 1\]"),
-    ({"grid_points": 1}, ">= 2"),
-    ({"entropy_init": "grid"}, "uniform"),
-    ({"no_such_option": 1}, "valid"),
-    ({"sta": {"hidden": 0}}, "hidden"),
-    ({"sta": {"nope": 1}}, "valid"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        ({"threshold_ratio": 0.0}, r"\(0, 1\]"),
+        ({"threshold_ratio": 1.5}, r"\(0, 1\]"),
+        ({"threshold_ratio": float("nan")}, r"\(0, 1\]"),
+        ({"interval_steps": 0}, ">= 1"),
+        ({"rows_per_round": -1}, "negative"),
+        ({"pretrain_transitions": -5}, "negative"),
+        ({"bandwidth": 0.0}, "standard deviation"),
+        ({"bandwidth": -1.0}, "> 0"),
+        ({"distance": "cosine"}, "l2"),
+        ({"entropy_estimator": "kde"}, "grid"),
+        ({"max_cf_fraction": 0.0}, r"\(0, 1\]"),
+        ({"grid_points": 1}, ">= 2"),
+        ({"entropy_init": "grid"}, "uniform"),
+        ({"no_such_option": 1}, "valid"),
+        ({"sta": {"hidden": 0}}, "hidden"),
+        ({"sta": {"nope": 1}}, "valid"),
+    ],
+)
 def test_config_rejects_impossible_values(bad: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         cea_config_from_overrides(bad)
@@ -583,8 +631,9 @@ def test_augment_when_full_replaces_the_oldest_rows_and_spares_the_sources() -> 
 
 def test_a_pretrained_sta_file_is_loaded_and_bad_files_are_named(tmp_path: Path) -> None:
     sta_opts = {"hidden": 16, "condition_on_state": True, "standardize": True}
-    trained = build_augmenter(GRID, chest_buffer(), seed=1,
-                              overrides={"pretrain_transitions": 1, "pretrain_updates": 50, "sta": sta_opts})
+    trained = build_augmenter(
+        GRID, chest_buffer(), seed=1, overrides={"pretrain_transitions": 1, "pretrain_updates": 50, "sta": sta_opts}
+    )
     trained.pretrain_from_buffer()
     path = tmp_path / "sta.pt"
     torch.save(trained.sta.to_payload(extra={"env": "grid"}), path)
@@ -594,7 +643,9 @@ def test_a_pretrained_sta_file_is_loaded_and_bad_files_are_named(tmp_path: Path)
         assert torch.equal(aug.sta.state_dict()[k], v), k
     assert aug.augment()["n_cf_added"] > 0  # no pre-training first
     with pytest.raises(ValueError, match="does not fit"):
-        build_augmenter(GRID, chest_buffer(), seed=2, overrides={"sta_file": str(path), "sta": {**sta_opts, "standardize": False}})
+        build_augmenter(
+            GRID, chest_buffer(), seed=2, overrides={"sta_file": str(path), "sta": {**sta_opts, "standardize": False}}
+        )
     with pytest.raises(ValueError, match="does not exist.*train_sta.py"):
         build_augmenter(GRID, chest_buffer(), seed=2, overrides={"sta_file": str(tmp_path / "none.pt")})
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")

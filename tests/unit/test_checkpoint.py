@@ -15,20 +15,30 @@ from cea_ros.recording import CheckpointStore, write_bytes_atomic
 
 def test_round_trip_keeps_tensors_arrays_and_rng_state() -> None:
     rng = np.random.default_rng(5)
-    state = {"w": torch.arange(6.0).reshape(2, 3), "a": np.array([True, False]), "n": 3, "s": "x",
-             "rng": rng.bit_generator.state, "nested": [{"k": 1.5}, None], "by_index": {0: {"step": 3}}}
+    state = {
+        "w": torch.arange(6.0).reshape(2, 3),
+        "a": np.array([True, False]),
+        "n": 3,
+        "s": "x",
+        "rng": rng.bit_generator.state,
+        "nested": [{"k": 1.5}, None],
+        "by_index": {0: {"step": 3}},
+    }
     back = unpack_state(pack_state(state))
     assert torch.equal(back["w"], state["w"]) and back["a"].tolist() == [True, False]
     assert back["rng"] == state["rng"] and back["nested"] == [{"k": 1.5}, None] and back["n"] == 3
     assert back["by_index"] == {0: {"step": 3}}  # int keys survive (optimizer states need them)
 
 
-@pytest.mark.parametrize("damage, match", [
-    (lambda b: b[:-1], "truncated or corrupted"),
-    (lambda b: b[:20], "no b'CEACKPT1' header|truncated"),
-    (lambda b: b[:50] + bytes([b[50] ^ 1]) + b[51:], "truncated or corrupted"),
-    (lambda b: b"PK" + b[2:], "not a cea-ros checkpoint"),
-])
+@pytest.mark.parametrize(
+    "damage, match",
+    [
+        (lambda b: b[:-1], "truncated or corrupted"),
+        (lambda b: b[:20], "no b'CEACKPT1' header|truncated"),
+        (lambda b: b[:50] + bytes([b[50] ^ 1]) + b[51:], "truncated or corrupted"),
+        (lambda b: b"PK" + b[2:], "not a cea-ros checkpoint"),
+    ],
+)
 def test_damaged_bytes_are_refused_with_the_reason(damage, match) -> None:
     with pytest.raises(CheckpointError, match=match):
         unpack_state(damage(pack_state({"w": torch.ones(100)})))

@@ -17,8 +17,15 @@ from msgs_py.errors import ContractError
 from msgs_py.spec import CONTRACT_VERSION, EnvSpec
 from msgs_py.topics import Topics, normalize_ns
 
-DISCRETE = EnvSpec(env="t", obs_labels=("a", "b", "c"), action_kind="discrete", action_n=4,
-                   metric_names=("wait", "delay"), episode_metrics=("delay",), action_determined=(0,))
+DISCRETE = EnvSpec(
+    env="t",
+    obs_labels=("a", "b", "c"),
+    action_kind="discrete",
+    action_n=4,
+    metric_names=("wait", "delay"),
+    episode_metrics=("delay",),
+    action_determined=(0,),
+)
 BOX = EnvSpec(env="t", obs_labels=("a", "b"), action_kind="box", action_low=(-2.0, 0.0), action_high=(2.0, 1.0))
 
 finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e12, max_value=1e12)
@@ -50,18 +57,21 @@ def test_spec_round_trip_and_fields() -> None:
     assert d["contract_version"] == CONTRACT_VERSION and d["action"] == {"kind": "discrete", "n": 4}
 
 
-@pytest.mark.parametrize("mutate, kind", [
-    (lambda d: d.update(contract_version=CONTRACT_VERSION + 1), "version"),
-    (lambda d: d["observation"].update(size=7), "malformed"),
-    (lambda d: d.update(action={"kind": "multi"}), "malformed"),
-    (lambda d: d.update(action={"kind": "discrete", "n": 0}), "malformed"),
-    (lambda d: d.update(action={"kind": "box", "low": [1.0], "high": [0.0]}), "malformed"),
-    (lambda d: d.update(action={"kind": "box", "low": [0.0], "high": [1.0, 2.0]}), "malformed"),
-    (lambda d: d["observation"].update(action_determined=[3]), "malformed"),
-    (lambda d: d.update(decision_period_s=0), "malformed"),
-    (lambda d: d.update(episode_metrics=["nope"]), "malformed"),
-    (lambda d: d.pop("env"), "malformed"),
-])
+@pytest.mark.parametrize(
+    "mutate, kind",
+    [
+        (lambda d: d.update(contract_version=CONTRACT_VERSION + 1), "version"),
+        (lambda d: d["observation"].update(size=7), "malformed"),
+        (lambda d: d.update(action={"kind": "multi"}), "malformed"),
+        (lambda d: d.update(action={"kind": "discrete", "n": 0}), "malformed"),
+        (lambda d: d.update(action={"kind": "box", "low": [1.0], "high": [0.0]}), "malformed"),
+        (lambda d: d.update(action={"kind": "box", "low": [0.0], "high": [1.0, 2.0]}), "malformed"),
+        (lambda d: d["observation"].update(action_determined=[3]), "malformed"),
+        (lambda d: d.update(decision_period_s=0), "malformed"),
+        (lambda d: d.update(episode_metrics=["nope"]), "malformed"),
+        (lambda d: d.pop("env"), "malformed"),
+    ],
+)
 def test_spec_rejections(mutate, kind) -> None:
     d = json.loads(DISCRETE.to_json())
     mutate(d)
@@ -88,18 +98,34 @@ def test_observation_round_trip(n: int, e: int, t: int, final: bool, data) -> No
 
 
 @settings(max_examples=60, deadline=None)
-@given(k=st.integers(1, 6), m=st.integers(0, 5), e=ids, t=ids, flags=st.tuples(st.booleans(), st.booleans(), st.booleans()),
-       data=st.data())
+@given(
+    k=st.integers(1, 6),
+    m=st.integers(0, 5),
+    e=ids,
+    t=ids,
+    flags=st.tuples(st.booleans(), st.booleans(), st.booleans()),
+    data=st.data(),
+)
 def test_reward_round_trip_box(k: int, m: int, e: int, t: int, flags, data) -> None:
     names = tuple(f"m{i}" for i in range(m))
-    spec = EnvSpec(env="t", obs_labels=("x",), action_kind="box", action_low=(-1.0,) * k, action_high=(1.0,) * k,
-                   metric_names=names)
+    spec = EnvSpec(
+        env="t",
+        obs_labels=("x",),
+        action_kind="box",
+        action_low=(-1.0,) * k,
+        action_high=(1.0,) * k,
+        metric_names=names,
+    )
     action = np.array(data.draw(st.lists(st.floats(-1, 1), min_size=k, max_size=k)))
     metrics = {nm: data.draw(finite) for nm in names}
     r = Reward(e, t, data.draw(finite), flags[0], flags[1], flags[2], 5.0, action, metrics)
     back = codecs.decode_reward(codecs.encode_reward(r, spec), spec)
-    assert (back.episode, back.step, back.reward, back.terminated, back.truncated, back.fallback) == \
-        (e, t, r.reward, *flags)
+    assert (back.episode, back.step, back.reward, back.terminated, back.truncated, back.fallback) == (
+        e,
+        t,
+        r.reward,
+        *flags,
+    )
     np.testing.assert_array_equal(back.action, action)
     assert back.metrics == metrics
 
@@ -200,7 +226,13 @@ def test_stats_and_clock() -> None:
 def test_topics_and_namespaces() -> None:
     t = Topics.of("tls_1")
     assert (t.spec, t.observation, t.reward, t.action, t.stats, t.agent_state) == (
-        "/tls_1/spec", "/tls_1/observation", "/tls_1/reward", "/tls_1/action", "/tls_1/stats", "/tls_1/agent/state")
+        "/tls_1/spec",
+        "/tls_1/observation",
+        "/tls_1/reward",
+        "/tls_1/action",
+        "/tls_1/stats",
+        "/tls_1/agent/state",
+    )
     assert normalize_ns("/a/b/") == "/a/b"
     for bad in ("", "/", "1abc", "a-b", "a//b"):
         with pytest.raises(ValueError, match="not a valid ROS name"):

@@ -15,21 +15,29 @@ from cea_ros.core.spaces import SpaceSpec
 
 N = 4
 LABELS = (
-    tuple(f"phase:{k}" for k in range(N)) + ("min_green", "density:a", "queue:a", "ctl:elapsed", "ctl:program")
-    + tuple(f"ctl:queue:{k}" for k in range(N)) + tuple(f"ctl:pressure:{k}" for k in range(N))
+    tuple(f"phase:{k}" for k in range(N))
+    + ("min_green", "density:a", "queue:a", "ctl:elapsed", "ctl:program")
+    + tuple(f"ctl:queue:{k}" for k in range(N))
+    + tuple(f"ctl:pressure:{k}" for k in range(N))
 )
 SPACE = SpaceSpec(obs_size=len(LABELS), action_kind="discrete", action_n=N, obs_labels=LABELS)
 
 
-def obs(phase: int, can_switch: bool = True, elapsed: float = 60.0, program: int = 0,
-        queues: tuple[float, ...] = (0, 0, 0, 0), pressures: tuple[float, ...] = (0, 0, 0, 0)) -> np.ndarray:
+def obs(
+    phase: int,
+    can_switch: bool = True,
+    elapsed: float = 60.0,
+    program: int = 0,
+    queues: tuple[float, ...] = (0, 0, 0, 0),
+    pressures: tuple[float, ...] = (0, 0, 0, 0),
+) -> np.ndarray:
     o = np.zeros(len(LABELS))
     o[phase] = 1.0
     o[N] = float(can_switch)
     o[LABELS.index("ctl:elapsed")] = elapsed
     o[LABELS.index("ctl:program")] = program
-    o[LABELS.index("ctl:queue:0"):LABELS.index("ctl:queue:0") + N] = queues
-    o[LABELS.index("ctl:pressure:0"):LABELS.index("ctl:pressure:0") + N] = pressures
+    o[LABELS.index("ctl:queue:0") : LABELS.index("ctl:queue:0") + N] = queues
+    o[LABELS.index("ctl:pressure:0") : LABELS.index("ctl:pressure:0") + N] = pressures
     return o
 
 
@@ -93,8 +101,12 @@ def test_random_is_seeded_uniform_and_resumable() -> None:
 
 
 def test_missing_labels_unknown_names_and_box_spaces_are_refused() -> None:
-    plain = SpaceSpec(obs_size=6, action_kind="discrete", action_n=4,
-                      obs_labels=tuple(f"phase:{k}" for k in range(4)) + ("min_green", "density:a"))
+    plain = SpaceSpec(
+        obs_size=6,
+        action_kind="discrete",
+        action_n=4,
+        obs_labels=tuple(f"phase:{k}" for k in range(4)) + ("min_green", "density:a"),
+    )
     assert int(build_controller("random", plain).act(np.array([0, 1, 0, 0, 1, 0.3]))[0]) in range(4)
     for name in ("program", "cycle", "max-pressure", "longest-queue"):
         with pytest.raises(ValueError, match="controller_obs"):

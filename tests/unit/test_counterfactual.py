@@ -58,8 +58,7 @@ def test_trapezoid_weights_by_hand() -> None:
     "d,sigma,points,low,high",
     [(1, 0.2, 100, -1.0, 1.0), (1, SQRT02, 100, -2.0, 2.0), (2, 0.2, 64, -1.0, 1.0), (3, 0.25, 24, -1.0, 1.0)],
 )
-def test_grid_entropy_matches_closed_form_gaussian(d: int, sigma: float, points: int, low: float,
-                                                    high: float) -> None:
+def test_grid_entropy_matches_closed_form_gaussian(d: int, sigma: float, points: int, low: float, high: float) -> None:
     # one kernel in the middle of the box is a Gaussian; the box holds all but ~1e-4 of its mass
     h = kde_grid_entropy(torch.zeros(1, 1, d, dtype=torch.float64), sigma, points, low, high)
     assert float(h) == pytest.approx(gaussian_entropy(d, sigma), abs=3e-3)
@@ -76,7 +75,7 @@ def test_mc_entropy_matches_closed_form_gaussian(d: int) -> None:
 
 def test_grid_and_mc_agree_on_a_mixture() -> None:
     g = torch.Generator().manual_seed(1)
-    x = (torch.rand(3, 4, 2, generator=g, dtype=torch.float64) * 2 - 1)
+    x = torch.rand(3, 4, 2, generator=g, dtype=torch.float64) * 2 - 1
     grid = kde_grid_entropy(x, 0.3, 64)
     pts = uniform_points(1 << 17, -torch.ones(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64), g)
     mc = kde_mc_entropy(x, 0.3, pts)
@@ -133,8 +132,9 @@ def _spread(real: torch.Tensor, new: torch.Tensor, low: float, high: float) -> t
     return pair.amin((1, 2)), cover
 
 
-def _run(d: int, n: int, low: float, high: float, steps: int = 20,
-         **kw: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _run(
+    d: int, n: int, low: float, high: float, steps: int = 20, **kw: object
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     rows = 200  # independent trials of the same figure, one per batch row
     real = torch.zeros(rows, d)
     before = max_entropy_actions(real, low, high, n, torch.Generator().manual_seed(7), steps=0, **kw)
@@ -173,8 +173,9 @@ def test_sampler_spreads_one_real_and_nine_new_in_2d() -> None:
     _, cover1 = _spread(real, after, -1.0, 1.0)
     assert float(cover1.median()) < 0.85 < float(cover0.median())
     # every quadrant of the box holds a new sample in most rows
-    quads = torch.stack([((after[..., 0] * sx > 0) & (after[..., 1] * sy > 0)).any(1)
-                         for sx in (-1, 1) for sy in (-1, 1)], 1)
+    quads = torch.stack(
+        [((after[..., 0] * sx > 0) & (after[..., 1] * sy > 0)).any(1) for sx in (-1, 1) for sy in (-1, 1)], 1
+    )
     assert float(quads.all(1).float().mean()) > 0.9
 
 

@@ -1,6 +1,5 @@
 """DDPG: exploration inside the box, soft targets, PER priorities, NaN rows, state round trip."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -92,7 +91,9 @@ def test_rejects_discrete_space_and_wrong_action():
 
 
 def test_per_priorities_are_abs_td_plus_eps():
-    cfg = DDPGConfig(**{**SMALL.__dict__, "per": True, "alpha": 1.0, "batch_size": 300, "buffer_size": 300, "warmup": 300})
+    cfg = DDPGConfig(
+        **{**SMALL.__dict__, "per": True, "alpha": 1.0, "batch_size": 300, "buffer_size": 300, "warmup": 300}
+    )
     agent = DDPGAgent(SPACE, cfg, seed=0)
     for i in range(300):
         agent.observe(transition(i, [0.5, 0.5]))
@@ -100,7 +101,9 @@ def test_per_priorities_are_abs_td_plus_eps():
     b = agent.buffer.gather(np.arange(300))
     with torch.no_grad():
         nxt = torch.as_tensor(b.next_obs)
-        y = torch.as_tensor(b.reward) + cfg.gamma * (1 - torch.as_tensor(b.done)) * agent.critic_target(nxt, agent.actor_target(nxt))
+        y = torch.as_tensor(b.reward) + cfg.gamma * (1 - torch.as_tensor(b.done)) * agent.critic_target(
+            nxt, agent.actor_target(nxt)
+        )
         td = (agent.critic(torch.as_tensor(b.obs), torch.as_tensor(b.action)) - y).abs().numpy()
     idx = None
     orig = agent.buffer.sample
@@ -118,7 +121,9 @@ def test_per_priorities_are_abs_td_plus_eps():
 
 def test_nan_rows_dropped_and_counted():
     agent = DDPGAgent(SPACE, SMALL, seed=0)
-    agent.buffer.add_batch(np.full((5, 3), np.nan), np.zeros((5, 2)), np.zeros(5), np.zeros((5, 3)), np.zeros(5), is_cf=True)
+    agent.buffer.add_batch(
+        np.full((5, 3), np.nan), np.zeros((5, 2)), np.zeros(5), np.zeros((5, 3)), np.zeros(5), is_cf=True
+    )
     run(agent, 20)
     assert agent.nonfinite_rows > 0
     assert all(torch.isfinite(p).all() for p in agent.critic.parameters())
@@ -155,8 +160,10 @@ def test_load_accepts_optimizer_state_with_string_keys():
     state = agent.state_dict()
     for name in ("actor_opt", "critic_opt"):  # as a serialiser that stringifies dict keys leaves it
         opt = state[name]
-        state[name] = {"state": {str(k): v for k, v in opt["state"].items()},
-                       "param_groups": [{**g, "betas": list(g["betas"])} for g in opt["param_groups"]]}
+        state[name] = {
+            "state": {str(k): v for k, v in opt["state"].items()},
+            "param_groups": [{**g, "betas": list(g["betas"])} for g in opt["param_groups"]],
+        }
     other = DDPGAgent(SPACE, SMALL, seed=2)
     other.load_state_dict(state)
     assert_same(other.state_dict()["critic_opt"], agent.state_dict()["critic_opt"])
@@ -172,10 +179,18 @@ def test_load_refuses_other_box():
 @pytest.mark.parametrize(
     "field, value, match",
     [
-        ("actor_lr", 0.0, "actor_lr"), ("critic_lr", -1.0, "critic_lr"), ("tau", 0.0, "tau"), ("tau", 1.5, "tau"),
-        ("sigma", -0.1, "sigma"), ("gamma", 1.0, "gamma"), ("buffer_size", 0, "buffer_size"),
-        ("batch_size", 10**6, "batch_size"), ("warmup", -1, "warmup"), ("hidden_layers", 0, "hidden_layers"),
-        ("sigma", float("nan"), "sigma"), ("random_warmup", "yes", "random_warmup"),
+        ("actor_lr", 0.0, "actor_lr"),
+        ("critic_lr", -1.0, "critic_lr"),
+        ("tau", 0.0, "tau"),
+        ("tau", 1.5, "tau"),
+        ("sigma", -0.1, "sigma"),
+        ("gamma", 1.0, "gamma"),
+        ("buffer_size", 0, "buffer_size"),
+        ("batch_size", 10**6, "batch_size"),
+        ("warmup", -1, "warmup"),
+        ("hidden_layers", 0, "hidden_layers"),
+        ("sigma", float("nan"), "sigma"),
+        ("random_warmup", "yes", "random_warmup"),
     ],
 )
 def test_config_rejects(field, value, match):

@@ -65,7 +65,9 @@ def test_bad_overrides():
         build_agent("ddpg", BOX, 0, {"cea": {}})
 
 
-@pytest.mark.parametrize("algo, space", [("rdqn-cea", DISCRETE), ("rdqn-cea-per", DISCRETE), ("ddpg-cea", BOX), ("ddpg-cea-per", BOX)])
+@pytest.mark.parametrize(
+    "algo, space", [("rdqn-cea", DISCRETE), ("rdqn-cea-per", DISCRETE), ("ddpg-cea", BOX), ("ddpg-cea-per", BOX)]
+)
 def test_cea_algos(algo, space):
     small = {"memory_size": 500} if algo.startswith("rdqn") else {"buffer_size": 500}
     if not HAVE_AUGMENTER:
@@ -83,14 +85,21 @@ def test_cea_agent_state_round_trips_through_weights_only_load(algo, space):
     from cea_ros.core.agent import Transition
 
     size = "memory_size" if algo.startswith("rdqn") else "buffer_size"
-    opts = {size: 400, "hidden": 8, "batch_size": 8, "warmup": 8,
-            "cea": {"pretrain_transitions": 40, "pretrain_updates": 5, "interval_steps": 20}}
+    opts = {
+        size: 400,
+        "hidden": 8,
+        "batch_size": 8,
+        "warmup": 8,
+        "cea": {"pretrain_transitions": 40, "pretrain_updates": 5, "interval_steps": 20},
+    }
     agent = build_agent(algo, space, 0, opts)
     rng = np.random.default_rng(0)
     for i in range(80):
         obs = rng.normal(size=space.obs_size)
         a = agent.act(obs)
-        agent.observe(Transition(obs, a, float(rng.normal()), obs + 0.1 * rng.normal(size=space.obs_size), False, i % 20 == 19))
+        agent.observe(
+            Transition(obs, a, float(rng.normal()), obs + 0.1 * rng.normal(size=space.obs_size), False, i % 20 == 19)
+        )
         agent.update()
     assert agent.buffer.n_cf > 0  # the augmenter wrote into the agent's own buffer
     f = io.BytesIO()

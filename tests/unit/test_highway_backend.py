@@ -68,7 +68,7 @@ def test_episode_steps_replace_the_duration() -> None:
     try:
         assert b.spec.extra["config"]["duration"] == 3
         b.reset(5)
-        for t in range(1, 4):
+        for t in range(1, 4):  # noqa: B007 (t is read after the loop)
             last = b.step(np.array([4.0]))
             if last.terminated or last.truncated:
                 break

@@ -42,8 +42,11 @@ class ChainEnv:
         hit = a > 0.5 if not self.box else a > 0.0
         self.t += 1
         return Step(
-            np.array([self.t / 4, self.offset]), 1.0 if hit else -0.1 * abs(a),
-            terminated=bool(hit and self.t == 2), truncated=self.t >= 4, metrics={"t": float(self.t)},
+            np.array([self.t / 4, self.offset]),
+            1.0 if hit else -0.1 * abs(a),
+            terminated=bool(hit and self.t == 2),
+            truncated=self.t >= 4,
+            metrics={"t": float(self.t)},
         )
 
 
@@ -98,7 +101,8 @@ def _returns(algo, seed, box=False):
     space = SpaceSpec(2, "box", action_low=(-1.0,), action_high=(1.0,)) if box else SpaceSpec(2, "discrete", action_n=2)
     small = (
         {"hidden": 8, "buffer_size": 200, "warmup": 16, "batch_size": 8}
-        if box else {"hidden": 8, "memory_size": 200, "warmup": 16, "batch_size": 8, "atoms": 11, "v_max": 5.0}
+        if box
+        else {"hidden": 8, "memory_size": 200, "warmup": 16, "batch_size": 8, "atoms": 11, "v_max": 5.0}
     )
     agent = build_agent(algo, space, seed, small)
     out = train(agent, ChainEnv(box), 80, seed)
@@ -117,8 +121,26 @@ def test_seeded_runs_repeat_and_seeds_differ(algo, box):
 def test_train_direct_writes_metrics_and_summary(tmp_path, capsys):
     from scripts.train_direct import main
 
-    rc = main(["--env", "cartpole", "--algo", "rdqn", "--steps", "60", "--seed", "2", "--run-dir", str(tmp_path),
-               "--set", "hidden=8", "--set", "warmup=16", "--set", "batch_size=8"])
+    rc = main(
+        [
+            "--env",
+            "cartpole",
+            "--algo",
+            "rdqn",
+            "--steps",
+            "60",
+            "--seed",
+            "2",
+            "--run-dir",
+            str(tmp_path),
+            "--set",
+            "hidden=8",
+            "--set",
+            "warmup=16",
+            "--set",
+            "batch_size=8",
+        ]
+    )
     assert rc == 0
     with open(tmp_path / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))

@@ -24,7 +24,7 @@ def _block_minima(q: torch.Tensor, t: torch.Tensor, center: torch.Tensor) -> tup
     nb = btmax.shape[0]
     padded = torch.empty(nb * nn_amx.BLOCK, rows.shape[1], dtype=torch.bfloat16)
     padded[: len(t)] = rows
-    nn_amx.fill_invalid(padded[len(t):], o)
+    nn_amx.fill_invalid(padded[len(t) :], o)
     n_pad = (len(q) + 31) // 32 * 32
     tiles = torch.empty(n_pad * 32 * steps, dtype=torch.bfloat16)
     qnorm = torch.empty(len(q))
@@ -46,7 +46,7 @@ def test_the_error_bound_holds_for_every_block(o: int, offset: float) -> None:
     bmin, qnorm, btmax = _block_minima(q, t, center)
     tc = (t - center).double()
     qc = (q - center).double()
-    exact = (tc.square().sum(1)[None, :] - 2 * qc @ tc.T)  # (Q, N)
+    exact = tc.square().sum(1)[None, :] - 2 * qc @ tc.T  # (Q, N)
     nb = btmax.shape[0]
     pad = torch.full((len(q), nb * 32), math.inf, dtype=torch.float64)
     pad[:, : len(t)] = exact
@@ -147,8 +147,12 @@ def test_amx_is_l2_only_and_backend_names_are_checked() -> None:
     with pytest.raises(ValueError, match="nn_backend must be one of"):
         resolve_backend("gpu", "l2")
     with pytest.raises(ValueError, match="nn_backend must be one of"):
-        build_augmenter(SpaceSpec(obs_size=3, action_kind="discrete", action_n=2), ReplayBuffer(10, 3, 1),
-                        seed=0, overrides={"nn_backend": "gpu"})
+        build_augmenter(
+            SpaceSpec(obs_size=3, action_kind="discrete", action_n=2),
+            ReplayBuffer(10, 3, 1),
+            seed=0,
+            overrides={"nn_backend": "gpu"},
+        )
 
 
 @needs_amx

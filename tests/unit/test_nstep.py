@@ -17,7 +17,9 @@ def push_episode(acc, rewards, terminated, truncated, start=0):
     out = []
     for k, r in enumerate(rewards):
         last = k == len(rewards) - 1
-        out += acc.push(s(start + k), [0.0], r, s(start + k + 1), terminated and last, truncated and last, tag=start + k)
+        out += acc.push(
+            s(start + k), [0.0], r, s(start + k + 1), terminated and last, truncated and last, tag=start + k
+        )
     return out
 
 
@@ -30,7 +32,7 @@ def test_terminated_episode_by_hand():
     out = push_episode(acc, [1.0, 2.0, 3.0, 4.0], terminated=True, truncated=False)
     assert rows(out) == [
         (0.0, 1 + 0.5 * 2 + 0.25 * 3, 3.0, False, 0.125, 3, 0),  # emitted at step 3
-        (1.0, 2 + 0.5 * 3 + 0.25 * 4, 4.0, True, 0.125, 3, 1),   # the rest at the terminal step
+        (1.0, 2 + 0.5 * 3 + 0.25 * 4, 4.0, True, 0.125, 3, 1),  # the rest at the terminal step
         (2.0, 3 + 0.5 * 4, 4.0, True, 0.25, 2, 2),
         (3.0, 4.0, 4.0, True, 0.5, 1, 3),
     ]

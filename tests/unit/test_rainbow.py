@@ -1,6 +1,5 @@
 """Rainbow DQN: C51 projection by hand, noisy layers, n-step/1-step replay, NaN rows, state round trip."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -13,8 +12,9 @@ from cea_ros.core.spaces import SpaceSpec
 from tests.unit.state_helpers import assert_same, saved
 
 SPACE = SpaceSpec(obs_size=3, action_kind="discrete", action_n=2)
-SMALL = RainbowConfig(hidden=16, atoms=11, v_min=-5.0, v_max=5.0, memory_size=200, batch_size=8,
-                      warmup=8, target_update=5, n_step=3)
+SMALL = RainbowConfig(
+    hidden=16, atoms=11, v_min=-5.0, v_max=5.0, memory_size=200, batch_size=8, warmup=8, target_update=5, n_step=3
+)
 
 
 def transition(i, a=0, term=False, trunc=False, r=None):
@@ -41,13 +41,15 @@ def test_projection_by_hand():
     done = torch.tensor([0.0, 1.0, 0.0, 0.0, 0.0])
     disc = torch.tensor([1.0, 1.0, 1.0, 1.0, 0.5])
     got = project_distribution(p, r, done, disc, 0.0, 4.0)
-    expect = torch.tensor([
-        [0, 0, 0.5, 0.5, 0],   # 2.5 splits between atoms 2 and 3
-        [0.5, 0.5, 0, 0, 0],   # terminal: r = 0.5 for every atom
-        [0, 0, 0, 1.0, 0],     # lands exactly on atom 3: no mass lost
-        [0, 0, 0, 0, 1.0],     # clamped to v_max
-        [1.0, 0, 0, 0, 0],     # -3 + 0.5 * 2 = -2 clamped to v_min
-    ])
+    expect = torch.tensor(
+        [
+            [0, 0, 0.5, 0.5, 0],  # 2.5 splits between atoms 2 and 3
+            [0.5, 0.5, 0, 0, 0],  # terminal: r = 0.5 for every atom
+            [0, 0, 0, 1.0, 0],  # lands exactly on atom 3: no mass lost
+            [0, 0, 0, 0, 1.0],  # clamped to v_max
+            [1.0, 0, 0, 0, 0],  # -3 + 0.5 * 2 = -2 clamped to v_min
+        ]
+    )
     torch.testing.assert_close(got, expect)
 
 
@@ -121,7 +123,9 @@ def test_one_step_rows_link_to_their_nstep_rows():
     agent.observe(transition(10))  # pending: 1-step row stored, no n-step view yet
     assert agent.nstep_link[4] == -1
     # a counterfactual row has no n-step view: its n-step target is its own 1-step target
-    cf = agent.buffer.add_batch(np.ones((1, 3)), np.ones((1, 1)), np.array([7.0]), np.ones((1, 3)), np.zeros(1), is_cf=True)
+    cf = agent.buffer.add_batch(
+        np.ones((1, 3)), np.ones((1, 1)), np.array([7.0]), np.ones((1, 3)), np.zeros(1), is_cf=True
+    )
     idx = np.array([0, 4, cf[0]])
     b = agent.buffer.gather(idx)
     rew, nxt, done, disc = agent._nstep_view(idx, b.reward, b.next_obs, b.done, b.is_cf)
@@ -138,7 +142,9 @@ def test_links_survive_wrap_around_and_counterfactual_overwrites():
     np.testing.assert_array_equal(agent.nstep_link[:2], [-1, -1])
     assert agent.nstep_link[9] >= 0 and agent.nstep_link[2] >= 0
     # counterfactual rows overwrite slots 2-4; slot 2 had a live link: no n-step view any more
-    agent.buffer.add_batch(np.zeros((3, 3)), np.zeros((3, 1)), np.full(3, 7.0), np.zeros((3, 3)), np.zeros(3), is_cf=True)
+    agent.buffer.add_batch(
+        np.zeros((3, 3)), np.zeros((3, 1)), np.full(3, 7.0), np.zeros((3, 3)), np.zeros(3), is_cf=True
+    )
     idx = np.array([2])
     b = agent.buffer.gather(idx)
     rew, _, _, disc = agent._nstep_view(idx, b.reward, b.next_obs, b.done, b.is_cf)
@@ -172,8 +178,10 @@ def test_double_q_target_and_hard_target_updates():
         a_target = (agent.target(nxt).exp() * agent.support).sum(-1).argmax(1)
         p = agent.target(nxt).exp()[torch.arange(64), a_online]
     assert (a_online != a_target).any()  # so that the check below can tell the two apart
-    torch.testing.assert_close(agent._projected_target(rew, nxt, done, disc),
-                               project_distribution(p, rew, done, disc, SMALL.v_min, SMALL.v_max))
+    torch.testing.assert_close(
+        agent._projected_target(rew, nxt, done, disc),
+        project_distribution(p, rew, done, disc, SMALL.v_min, SMALL.v_max),
+    )
     # the target is a copy of the online net right after every target_update-th gradient step
     agent = RainbowAgent(SPACE, SMALL, seed=0)
     i = 0
@@ -197,7 +205,9 @@ def test_nan_rows_in_a_batch_are_dropped_before_the_networks():
     for per in (False, True):
         cfg = RainbowConfig(**{**SMALL.__dict__, "per": per})
         agent = RainbowAgent(SPACE, cfg, seed=0)
-        agent.buffer.add_batch(np.full((8, 3), np.nan), np.zeros((8, 1)), np.zeros(8), np.zeros((8, 3)), np.zeros(8), is_cf=True)
+        agent.buffer.add_batch(
+            np.full((8, 3), np.nan), np.zeros((8, 1)), np.zeros(8), np.zeros((8, 3)), np.zeros(8), is_cf=True
+        )
         run(agent, 12)
         assert agent.nonfinite_rows > 0
         for p in agent.online.parameters():
@@ -207,7 +217,9 @@ def test_nan_rows_in_a_batch_are_dropped_before_the_networks():
             assert np.all(bad <= (cfg.prior_eps) ** cfg.alpha + 1e-12)
         # a batch with nothing but bad rows is skipped and counted
         only_bad = RainbowAgent(SPACE, SMALL, seed=0)
-        only_bad.buffer.add_batch(np.full((8, 3), np.nan), np.zeros((8, 1)), np.zeros(8), np.zeros((8, 3)), np.zeros(8), is_cf=True)
+        only_bad.buffer.add_batch(
+            np.full((8, 3), np.nan), np.zeros((8, 1)), np.zeros(8), np.zeros((8, 3)), np.zeros(8), is_cf=True
+        )
         only_bad.schedule.env_steps = only_bad.schedule.warmup
         only_bad.schedule.since_round = 1
         only_bad.update()
@@ -265,11 +277,22 @@ def test_no_nstep_when_n_is_one():
 @pytest.mark.parametrize(
     "field, value, match",
     [
-        ("gamma", 1.0, "gamma"), ("gamma", -0.1, "gamma"), ("lr", 0.0, "lr"), ("atoms", 1, "atoms"),
-        ("v_max", -1.0, "v_max"), ("n_step", 0, "n_step"), ("memory_size", -5, "memory_size"),
-        ("batch_size", 30000, "batch_size"), ("alpha", -1.0, "alpha"), ("beta", 1.5, "beta"),
-        ("prior_eps", 0.0, "prior_eps"), ("noisy_std", 0.0, "noisy_std"), ("hidden", 2.5, "hidden"),
-        ("per", 1, "per"), ("target_update", 0, "target_update"), ("warmup", -1, "warmup"),
+        ("gamma", 1.0, "gamma"),
+        ("gamma", -0.1, "gamma"),
+        ("lr", 0.0, "lr"),
+        ("atoms", 1, "atoms"),
+        ("v_max", -1.0, "v_max"),
+        ("n_step", 0, "n_step"),
+        ("memory_size", -5, "memory_size"),
+        ("batch_size", 30000, "batch_size"),
+        ("alpha", -1.0, "alpha"),
+        ("beta", 1.5, "beta"),
+        ("prior_eps", 0.0, "prior_eps"),
+        ("noisy_std", 0.0, "noisy_std"),
+        ("hidden", 2.5, "hidden"),
+        ("per", 1, "per"),
+        ("target_update", 0, "target_update"),
+        ("warmup", -1, "warmup"),
     ],
 )
 def test_config_rejects(field, value, match):

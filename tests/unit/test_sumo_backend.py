@@ -54,8 +54,13 @@ def ctl_backend(scenario_dir: str) -> Iterator[SumoBackend]:
 
 def _space(backend: SumoBackend) -> SpaceSpec:
     s = backend.spec
-    return SpaceSpec(obs_size=s.obs_size, action_kind="discrete", action_n=s.action_n,
-                     action_determined=s.action_determined, obs_labels=s.obs_labels)
+    return SpaceSpec(
+        obs_size=s.obs_size,
+        action_kind="discrete",
+        action_n=s.action_n,
+        action_determined=s.action_determined,
+        obs_labels=s.obs_labels,
+    )
 
 
 def _episode(backend: Any, seed: int, actions: Any) -> list[tuple[str, float, tuple[float, ...]]]:
@@ -66,7 +71,9 @@ def _episode(backend: Any, seed: int, actions: Any) -> list[tuple[str, float, tu
     while not done:
         r = backend.step(np.array([float(actions(t, obs))]))
         obs, done, t = r.observation, r.truncated or r.terminated, t + 1
-        rows.append((hashlib.sha1(obs.tobytes()).hexdigest(), r.reward, tuple(r.metrics[m] for m in backend.spec.metric_names)))
+        rows.append(
+            (hashlib.sha1(obs.tobytes()).hexdigest(), r.reward, tuple(r.metrics[m] for m in backend.spec.metric_names))
+        )
     return rows
 
 
@@ -96,7 +103,9 @@ def test_scenario_is_deterministic_and_matches_the_paper(tmp_path: Path) -> None
     assert 0.5 < np.mean((departs >= 1000) & (departs < 3000)) < 0.7
     root = ET.parse(a.net).getroot()
     edges = [e for e in root.iter("edge") if e.get("function") != "internal"]
-    assert sorted(e.get("id") for e in edges) == sorted(f"{arm}_{d}" for arm in ("north", "east", "south", "west") for d in ("in", "out"))
+    assert sorted(e.get("id") for e in edges) == sorted(
+        f"{arm}_{d}" for arm in ("north", "east", "south", "west") for d in ("in", "out")
+    )
     for e in edges:
         lanes = e.findall("lane")
         assert len(lanes) == 4 and all(715 < float(ln.get("length")) <= 750 for ln in lanes)
@@ -300,8 +309,13 @@ def test_overlapped_steps_equal_plain_steps_and_a_fault_between_parts_is_reporte
             if not done:
                 b.start_step(np.array([float(_pattern(t, res.observation))]))  # before the metrics
             metrics = b.finish_step()
-            rows.append((hashlib.sha1(res.observation.tobytes()).hexdigest(), res.reward,
-                         tuple(metrics[m] for m in b.spec.metric_names)))
+            rows.append(
+                (
+                    hashlib.sha1(res.observation.tobytes()).hexdigest(),
+                    res.reward,
+                    tuple(metrics[m] for m in b.spec.metric_names),
+                )
+            )
             if done:
                 break
             res, t = b.step_result(), t + 1

@@ -13,8 +13,13 @@ from sim_bridge.backends import sumo_features as f
 
 # lane "a" (200 m): vehicles at 10 m (moving), 120 m (halting 30 s), 190 m (halting 12 s)
 # lane "b" (100 m): one halting vehicle at 95 m (waiting 5 s); outgoing lane "o" holds one halting
-VEHICLES = {"v1": ("a", 10.0, 10.0, 0.0), "v2": ("a", 120.0, 0.0, 30.0), "v3": ("a", 190.0, 0.05, 12.0),
-            "v4": ("b", 95.0, 0.0, 5.0), "v5": ("o", 50.0, 0.0, 8.0)}
+VEHICLES = {
+    "v1": ("a", 10.0, 10.0, 0.0),
+    "v2": ("a", 120.0, 0.0, 30.0),
+    "v3": ("a", 190.0, 0.05, 12.0),
+    "v4": ("b", 95.0, 0.0, 5.0),
+    "v5": ("o", 50.0, 0.0, 8.0),
+}
 
 
 def fake_sumo() -> SimpleNamespace:
@@ -24,8 +29,11 @@ def fake_sumo() -> SimpleNamespace:
         getLastStepHaltingNumber=lambda l: sum(VEHICLES[v][2] < 0.1 for v in on(l)),
         getWaitingTime=lambda l: sum(VEHICLES[v][3] for v in on(l)),
     )
-    vehicle = SimpleNamespace(getLanePosition=lambda v: VEHICLES[v][1], getSpeed=lambda v: VEHICLES[v][2],
-                              getWaitingTime=lambda v: VEHICLES[v][3])
+    vehicle = SimpleNamespace(
+        getLanePosition=lambda v: VEHICLES[v][1],
+        getSpeed=lambda v: VEHICLES[v][2],
+        getWaitingTime=lambda v: VEHICLES[v][3],
+    )
     return SimpleNamespace(lane=lane, vehicle=vehicle)
 
 

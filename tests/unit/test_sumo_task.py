@@ -24,9 +24,19 @@ def scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 @pytest.fixture(scope="module")
 def task(scenario_dir: str) -> Iterator[SumoBackend]:
-    b = make_backend("sumo", BackendOptions(
-        scenario_dir=scenario_dir, seconds=SECONDS, observation="traffic", action_mask=True,
-        reward="halting", min_phase=15, demand_per_episode=True, controller_obs=True))
+    b = make_backend(
+        "sumo",
+        BackendOptions(
+            scenario_dir=scenario_dir,
+            seconds=SECONDS,
+            observation="traffic",
+            action_mask=True,
+            reward="halting",
+            min_phase=15,
+            demand_per_episode=True,
+            controller_obs=True,
+        ),
+    )
     assert isinstance(b, SumoBackend)
     yield b
     b.close()
@@ -80,7 +90,7 @@ def test_mask_tells_exactly_which_phase_sumo_shows(task: SumoBackend) -> None:
     assert seen_blocked > 0 and seen_free > 0
     switch_steps = [t for t in range(1, len(shown)) if shown[t] != shown[t - 1]]
     assert min(np.diff(switch_steps)) * 5 >= 15
-    feats = np.array(obs_list)[:, n + 1: n + 2 + 48]
+    feats = np.array(obs_list)[:, n + 1 : n + 2 + 48]
     assert feats.min() >= 0.0 and 0.0 < feats.max() < 5.0
     assert max(rewards) <= 0.0 and min(rewards) < 0.0
 

@@ -32,8 +32,7 @@ class ReplayBuffer:
     def __init__(self, capacity: int, obs_size: int, action_size: int, seed: int = 0) -> None:
         if capacity < 1 or obs_size < 1 or action_size < 1:
             raise ValueError(
-                f"capacity, obs_size and action_size must be >= 1 "
-                f"(got {capacity}, {obs_size}, {action_size})"
+                f"capacity, obs_size and action_size must be >= 1 (got {capacity}, {obs_size}, {action_size})"
             )
         self.capacity = capacity
         self.obs_size = obs_size

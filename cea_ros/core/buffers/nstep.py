@@ -110,8 +110,14 @@ class NStepAccumulator:
             ret = r + self.gamma * ret
         assert self._last_next_obs is not None
         row = NStepTransition(
-            self._obs.popleft(), self._action.popleft(), ret, self._last_next_obs.copy(), done,
-            self.gamma**k, k, self._tag.popleft(),
+            self._obs.popleft(),
+            self._action.popleft(),
+            ret,
+            self._last_next_obs.copy(),
+            done,
+            self.gamma**k,
+            k,
+            self._tag.popleft(),
         )
         self._reward.popleft()
         return row
