@@ -5,6 +5,7 @@ Used by the trainer node and by the scripts (the direct loop writes the same met
 
 from __future__ import annotations
 
+import builtins
 import csv
 import json
 import math
@@ -181,9 +182,9 @@ class CheckpointStore:
         write_json_atomic(self.manifest_path, man)
         return path
 
-    def load_latest(self, check: Callable[[bytes], Any]) -> tuple[CheckpointInfo | None, Any, list[str]]:
+    def load_latest(self, check: Callable[[bytes], Any]) -> tuple[CheckpointInfo | None, Any, builtins.list[str]]:
         """Newest checkpoint whose bytes ``check`` accepts: (info, check's result, skipped reasons)."""
-        skipped: list[str] = []
+        skipped: builtins.list[str] = []
         for info in reversed(self.list()):
             try:
                 return info, check(info.path.read_bytes()), skipped
@@ -358,6 +359,7 @@ def read_scalars(path: Path) -> list[tuple[int, str, float]]:
 
     def fields(buf: bytes) -> list[tuple[int, int, Any]]:
         i, res = 0, []
+        v: int | bytes
         while i < len(buf):
             key, i = varint(buf, i)
             num, wt = key >> 3, key & 7

@@ -36,10 +36,10 @@ def declare_config(node: Any, cls: type[T], overrides: dict[str, Any] | None = N
             raise TypeError(f"{cls.__name__}.{f.name}: default {default!r} is not a ROS parameter type")
         if isinstance(f.default, float) and isinstance(default, int) and not isinstance(default, bool):
             default = float(default)
-        doc = (f.metadata or {}).get("doc", "")
+        doc = f.metadata.get("doc", "") if f.metadata else ""
         param = node.declare_parameter(f.name, default, ParameterDescriptor(description=doc))
         v = param.value
         if isinstance(f.default, tuple):
             v = tuple(v)
         values[f.name] = v
-    return cls(**values)  # type: ignore[call-arg]
+    return cls(**values)

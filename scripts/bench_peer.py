@@ -76,7 +76,7 @@ def _train(args: Any, out: Path) -> None:
         add_per_agent_info=False,
     )
 
-    class PerEpisodeDemand(gym.Wrapper):  # type: ignore[type-arg]
+    class PerEpisodeDemand(gym.Wrapper):
         """Episode k runs on the demand (and SUMO seed) ``seed + k``, written before its reset."""
 
         def __init__(self, inner: Any) -> None:
@@ -88,22 +88,23 @@ def _train(args: Any, out: Path) -> None:
             self.k += 1
             if args.demand_per_episode:
                 base = json.loads(cfg.route_per_episode)
-                self.env.unwrapped._route = str(
-                    write_routes(IntersectionConfig(**{**base, "seed": seed}), out / "route.rou.xml")
-                )
-            self.env.unwrapped.sumo_seed = seed
+                sumo_env: Any = self.env.unwrapped
+                sumo_env._route = str(write_routes(IntersectionConfig(**{**base, "seed": seed}), out / "route.rou.xml"))
+            sumo_env = self.env.unwrapped
+            sumo_env.sumo_seed = seed
             return self.env.reset(**{**kwargs, "seed": seed})
 
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
 
-    class Saver(BaseCallback):  # type: ignore[misc]
+    class Saver(BaseCallback):
         """Saves the Q-network weights and the training wall time every ``checkpoint_every`` steps."""
 
         def _on_step(self) -> bool:
             if self.num_timesteps % args.checkpoint_every == 0:
                 path = out / f"step-{self.num_timesteps:09d}.pt"
-                torch.save(self.model.q_net.state_dict(), path)
+                model: Any = self.model
+                torch.save(model.q_net.state_dict(), path)
                 rows.append(
                     {"step": self.num_timesteps, "wall_s": round(time.perf_counter() - t0, 2), "file": path.name}
                 )

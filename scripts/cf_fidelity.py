@@ -82,11 +82,13 @@ def main(argv: list[str] | None = None) -> int:
     from cea_ros.core.augmenter import nearest_real, self_matches, trivial_targets
     from scripts.evaluate import load_checkpoint_agent
     from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends.sumo import SumoBackend
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
         backend = make_backend("sumo", BackendOptions(**sumo_backend_options(args)))
+        assert isinstance(backend, SumoBackend)
     except ValueError as exc:
         print(f"cf_fidelity.py: error: {exc}", file=sys.stderr)
         return 2
@@ -153,9 +155,9 @@ def main(argv: list[str] | None = None) -> int:
                     )
                 )
                 if probe:
-                    s = torch.as_tensor(np.repeat(obs[None], len(cf), 0), dtype=torch.float32)
+                    src = torch.as_tensor(np.repeat(obs[None], len(cf), 0), dtype=torch.float32)
                     acts = torch.tensor([[float(b)] for b in cf])
-                    s_hat = aug.predict_next(s, acts)
+                    s_hat = aug.predict_next(src, acts)
                     n = len(buf)
                     m = nearest_real(s_hat, buf.next_obs[:n], ~buf.is_cf[:n], aug.config.distance)
                     valid = ~buf.is_cf[:n] & ~trivial_targets(buf, np.array([slot]))

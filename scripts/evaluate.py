@@ -22,7 +22,7 @@ import json
 import re
 import shutil
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -130,7 +130,7 @@ def checkpoints_of(target: Path) -> list[Path]:
     return files
 
 
-def summarise(name: str, rows: list[dict[str, float]]) -> dict[str, Any]:
+def summarise(name: str, rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Mean (and min/max of the trip delay) over the seeds."""
     out: dict[str, Any] = {"controller": name, "episodes": len(rows)}
     for k in SUMMARY_KEYS:
@@ -152,21 +152,31 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
 
     torch.set_num_threads(1)
     newest = checkpoints_of(run_dir)[-1]
-    out = []
-    for controller_obs in (False, True):
-        # the program runs as the signal was timed: without the learner's minimum phase
-        opts = {k: v for k, v in options.items() if not (controller_obs and k == "min_phase")}
-        backend = make_backend("sumo", BackendOptions(**{**opts, "controller_obs": controller_obs}))
+
+    def run(
+        name: str, opts: dict[str, Any], policy: Callable[[Any], Callable[[np.ndarray], np.ndarray]]
+    ) -> dict[str, Any]:
+        backend = make_backend("sumo", BackendOptions(**opts))
         try:
-            if controller_obs:
-                program = build_controller("program", space_from_spec(backend.spec), 0)
-                name, act = "program", lambda o, p=program: p.act(o, explore=False)
-            else:
-                name, act = f"learned ({newest.name})", load_checkpoint_policy(newest, backend.spec)
-            out.append(summarise(name, [run_episode(backend, act, seed) for seed in seeds]))
+            act = policy(backend.spec)
+            return summarise(name, [run_episode(backend, act, seed) for seed in seeds])
         finally:
             backend.close()
-    return out
+
+    def program_policy(spec: Any) -> Callable[[np.ndarray], np.ndarray]:
+        program = build_controller("program", space_from_spec(spec), 0)
+        return lambda o: program.act(o, explore=False)
+
+    # the program runs as the signal was timed: without the learner's minimum phase
+    as_timed = {k: v for k, v in options.items() if k != "min_phase"}
+    return [
+        run(
+            f"learned ({newest.name})",
+            {**options, "controller_obs": False},
+            lambda spec: load_checkpoint_policy(newest, spec),
+        ),
+        run("program", {**as_timed, "controller_obs": True}, program_policy),
+    ]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -229,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
             files = checkpoints_of(Path(args.checkpoint))
             policies = [(str(f), f, load_checkpoint_policy(f, backend.spec)) for f in files]
         for name, path, act in policies:
-            rows = []
+            rows: list[dict[str, Any]] = []
             for seed in seeds:
                 row = {"controller": name, "seed": seed, **run_episode(backend, act, seed)}
                 rows.append(row)

@@ -318,8 +318,8 @@ def run_in_process(
                 bridge_ex.shutdown()
             sys.setswitchinterval(switch)
             ex.shutdown()
-            for n in (bridge, agent, trainer):
-                n.destroy_node()
+            for node in (bridge, agent, trainer):
+                node.destroy_node()
     finally:
         rclpy.try_shutdown()
         for sig, handler in old.items():

@@ -89,7 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     space = space_from_spec(backend.spec)
     agent = RandomAgent(space, seed=args.seed)
-    obs_l, act_l, next_l = [], [], []
+    obs_l: list[np.ndarray] = []
+    act_l: list[np.ndarray] = []
+    next_l: list[np.ndarray] = []
     episode = 0
     faults = 0
     try:

@@ -130,8 +130,12 @@ class OffPolicyAgent:
         per = isinstance(self.buffer, PrioritizedReplayBuffer)
         if per and cfg.beta_anneal_steps > 0:
             frac = min(1.0, self.grad_steps / cfg.beta_anneal_steps)
-            self.buffer.beta = cfg.beta + frac * (1.0 - cfg.beta)
+            self._prioritized().beta = cfg.beta + frac * (1.0 - cfg.beta)
         return self.buffer.sample(cfg.batch_size), per
+
+    def _prioritized(self) -> PrioritizedReplayBuffer:
+        assert isinstance(self.buffer, PrioritizedReplayBuffer), "PER is off for this agent"
+        return self.buffer
 
     def _finite_rows(
         self, b: Batch, per: bool, *arrays: np.ndarray
@@ -145,7 +149,7 @@ class OffPolicyAgent:
         if not ok.all():
             self.nonfinite_rows += int((~ok).sum())
             if per:
-                self.buffer.update_priorities(b.indices[~ok], np.zeros(int((~ok).sum())))
+                self._prioritized().update_priorities(b.indices[~ok], np.zeros(int((~ok).sum())))
             if not ok.any():
                 self.skipped_steps += 1
                 return None

@@ -115,7 +115,7 @@ class DDPGAgent(OffPolicyAgent):
         soft_update(self.critic_target, self.critic, cfg.tau)
         soft_update(self.actor_target, self.actor, cfg.tau)
         if per:
-            self.buffer.update_priorities(b.indices[ok], td.detach().abs().cpu().numpy())
+            self._prioritized().update_priorities(b.indices[ok], td.detach().abs().cpu().numpy())
         self.grad_steps += 1
         return {
             "critic_loss": float(critic_loss.item()),

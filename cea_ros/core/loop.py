@@ -20,11 +20,16 @@ from cea_ros.core.agent import Agent, Transition
 class StepLike(Protocol):
     """What one env step returns (``sim_bridge``'s ``StepResult`` fits)."""
 
-    observation: np.ndarray
-    reward: float
-    terminated: bool
-    truncated: bool
-    metrics: dict[str, float]
+    @property
+    def observation(self) -> np.ndarray: ...
+    @property
+    def reward(self) -> float: ...
+    @property
+    def terminated(self) -> bool: ...
+    @property
+    def truncated(self) -> bool: ...
+    @property
+    def metrics(self) -> dict[str, float]: ...
 
 
 class EnvLike(Protocol):

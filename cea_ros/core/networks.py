@@ -51,6 +51,9 @@ class NoisyLinear(nn.Module):
     ``train()``/``eval()``, so that acting greedily never flips a mode another thread relies on.)
     """
 
+    weight_epsilon: torch.Tensor
+    bias_epsilon: torch.Tensor
+
     def __init__(self, in_features: int, out_features: int, std_init: float, generator: torch.Generator) -> None:
         super().__init__()
         self.in_features = in_features
@@ -125,6 +128,9 @@ def _mlp(sizes: Sequence[int], generator: torch.Generator, last_bound: float) ->
 class _BoxModule(nn.Module):
     """Holds the action box's middle and half-width as buffers ``center``, ``half_width``."""
 
+    center: torch.Tensor
+    half_width: torch.Tensor
+
     def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
         super().__init__()
         low_t = torch.as_tensor(low, dtype=torch.float32)
@@ -168,8 +174,8 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """``target <- (1 - tau) target + tau source`` over parameters (buffers are copied)."""
     for t, s in zip(target.parameters(), source.parameters()):
         t.lerp_(s, tau)
-    for t, s in zip(target.buffers(), source.buffers()):
-        t.copy_(s)
+    for tb, sb in zip(target.buffers(), source.buffers()):
+        tb.copy_(sb)
 
 
 @torch.no_grad()

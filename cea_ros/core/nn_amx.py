@@ -201,10 +201,12 @@ def nearest_real_amx(
         """Every block's minimum for one chunk of queries; rows past the cache prepared in turn
         into one reused ``tail`` buffer (memory independent of N)."""
         if cached:
+            assert prepared is not None
             _lib.nn_amx_scan(prepared.rows.data_ptr(), cached * BLOCK, steps, qtiles.data_ptr(), n_pad, bmin.data_ptr())
         for j in range(cached * BLOCK, n_t, TAIL_ROWS):
             k = min(TAIL_ROWS, n_t - j)
             kb = (k + BLOCK - 1) // BLOCK
+            assert tail is not None  # rows past the cache exist
             v = None if vmask is None else vmask[j : j + k]
             _, bt = prepare_targets(tgt[j : j + k], center, v, out=tail[:k])
             fill_invalid(tail[k : kb * BLOCK], o)

@@ -140,7 +140,7 @@ class RainbowAgent(OffPolicyAgent):
         self.nstep_link[slot] = -1
         if self.nstep is not None:
             write = self.buffer.n_added - 1
-            rows = self.nstep.push(t.obs, [a], t.reward, t.next_obs, t.terminated, t.truncated, tag=write)
+            rows = self.nstep.push(t.obs, np.array([a]), t.reward, t.next_obs, t.terminated, t.truncated, tag=write)
             self._store_nstep(rows)
 
     def _store_nstep(self, rows: list[NStepTransition]) -> None:
@@ -198,7 +198,7 @@ class RainbowAgent(OffPolicyAgent):
             return {}
         self._optimize(self.optimizer, loss, self.online)
         if per:
-            self.buffer.update_priorities(b.indices[ok], elem.detach().cpu().numpy())
+            self._prioritized().update_priorities(b.indices[ok], elem.detach().cpu().numpy())
         self.grad_steps += 1
         if self.grad_steps % cfg.target_update == 0:
             hard_update(self.target, self.online)

@@ -73,6 +73,12 @@ class StateTransitionAutoencoder(nn.Module):
     ``action`` ``(k, action_size)`` in the spec's units (a discrete index as a float).
     """
 
+    d_mean: torch.Tensor
+    d_std: torch.Tensor
+    updates: torch.Tensor
+    a_low: torch.Tensor
+    a_high: torch.Tensor
+
     def __init__(self, space: SpaceSpec, config: STAConfig, generator: torch.Generator) -> None:
         super().__init__()
         self.space = space

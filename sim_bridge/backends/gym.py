@@ -36,6 +36,8 @@ class GymBackend:
         space = self._env.action_space
         unwrapped = self._env.unwrapped
         period = float(getattr(unwrapped, "tau", getattr(unwrapped, "dt", 1.0 / 50)))
+        if not isinstance(space, gym.spaces.Discrete | gym.spaces.Box):
+            raise ValueError(f"gym task {name!r} has a {type(space).__name__} action space; Discrete or Box only")
         if isinstance(space, gym.spaces.Discrete):
             self._spec = EnvSpec(
                 env=name,

@@ -410,7 +410,7 @@ class _EpisodeSession:
 
         session = self
 
-        class _CountingEnv(SumoEnvironment):  # type: ignore[misc, valid-type]
+        class _CountingEnv(SumoEnvironment):
             def _sumo_step(self) -> None:
                 super()._sumo_step()
                 session._count_second()
@@ -526,7 +526,7 @@ class _EpisodeSession:
             elapsed = min(1.0, float(ts.time_since_last_phase_change) / features.ELAPSED_SCALE_S)
             parts = [
                 obs[: n + 1],
-                [elapsed],
+                np.array([elapsed]),
                 features.traffic_features(self.env.sumo, ts.lanes, self.lane_lengths, cfg.detection_m),
             ]
         if cfg.action_mask:
@@ -837,7 +837,7 @@ class _Zygote:
     def status(self, pid: int, wait_s: float = 2.0) -> int | None:
         """Exit status of a finished worker (negative: killed by that signal); None if unknown."""
         try:
-            return self._call(("status", pid, wait_s))  # type: ignore[no-any-return]
+            return self._call(("status", pid, wait_s))
         except BackendError:
             return None
 
@@ -1120,7 +1120,7 @@ class SumoBackend:
         route = self._episode_route(seed)
         try:
             worker.wait_ready(self.config.timeout_s)
-            return worker.request(("reset", int(seed), route), self.config.timeout_s, "while resetting")  # type: ignore[no-any-return]
+            return worker.request(("reset", int(seed), route), self.config.timeout_s, "while resetting")
         except BackendError:
             worker.stop()
             self._current = None

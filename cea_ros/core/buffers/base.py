@@ -170,7 +170,7 @@ class ReplayBuffer:
             raise ValueError("cannot sample from an empty buffer; add transitions first")
         return self.gather(self.rng.integers(0, self.size, size=batch_size))
 
-    _ARRAYS = ("obs", "action", "reward", "next_obs", "done", "is_cf", "used_for_aug")
+    _ARRAYS: tuple[str, ...] = ("obs", "action", "reward", "next_obs", "done", "is_cf", "used_for_aug")
     """Names of the per-slot arrays saved by :meth:`state_dict` (subclasses extend it)."""
 
     def state_dict(self) -> dict[str, Any]:

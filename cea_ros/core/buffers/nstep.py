@@ -78,7 +78,7 @@ class NStepAccumulator:
         obs = np.array(obs, dtype=np.float32)
         next_obs = np.array(next_obs, dtype=np.float32)
         out: list[NStepTransition] = []
-        if self._obs and not np.array_equal(obs, self._last_next_obs):
+        if self._obs and (self._last_next_obs is None or not np.array_equal(obs, self._last_next_obs)):
             out.extend(self.flush())
         self._obs.append(obs)
         self._action.append(np.array(action, dtype=np.float32).reshape(-1))

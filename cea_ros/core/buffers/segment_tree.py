@@ -9,6 +9,7 @@ update (never incremented), so sums do not drift however many updates are made.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -16,7 +17,7 @@ import numpy as np
 class SegmentTree:
     """A binary tree of ``op`` over ``capacity`` slots; unused leaves hold ``neutral``."""
 
-    def __init__(self, capacity: int, op: Callable[[np.ndarray, np.ndarray], np.ndarray], neutral: float) -> None:
+    def __init__(self, capacity: int, op: Callable[[Any, Any], Any], neutral: float) -> None:
         if capacity < 1:
             raise ValueError(f"segment tree capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
@@ -32,7 +33,7 @@ class SegmentTree:
     def __len__(self) -> int:
         return self.capacity
 
-    def _check(self, idx: np.ndarray) -> np.ndarray:
+    def _check(self, idx: int | np.ndarray) -> np.ndarray:
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
         if idx.size and (idx.min() < 0 or idx.max() >= self.capacity):
             raise IndexError(f"slot index out of range [0, {self.capacity}): {idx.min()}..{idx.max()}")
