@@ -21,7 +21,7 @@ endif
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c "import random; print(random.randint(1, 101))")
 
-.PHONY: install run test lint typecheck clean
+.PHONY: install run test test-unit lint typecheck clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
@@ -43,6 +43,10 @@ run: install
 # pytest's own exit code is kept in $(VENV)/.pytest-rc (make itself exits 2 on any failure).
 test: install
 	@$(PY) -m pytest -q $(ARGS); rc=$$?; echo $$rc > $(VENV)/.pytest-rc; exit $$rc
+
+# The pure tier alone (no SUMO process, no ROS): about a minute and a half here.
+test-unit: install
+	$(PY) -m pytest -q -m unit $(ARGS)
 
 # Lint and format check (ruff, configured in pyproject.toml); `ruff format .` fixes the format.
 lint: install

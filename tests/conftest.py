@@ -19,6 +19,18 @@ if os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] != "LOCALHOST":
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
 
 
+TIERS = ("unit", "sumo", "ros", "e2e")
+"""Test folders; each one's tests carry the marker of its name (pyproject registers them)."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test with its tier, from the folder it lives in."""
+    for item in items:
+        tier = item.path.parent.name
+        if tier in TIERS:
+            item.add_marker(getattr(pytest.mark, tier))
+
+
 @pytest.fixture
 def ros_context() -> Iterator[object]:
     """A fresh, initialised rclpy Context, shut down after the test."""
