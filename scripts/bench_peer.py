@@ -35,7 +35,7 @@ def build_parser() -> OneLineParser:
     p.add_argument("--steps", type=int, default=20_000, help="training decisions (default 20000)")
     p.add_argument("--seed", type=int, default=0, help="seed of SB3 and of SUMO (episode k: seed + k)")
     p.add_argument("--checkpoint-every", type=int, default=2000, help="decisions between saved weights")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", default="", help="output folder (required unless --report)")
     p.add_argument(
         "--demand-per-episode",
         action="store_true",
@@ -43,7 +43,66 @@ def build_parser() -> OneLineParser:
     )
     p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--seeds", default="", help="evaluation seeds (default: evaluate.py's 10000-10004)")
+    p.add_argument(
+        "--report",
+        default="",
+        metavar="LABEL=DIR,DIR;LABEL=...",
+        help="no training: compare evaluated runs (ours: run folders with eval_curve.csv and "
+        "metrics.csv; SB3's: --out folders) on final delay and time to --quality",
+    )
+    p.add_argument(
+        "--quality",
+        default="",
+        metavar="NAME=DELAY,...",
+        help="delays to reach for the time to quality, e.g. max-pressure=50.02,program=55.89",
+    )
     return p
+
+
+def curve_with_wall(run: Path) -> list[tuple[int, float, float]]:
+    """``(step, training wall seconds so far, evaluation trip delay)`` per evaluated checkpoint of a
+    run folder: SB3's (``train_wall_s`` in its eval_curve.csv) or ours (the wall time of the episodes
+    in metrics.csv up to the checkpoint's step)."""
+    with open(run / "eval_curve.csv") as f:
+        rows = list(csv.DictReader(f))
+    if rows and "train_wall_s" in rows[0]:
+        return [(int(r["step"]), float(r["train_wall_s"]), float(r["trip_delay"])) for r in rows]
+    with open(run / "metrics.csv") as f:
+        episodes = [(int(r["step"]), float(r["wall_s"])) for r in csv.DictReader(f)]
+    out = []
+    for r in rows:
+        step = int(r["step"])
+        out.append((step, sum(w for s, w in episodes if s <= step), float(r["trip_delay"])))
+    return out
+
+
+def report(groups: str, quality: str) -> int:
+    """Print each group's final delay and, per threshold, the wall time until a checkpoint first
+    reaches it (mean over the runs that did; how many did)."""
+    import statistics as st
+
+    try:
+        targets = {k: float(v) for k, v in (x.split("=") for x in quality.split(",") if x)}
+        parsed = [(g.split("=", 1)[0], [Path(d) for d in g.split("=", 1)[1].split(",")]) for g in groups.split(";")]
+    except (ValueError, IndexError):
+        print("bench_peer.py: error: --report wants LABEL=DIR,DIR;... and --quality NAME=DELAY,...", file=sys.stderr)
+        return 2
+    for label, dirs in parsed:
+        curves = [curve_with_wall(d) for d in dirs]
+        final = [c[-1][2] for c in curves]
+        walls = [c[-1][1] for c in curves]
+        line = (
+            f"{label}: final {st.mean(final):.1f} s ({', '.join(f'{x:.1f}' for x in final)}) after "
+            f"{st.mean(walls):.0f} s of training at {curves[0][-1][0]} decisions"
+        )
+        for name, delay in targets.items():
+            hits = [next((w for _, w, d in c if d <= delay), None) for c in curves]
+            got = [h for h in hits if h is not None]
+            line += f"; to {name} ({delay:g} s): " + (
+                f"{st.mean(got):.0f} s ({len(got)}/{len(hits)} runs)" if got else f"never (0/{len(hits)})"
+            )
+        print(line)
+    return 0
 
 
 def _train(args: Any, out: Path) -> None:
@@ -203,6 +262,8 @@ def _evaluate(out: Path, seeds: list[int]) -> list[dict[str, Any]]:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: 0 on success, 2 on bad arguments or a missing ``bench`` extra."""
     args = build_parser().parse_args(argv)
+    if args.report:
+        return report(args.report, args.quality)
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:
@@ -217,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()] or list(EVAL_SEEDS)
     except ValueError:
         print(f"bench_peer.py: error: --seeds wants comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    if not args.out:
+        print("bench_peer.py: error: --out DIR is required", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
