@@ -79,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     import torch
 
-    from cea_ros.core.augmenter import nearest_real, self_matches, trivial_targets
+    from cea_ros.core.augmenter import self_matches, trivial_targets
+    from cea_ros.core.nn_search import nearest_real
     from scripts.evaluate import load_checkpoint_agent
     from sim_bridge.backends import BackendOptions, make_backend
     from sim_bridge.backends.sumo import SumoBackend

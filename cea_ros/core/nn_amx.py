@@ -1,6 +1,6 @@
 """Exact L2 nearest neighbours with an Intel AMX filter (bf16 tiles) and a float32 finish.
 
-The torch search (:func:`cea_ros.core.augmenter.nearest_real`) is a float32 matrix product that
+The torch search (:func:`cea_ros.core.nn_search.nearest_real`) is a float32 matrix product that
 runs at the core's float32 peak, and the naive method does the same product, so it cannot be much
 faster than the naive one. AMX multiplies bf16 tiles about 16x faster; this module uses them as a
 filter and keeps the result exact:

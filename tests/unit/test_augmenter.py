@@ -13,15 +13,10 @@ import torch
 
 from cea_ros.core import nn_amx
 from cea_ros.core.agent import Transition
-from cea_ros.core.augmenter import (
-    DIAGNOSTIC_KEYS,
-    CounterfactualAugmenter,
-    TargetCache,
-    build_augmenter,
-    nearest_real,
-)
+from cea_ros.core.augmenter import DIAGNOSTIC_KEYS, CounterfactualAugmenter, build_augmenter
 from cea_ros.core.buffers.base import ReplayBuffer
 from cea_ros.core.cea_config import CEAConfig, STAConfig, cea_config_from_overrides
+from cea_ros.core.nn_search import TargetCache, nearest_real
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.sta import StateTransitionAutoencoder
 

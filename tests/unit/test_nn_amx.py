@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from cea_ros.core import nn_amx
-from cea_ros.core.augmenter import build_augmenter, nearest_real, resolve_backend
+from cea_ros.core.augmenter import build_augmenter
 from cea_ros.core.buffers.base import ReplayBuffer
+from cea_ros.core.nn_search import nearest_real, resolve_backend
 from cea_ros.core.spaces import SpaceSpec
 
 needs_amx = pytest.mark.skipif(not nn_amx.available(), reason=nn_amx.unavailable_reason() or "-")
