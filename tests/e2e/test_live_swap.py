@@ -1,4 +1,4 @@
-"""Live swap: a trained agent drives a stand-alone signal controller (scripts/signal_controller_sim.py)
+"""Live swap: a trained agent drives a stand-alone signal controller (examples/signal_controller_sim.py)
 through its own topics, under its namespace or through remaps; alone, the controller keeps its program.
 
 The controller imports nothing from this project; these tests check it speaks the contract (the
@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SIM = ROOT / "scripts" / "signal_controller_sim.py"
+SIM = ROOT / "examples" / "signal_controller_sim.py"
 STACK = ROOT / "scripts" / "run_stack.py"
 
 

@@ -1,49 +1,12 @@
 #!/usr/bin/env python3
 """A stand-alone "real" signal controller that speaks the cea-ros topic contract (version 1).
 
-    python scripts/signal_controller_sim.py [--net F --route F] [--ns junction7] [--decisions N]
+    python examples/signal_controller_sim.py [--net F --route F] [--ns junction7] [--decisions N]
         [--realtime [--speed X] | --deadline-s 0.2] [--wait-peers S] [--ros-args -r OLD:=NEW ...]
 
-It plays the part of a third party's controller: it imports **nothing** from this project, only
-rclpy, standard messages (std_msgs, diagnostic_msgs), numpy and SUMO's libraries (sumo-rl,
-libsumo/traci). Everything it knows about the contract is written out below, from the README.
-
-**Simulation.** SUMO runs free-running through sumo-rl's ``SumoEnvironment`` (one traffic
-light, single-agent, libsumo unless ``--traci``): ``delta_time`` 5 s per decision, 2 s of yellow
-on a change, min green 5 s, episodes from ``--begin`` for ``--seconds`` simulated seconds, reward
-sumo-rl's ``diff-waiting-time``, observation sumo-rl's default (phase one-hot, min-green flag,
-lane densities, lane queues), labelled ``phase:<k>``, ``min_green``, ``density:<lane>``,
-``queue:<lane>``, so that an agent trained on the same scenario fits it. When an episode ends,
-its final observation (``final = 1``) is published and the next episode starts (seed + 1).
-
-**Decisions.** Each decision publishes observation ``[episode, step, sim_time, final, obs...]``
-and waits for action ``[episode, step, a]`` on the action topic: with ``--realtime`` for one
-decision period of wall time (``delta_time / speed``), applying the newest valid action that
-arrived in the window; otherwise until the first valid action or ``--deadline-s`` of wall time.
-An action is valid when it has 3 finite values, ``data_offset`` 0, non-negative integer ids
-that name the decision being waited for and an integer ``a`` in ``[0, n)``; any other message is
-dropped and counted (``dropped``, and by kind). Then the signal runs ``delta_time`` simulated
-seconds and reward ``[episode, step, reward, 0, truncated, fallback, sim_time, executed,
-metrics...]`` is published.
-
-**Fallback: "keeps its own program".** Without a valid action by the deadline, the controller
-chooses the phase its own fixed-time plan shows now, and counts a fallback. The plan is the net's
-static program of that signal: its greens in program order, each held for its share of the
-cycle (its green time plus the yellow/red phases after it, e.g. 33 + 2 s and 13 + 2 s), counted
-from the moment the current green was selected (its yellow included) and evaluated on the
-decision grid. It continues from whichever green is shown, so after an agent's phase the program
-resumes its cycle from there. Transitions are sumo-rl's (2 s yellow, min green), exactly as for
-an agent's action; the program's own yellow phases are not replayed one to one.
-
-**Stats** about 1 Hz on ``/<ns>/stats`` (diagnostic_msgs/DiagnosticArray): one status named
-``controller`` with KeyValues ``decisions``, ``applied``, ``fallbacks``, ``dropped``,
-``dropped_<kind>``, ``episode``, ``step``, ``sim_time``, ``state``. ``--decisions N`` stops after N
-decisions; at exit (also on SIGINT / SIGTERM, exit code 130 / 143) one JSON line with the
-counters is printed on stdout (its last line; libsumo may print a line before).
-
-Topic names are relative to ``--ns`` (defaults: the contract's ``spec``, ``observation``,
-``reward``, ``action``, ``stats``); ``--<name>-topic`` renames one, and ROS remaps after
-``--ros-args`` apply as usual.
+A contract-conformance example: it imports nothing from this project (rclpy, standard messages,
+numpy, sumo-rl only). SUMO runs free-running; without a valid action by the deadline the signal
+keeps its own program. What it publishes, accepts and counts: examples/README.md.
 """
 
 from __future__ import annotations
