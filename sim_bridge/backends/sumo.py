@@ -1,50 +1,8 @@
 """SUMO traffic-signal control through sumo-rl, one fresh SUMO worker process per episode.
 
-**Why a worker process.** libsumo runs one simulation per process, and repeated episodes in one
-process were measured not to repeat (ROS2_NOTES.md). Every episode therefore runs in its own
-process, forked from a *zygote*: a helper process (``python -m sim_bridge.backends.sumo
---zygote``) that imports sumo-rl once (libsumo, or TraCI when ``use_libsumo`` is off) and never
-simulates. A forked worker starts in ~10 ms from a process in which no simulation ever ran; it
-builds sumo-rl's environment, runs one episode and exits. The parent talks to it over a socket
-pair (per decision one pickled request and two replies: the observation, then the metrics). The
-next episode's worker is forked while the current episode runs (``prestart``). A killed or crashed worker surfaces as
-:class:`BackendError` and the next :meth:`SumoBackend.reset` uses a new one. Measured: the same
-seed gives the same episode, metric for metric, in consecutive episodes, across backends, and
-between libsumo and TraCI (tests/unit/test_sumo_backend.py).
-
-**Entity.** A single traffic light (``ts_id``, also the ROS namespace, in ``spec.extra``).
-
-**Observation** (sumo-rl's default, labelled): ``phase:<k>`` one-hot of the current green phase
-(action-determined), ``min_green`` (1 when yellow + min green have elapsed since the last change,
-i.e. a change is allowed now), ``density:<lane>`` and ``queue:<lane>`` per incoming lane. With
-``controller_obs`` the classical controllers' features follow (see :data:`CONTROLLER_LABELS`).
-
-**Action**: the index of the green phase for the next ``delta_time`` seconds. sumo-rl inserts
-``yellow_time`` of yellow on a change and ignores a change until ``yellow_time + min_green``
-seconds have passed since the previous one (the phase is then held).
-
-**Fallback = the signal's own program.** :meth:`SumoBackend.fallback_action` is the phase the
-net's static program would show: every green ``k`` of the program has a slot of its green time
-plus the non-green (yellow/red) phases after it, rounded up to whole decision periods and to at
-least ``yellow_time + min_green``. The current green is held until it has been shown (counting
-its yellow) for its slot, then the program's next green is selected. From the episode start that
-replays the program exactly on the decision grid (with the project's intersection, 33+2 s and
-13+2 s slots, to the second); after an agent it continues the program from the agent's phase.
-What SUMO then shows is sumo-rl's doing: the same phase is held for the decision; a new phase
-starts with ``yellow_time`` of yellow (the current green's G/g turned y) and shows its green for
-the rest of the decision. The program's own yellow/red phases are not replayed one to one.
-With ``controller_obs`` the same value is the observation component ``ctl:program``.
-
-**Metrics** per decision (:data:`METRIC_NAMES`), measured by SUMO at the decision instant unless
-said otherwise: ``mean_waiting_time`` (mean accumulated waiting time of the vehicles in the
-network, s), ``mean_speed`` (m/s, 0 when empty), ``total_stopped`` (halting vehicles, speed
-< 0.1 m/s, in the network), ``mean_stopped`` (halting vehicles per incoming lane of the signal),
-``departed`` / ``arrived`` (vehicles inserted / finished during the step), ``departed_total`` /
-``arrived_total`` (since the episode began) and ``trip_delay``: the average trip delay from
-SUMO's tripinfo output, timeLoss + departDelay, over every vehicle due in the episode: arrived,
-still running at the end (delay so far), and never inserted (departDelay = end - scheduled
-departure, as RESCO counts them). ``trip_delay`` is 0 until the episode's final step. The three
-totals are in :data:`EPISODE_METRICS` (the episode value is the last step's).
+:class:`SumoBackend` forks each episode's worker from a zygote process that imported sumo-rl once
+(libsumo, or TraCI); the fallback is the signal's own program. How it works, what it observes and
+measures, and why: docs/sumo_task.md ("How the backend runs SUMO").
 """
 
 from __future__ import annotations
