@@ -366,8 +366,6 @@ class CounterfactualAugmenter:
         qrows = torch.from_numpy(np.flatnonzero(finite))
         n = len(b)
         queries = cf_next[qrows]
-        if self.target_cache is not None and len(queries):
-            self.target_cache.update(b, queries.mean(0))
         if c.exclude_self_match:  # one search without the round's trivial targets (not cached)
             valid = ~b.is_cf[:n] & ~trivial_targets(b, src)
             self.self_match_excluded += int((~b.is_cf[:n]).sum() - valid.sum())
@@ -375,6 +373,8 @@ class CounterfactualAugmenter:
                 queries, b.next_obs[:n], valid, c.distance, keep, c.nn_block_elems, backend=self.nn_backend
             )
         else:
+            if self.target_cache is not None and len(queries):
+                self.target_cache.update(b, queries.mean(0))
             m = nearest_real(
                 queries,
                 b.next_obs[:n],
