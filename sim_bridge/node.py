@@ -22,9 +22,9 @@ from std_msgs.msg import Float64MultiArray, String
 from msgs_py import codecs
 from msgs_py.codecs import Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
-from msgs_py.params import declare_config
-from msgs_py.runtime import run_node_main
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
+from node_common.params import declare_config
+from node_common.runtime import run_node_main
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, SimBackend, make_backend
 from sim_bridge.backends.base import BackendError, SplitStepBackend, StepResult
 

@@ -32,10 +32,10 @@ from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
 from msgs_py import codecs
 from msgs_py.codecs import Action, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
-from msgs_py.params import declare_config
-from msgs_py.runtime import run_node_main
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
+from node_common.params import declare_config
+from node_common.runtime import run_node_main
 
 AgentFactory = Callable[[SpaceSpec, int], Agent]
 """(space, seed) -> agent. The node calls it once, when the spec arrives."""

@@ -36,10 +36,10 @@ from cea_ros.recording import (
 from msgs_py import codecs
 from msgs_py.codecs import StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
-from msgs_py.params import declare_config
-from msgs_py.runtime import run_node_main
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
+from node_common.params import declare_config
+from node_common.runtime import run_node_main
 
 EARLY_LIMIT = 10_000
 """Rewards kept while the spec has not arrived yet (beyond that they are dropped and counted)."""
