@@ -16,8 +16,9 @@ from cea_ros.core.agent import Transition
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.agent_node import AgentNode
 from cea_ros.nodes.trainer_node import TrainerNode
-from msgs_py import codecs, runtime
+from msgs_py import codecs
 from msgs_py.topics import HOT_QOS, REWARD_QOS, STATS_QOS, Topics
+from node_common import runtime
 from sim_bridge.backends.base import BackendError, SplitStepBackend, StepResult
 from sim_bridge.backends.fake import FakeBackend
 from sim_bridge.node import BridgeNode
