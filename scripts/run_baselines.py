@@ -30,18 +30,9 @@ if __package__ in (None, ""):  # run as a file: make the project importable
 
 from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S  # noqa: E402
 from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options  # noqa: E402
+from sim_bridge.backends.sumo import METRIC_NAMES  # noqa: E402
 
-REPORT_KEYS = (
-    "trip_delay",
-    "mean_waiting_time",
-    "mean_speed",
-    "total_stopped",
-    "mean_stopped",
-    "departed",
-    "arrived",
-    "departed_total",
-    "arrived_total",
-)
+REPORT_KEYS = ("trip_delay", *(m for m in METRIC_NAMES if m != "trip_delay"))
 """Traffic metrics printed for every episode (names of the SUMO backend's metrics)."""
 
 

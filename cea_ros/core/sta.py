@@ -202,10 +202,9 @@ class StateTransitionAutoencoder(nn.Module):
         return self._unstandardize(self.decode(mu, cond))
 
     # --- persistence ----------------------------------------------------------------------------
-    def to_payload(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Plain dict (tensors, numbers, strings) for ``torch.save``; loads with ``weights_only=True``."""
+    def _shape(self) -> dict[str, Any]:
+        """What a saved STA must match to be loaded here."""
         return {
-            "format": STA_FORMAT,
             "obs_size": self.obs_size,
             "action_kind": self.space.action_kind,
             "action_features": self.action_features,
@@ -213,6 +212,13 @@ class StateTransitionAutoencoder(nn.Module):
             "hidden": self.config.hidden,
             "condition_on_state": self.config.condition_on_state,
             "standardize": self.config.standardize,
+        }
+
+    def to_payload(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Plain dict (tensors, numbers, strings) for ``torch.save``; loads with ``weights_only=True``."""
+        return {
+            "format": STA_FORMAT,
+            **self._shape(),
             "weights": {k: v.detach().clone() for k, v in self.state_dict().items()},
             **(extra or {}),
         }
@@ -223,18 +229,9 @@ class StateTransitionAutoencoder(nn.Module):
         if "format" in payload:
             if payload["format"] != STA_FORMAT:
                 raise ValueError(f"STA payload format {payload['format']!r}, expected {STA_FORMAT!r}")
-            mine = {
-                "obs_size": self.obs_size,
-                "action_kind": self.space.action_kind,
-                "action_features": self.action_features,
-                "latent": self.latent,
-                "hidden": self.config.hidden,
-                "condition_on_state": self.config.condition_on_state,
-                "standardize": self.config.standardize,
-            }
             diff = {
                 k: (payload.get(k), v)
-                for k, v in mine.items()
+                for k, v in self._shape().items()
                 if payload.get(k) != v and (k in payload or k != "standardize")
             }  # older files lack it
             if diff:
