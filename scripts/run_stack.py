@@ -273,8 +273,8 @@ def run_in_process(
             while not bridge.finished and not stop and (bridge_thread.is_alive() or not threaded):
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(
-                    bridge.total_steps,
-                    bridge.episodes,
+                    bridge.stepper.total_steps,
+                    bridge.stepper.episodes,
                     trainer.returns[-1] if trainer.returns else None,
                     _extra(trainer, agent),
                 )
@@ -288,10 +288,10 @@ def run_in_process(
                 raise bridge_errors[0]
             bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
             deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
-            while trainer.run_steps < bridge.total_steps and time.monotonic() < deadline:
+            while trainer.run_steps < bridge.stepper.total_steps and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
             if not bridge.finished:
-                bridge.stopped = True
+                bridge.stepper.stopped = True
             bridge.publish_stats()  # "finished" / "stopped": the trainer asks for its final checkpoint
             deadline = time.monotonic() + 60.0
             while not trainer.done and time.monotonic() < deadline:

@@ -19,10 +19,11 @@ from cea_ros.nodes.trainer_node import TrainerNode
 from msgs_py import codecs
 from msgs_py.topics import HOT_QOS, REWARD_QOS, STATS_QOS, Topics
 from node_common import runtime
-from sim_bridge.backends.base import BackendError, SplitStepBackend, StepResult
+from sim_bridge.backends.base import SplitStepBackend
 from sim_bridge.backends.fake import FakeBackend
 from sim_bridge.node import BridgeNode
 from tests.conftest import spin_for, spin_until
+from tests.fakes import SplitFakeBackend
 
 NS = "fake"
 T = Topics.of(NS)
@@ -124,8 +125,8 @@ def test_lockstep_pairs_every_observation_with_its_action(
         spin_for(ex, 0.2)
     finally:
         teardown(ex, bridge, agent, trainer, probe.node)
-    assert bridge.total_steps == 60 and bridge.episodes == 6
-    assert bridge.fallbacks == 0 and sum(bridge.drops.values()) == 0
+    assert bridge.stepper.total_steps == 60 and bridge.stepper.episodes == 6
+    assert bridge.stepper.fallbacks == 0 and sum(bridge.stepper.drops.values()) == 0
     # Pairing: the executed action of step (e, t) is the policy of observation (e, t).
     obs_by_id = {(int(o[0]), int(o[1])): np.array(o[4:]) for o in probe.obs}
     assert len(probe.rewards) == 60
@@ -161,7 +162,7 @@ def test_timeout_resends_then_falls_back(ros_context) -> None:
         spin_for(ex, 0.2)
     finally:
         teardown(ex, bridge, probe.node)
-    assert bridge.fallbacks == 2 and bridge.resends >= 4
+    assert bridge.stepper.fallbacks == 2 and bridge.stepper.resends >= 4
     first_step = [o for o in probe.obs if (o[0], o[1]) == (0, 0)]
     assert len(first_step) >= 2  # the original and at least one re-send (late joiner may miss the first)
     fallback_rewards = {(r[0], r[1]) for r in probe.rewards if r[5] == 1.0}
@@ -178,23 +179,27 @@ def test_bad_actions_are_dropped_and_counted_and_the_run_goes_on(ros_context) ->
     probe = Probe(ros_context)
     ex = make_executor(ros_context, bridge, probe.node)
     try:
-        assert spin_until(ex, lambda: bridge.started and probe.act_pub.get_subscription_count() > 0, 10)
+        assert spin_until(ex, lambda: bridge.stepper.started and probe.act_pub.get_subscription_count() > 0, 10)
         for bad in ([0, 0], [0, 0, float("nan")], [0, 0, 7], [0, 0, 1.5], [0, 3, 1], [1, 0, 1]):
             probe.send_action(bad)
-        assert spin_until(ex, lambda: sum(bridge.drops.values()) == 6, 5)
-        assert bridge.total_steps == 0
+        assert spin_until(ex, lambda: sum(bridge.stepper.drops.values()) == 6, 5)
+        assert bridge.stepper.total_steps == 0
         probe.send_action([0, 0, 2])  # the valid answer for (0, 0)
-        assert spin_until(ex, lambda: bridge.total_steps == 1, 5)
+        assert spin_until(ex, lambda: bridge.stepper.total_steps == 1, 5)
         probe.send_action([0, 0, 1])  # the same step again
         probe.send_action([0, 2, 1])  # ahead of (0, 1)
-        assert spin_until(ex, lambda: bridge.drops["duplicate"] == 1 and bridge.drops["ahead"] == 3, 5)
+        assert spin_until(ex, lambda: bridge.stepper.drops["duplicate"] == 1 and bridge.stepper.drops["ahead"] == 3, 5)
         probe.send_action([0, 1, 1])
-        assert spin_until(ex, lambda: bridge.total_steps == 2, 5)
+        assert spin_until(ex, lambda: bridge.stepper.total_steps == 2, 5)
         bridge.publish_stats()
         assert spin_until(ex, lambda: probe.stats.get("bridge", {}).get("steps") == "2", 5)
     finally:
         teardown(ex, bridge, probe.node)
-    assert bridge.drops["malformed"] == 4 and bridge.drops["duplicate"] == 1 and bridge.drops["ahead"] == 3
+    assert (
+        bridge.stepper.drops["malformed"] == 4
+        and bridge.stepper.drops["duplicate"] == 1
+        and bridge.stepper.drops["ahead"] == 3
+    )
     assert probe.stats["bridge"]["dropped_malformed"] == "4"
     assert [r[7] for r in probe.rewards] == [2.0, 1.0]  # only the valid actions were executed
 
@@ -220,13 +225,13 @@ def test_an_infeasible_action_from_a_peer_is_counted_and_taken(ros_context) -> N
         first = probe.obs[0][4:]
         bad = next(k for k in range(3) if first[k] < 0.5)  # the fake's start state has negative components
         probe.send_action([0, 0, bad])
-        assert spin_until(ex, lambda: bridge.total_steps == 1 and len(probe.obs) == 2, 5)
-        assert bridge.infeasible == 1
+        assert spin_until(ex, lambda: bridge.stepper.total_steps == 1 and len(probe.obs) == 2, 5)
+        assert bridge.stepper.infeasible == 1
         s1 = probe.obs[-1][4:]
         feasible = [k for k in range(3) if s1[k] >= 0.5]  # s' = 0.5 s + e_a: the taken action is feasible now
         probe.send_action([0, 1, feasible[0]])
-        assert spin_until(ex, lambda: bridge.total_steps == 2, 5)
-        assert bridge.infeasible == 1
+        assert spin_until(ex, lambda: bridge.stepper.total_steps == 2, 5)
+        assert bridge.stepper.infeasible == 1
         bridge.publish_stats()
         assert spin_until(ex, lambda: probe.stats.get("bridge", {}).get("infeasible") == "1", 5)
     finally:
@@ -281,58 +286,15 @@ def test_simulator_fault_truncates_the_episode_and_the_run_continues(ros_context
         spin_until(ex, lambda: trainer.steps == 25, 3)
     finally:
         teardown(ex, bridge, agent, trainer)
-    assert bridge.sim_faults == 1 and bridge.total_steps == 25
+    assert bridge.stepper.sim_faults == 1 and bridge.stepper.total_steps == 25
     assert [r["length"] for r in trainer.rows] == [4, 10, 10]  # the faulty episode ended at its 4th step
-
-
-class SplitFakeBackend(FakeBackend):
-    """Test stand-in: the fake env stepping in parts like SUMO (metrics in ``finish_step``).
-
-    Records, at every ``finish_step``, the step number and the step the bridge then waited for
-    and whether the next action had already been handed over; can fail in ``finish_step`` once
-    (``fail_finish_at_step``), like a SUMO worker dying after sending its observation.
-    """
-
-    def __init__(self, episode_steps: int, fail_finish_at_step: int = 0) -> None:
-        super().__init__(episode_steps=episode_steps)
-        self.fail_finish_at_step = fail_finish_at_step
-        self.bridge: BridgeNode | None = None
-        self.finishes: list[tuple[int, object, bool]] = []
-        self._action: np.ndarray | None = None
-        self._metrics: dict[str, float] | None = None
-        self._metrics_t = 0
-
-    def reset(self, seed: int) -> np.ndarray:
-        self._action = self._metrics = None  # a new episode forgets a step in flight (as SUMO's)
-        return super().reset(seed)
-
-    def start_step(self, action: np.ndarray) -> None:
-        assert self._action is None, "start_step twice without step_result"
-        self._action = action
-
-    def step_result(self) -> StepResult:
-        assert self._action is not None and self._metrics is None, "step_result out of order"
-        res = super().step(self._action)
-        self._action = None
-        self._metrics, self._metrics_t = res.metrics, self._t
-        return StepResult(res.observation, res.reward, res.terminated, res.truncated, {})
-
-    def finish_step(self) -> dict[str, float]:
-        assert self._metrics is not None, "finish_step without step_result"
-        metrics, self._metrics = self._metrics, None
-        assert self.bridge is not None
-        self.finishes.append((self._metrics_t, self.bridge._expected, self._action is not None))
-        if self._metrics_t == self.fail_finish_at_step:
-            self.fail_finish_at_step = 0
-            raise BackendError(f"fake fault while computing the metrics of step {self._metrics_t}")
-        return metrics
 
 
 def test_split_backend_publishes_the_observation_before_the_reward_and_loses_none(ros_context, tmp_path) -> None:
     backend = SplitFakeBackend(episode_steps=10)
     assert isinstance(backend, SplitStepBackend) and not isinstance(FakeBackend(), SplitStepBackend)
     bridge = BridgeNode(backend, {"ns": NS, "max_steps": 30, "seed": 3, "min_reward_readers": 3}, context=ros_context)
-    backend.bridge = bridge
+    backend.expected = lambda: bridge.stepper.expected
     agents: list[GreedyL1Agent] = []
     agent = AgentNode(
         lambda space, seed: agents.append(GreedyL1Agent(space, seed)) or agents[-1], {"ns": NS}, context=ros_context
@@ -345,7 +307,7 @@ def test_split_backend_publishes_the_observation_before_the_reward_and_loses_non
         assert spin_until(ex, lambda: trainer.episodes == 3 and len(probe.rewards) == 30, 5)
     finally:
         teardown(ex, bridge, agent, trainer, probe.node)
-    assert bridge.total_steps == 30 and bridge.episodes == 3 and sum(bridge.drops.values()) == 0
+    assert bridge.stepper.total_steps == 30 and bridge.stepper.episodes == 3 and sum(bridge.stepper.drops.values()) == 0
     # Mid-episode, the metrics were collected once the agent had answered the next observation
     # and its action was handed to the simulator; at an episode's last step, right away.
     assert len(backend.finishes) == 30
@@ -367,18 +329,23 @@ def test_split_backend_publishes_the_observation_before_the_reward_and_loses_non
 def test_split_backend_fault_after_the_observation_ends_the_episode(ros_context, tmp_path) -> None:
     backend = SplitFakeBackend(episode_steps=10, fail_finish_at_step=4)
     bridge = BridgeNode(backend, {"ns": NS, "max_steps": 24, "min_reward_readers": 2}, context=ros_context)
-    backend.bridge = bridge
+    backend.expected = lambda: bridge.stepper.expected
     agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path)}, context=ros_context)
     ex = make_executor(ros_context, bridge, agent, trainer, kind="events")
     try:
         assert spin_until(ex, lambda: bridge.finished, 20)
         spin_until(ex, lambda: trainer.steps == 24, 3)
+        # The failed finish came with the next action (it is void, consumed) or from the watchdog
+        # (the agent's answer to the void observation arrives later and is dropped as stale).
+        with_action = next(given for t, _, given in backend.finishes if t == 4)
+        stale = 0 if with_action else 1
+        spin_until(ex, lambda: bridge.stepper.drops["stale"] == stale, 2)
     finally:
         teardown(ex, bridge, agent, trainer)
-    assert bridge.sim_faults == 1 and bridge.total_steps == 24 and bridge.episodes == 3
+    assert bridge.stepper.sim_faults == 1 and bridge.stepper.total_steps == 24 and bridge.stepper.episodes == 3
     assert [r["length"] for r in trainer.rows] == [4, 10, 10]  # ended, truncated, at its 4th step
-    assert bridge.drops["stale"] <= 1  # the answer to the void observation, if it came
+    assert bridge.stepper.drops["stale"] == stale and sum(bridge.stepper.drops.values()) == stale
 
 
 def test_use_sim_time_follows_the_bridge_clock(ros_context) -> None:
@@ -408,7 +375,7 @@ def test_live_mode_without_agent_runs_on_fallbacks(ros_context) -> None:
         assert spin_until(ex, lambda: bridge.finished, 10)
     finally:
         teardown(ex, bridge)
-    assert bridge.total_steps == 15 and bridge.fallbacks == 15 and bridge.timeouts == 15
+    assert bridge.stepper.total_steps == 15 and bridge.stepper.fallbacks == 15 and bridge.stepper.timeouts == 15
 
 
 def test_clean_shutdown_closes_the_backend(ros_context) -> None:
@@ -421,10 +388,10 @@ def test_clean_shutdown_closes_the_backend(ros_context) -> None:
     bridge = BridgeNode(Closing(), {"ns": NS}, context=ros_context)
     agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     ex = make_executor(ros_context, bridge, agent)
-    spin_until(ex, lambda: bridge.total_steps > 5, 10)
+    spin_until(ex, lambda: bridge.stepper.total_steps > 5, 10)
     teardown(ex, bridge, agent)
     ros_context.try_shutdown()
-    assert closed == [True] and bridge.total_steps > 5
+    assert closed == [True] and bridge.stepper.total_steps > 5
 
 
 @pytest.mark.parametrize(
@@ -476,7 +443,7 @@ def test_live_sumo_without_agent_keeps_the_signal_program(ros_context) -> None:
         spin_until(ex, lambda: len(rewards) >= 12, 5)
     finally:
         teardown(ex, bridge, probe)
-    assert bridge.total_steps == 12 and bridge.fallbacks == 12 and bridge.timeouts == 12
+    assert bridge.stepper.total_steps == 12 and bridge.stepper.fallbacks == 12 and bridge.stepper.timeouts == 12
     assert all(r[5] == 1.0 for r in rewards) and len(rewards) >= 12
     # The first executed phases follow the program (35 s / 15 s greens on the 5 s grid: 7, 3, 7, 3).
     phases = [int(r[7]) for r in rewards[:12]]
