@@ -2,6 +2,7 @@
 
     pip install -e '.[bench]'
     python scripts/bench_peer.py --steps 20000 --seed 0 --out runs/peer-sb3-s0 --demand-per-episode
+    python scripts/bench_peer.py --steps 20000 --seed 0 --out runs/peer-single-s0 --net NET --route ROUTE
 
 What a new user of sumo-rl would run: SB3's DQN (learning rate 1e-3, target update every 500 steps,
 epsilon 0.05 -> 0.01, batch 32, learning from the first step, one gradient step per decision: the
@@ -41,6 +42,10 @@ def build_parser() -> OneLineParser:
         action="store_true",
         help="each training episode draws its demand from its seed (as ours with the flag)",
     )
+    p.add_argument("--net", default="", help="SUMO .net.xml (default: the project's intersection)")
+    p.add_argument("--route", default="", help="SUMO .rou.xml (required with --net)")
+    p.add_argument("--begin", type=int, default=-1, help="episode start, s (default 1000; 0 with --net)")
+    p.add_argument("--seconds", type=int, default=0, help="episode length, s (default 2000)")
     p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--seeds", default="", help="evaluation seeds (default: evaluate.py's 10000-10004)")
     p.add_argument(
@@ -119,7 +124,7 @@ def _train(args: Any, out: Path) -> None:
     from sim_bridge.scenarios.intersection import IntersectionConfig, write_routes
 
     torch.set_num_threads(1)
-    cfg = scenario_config(demand_per_episode=args.demand_per_episode)
+    cfg = scenario_config(**_scenario(args), demand_per_episode=args.demand_per_episode)
     env = SumoEnvironment(
         net_file=cfg.net,
         route_file=cfg.route_files[0],
@@ -192,7 +197,12 @@ def _train(args: Any, out: Path) -> None:
     print(json.dumps({"trained": args.steps, "wall_s": round(time.perf_counter() - t0, 1)}), flush=True)
 
 
-def _evaluate(out: Path, seeds: list[int]) -> list[dict[str, Any]]:
+def _scenario(args: Any) -> dict[str, Any]:
+    """The scenario flags, as scenario_config and BackendOptions take them."""
+    return {"net": args.net, "route": args.route, "begin": args.begin, "seconds": args.seconds}
+
+
+def _evaluate(out: Path, seeds: list[int], scenario: dict[str, Any]) -> list[dict[str, Any]]:
     import torch
 
     from scripts.evaluate import run_episode, summarise
@@ -201,7 +211,7 @@ def _evaluate(out: Path, seeds: list[int]) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     with open(out / "checkpoints.csv") as f:
         ckpts = list(csv.DictReader(f))
-    backend = make_backend("sumo", BackendOptions(demand_per_episode=True))
+    backend = make_backend("sumo", BackendOptions(demand_per_episode=not scenario["net"], **scenario))
     results = []
     try:
         for row in ckpts:
@@ -282,6 +292,13 @@ def main(argv: list[str] | None = None) -> int:
     if not args.out:
         print("bench_peer.py: error: --out DIR is required", file=sys.stderr)
         return 2
+    from sim_bridge.backends.sumo import scenario_config
+
+    try:
+        scenario_config(**_scenario(args), demand_per_episode=args.demand_per_episode)
+    except ValueError as exc:
+        print(f"bench_peer.py: error: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if not args.eval_only:
@@ -289,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     elif not (out / "checkpoints.csv").exists():
         print(f"bench_peer.py: error: no {out}/checkpoints.csv to evaluate; run without --eval-only", file=sys.stderr)
         return 2
-    _evaluate(out, seeds)
+    _evaluate(out, seeds, _scenario(args))
     return 0
 
 

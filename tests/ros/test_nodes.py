@@ -464,6 +464,7 @@ def test_final_checkpoint_asked_while_a_periodic_one_is_in_flight_is_still_writt
         assert spin_until(ex, lambda: trainer.done, 5), "the final checkpoint was never written"
     finally:
         teardown(ex, bridge, agent, trainer)
-    # Usually two writes (periodic, then the queued final); one when the finish was seen first.
-    assert trainer.checkpoints_written in (1, 2) and trainer.checkpoint_errors == 0
+    # Two writes: the periodic one (due at the 40th reward), then the final one, which waits for
+    # that reward whenever the bridge's "finished" comes first (the rule: test_checkpoint_schedule.py).
+    assert trainer.checkpoints_written == 2 and trainer.checkpoint_errors == 0
     assert (tmp_path / "checkpoints" / "step-000000040.ckpt").exists()
