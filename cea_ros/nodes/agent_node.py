@@ -29,8 +29,9 @@ from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
 from cea_ros.core.schedule import EvalSchedule
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
+from cea_ros.pairing import TransitionAssembler
 from msgs_py import codecs
-from msgs_py.codecs import Action, Reward, StepId
+from msgs_py.codecs import Action, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
@@ -42,9 +43,6 @@ AgentFactory = Callable[[SpaceSpec, int], Agent]
 
 STAND_IN_ALGOS = ("random",)
 """Agents available without the learning core: the random stand-in (tests, foundation)."""
-
-PAIRING_WINDOW = 64
-"""How many recent steps the node keeps while it waits for the other half of a transition."""
 
 
 @dataclass(frozen=True)
@@ -168,7 +166,6 @@ class AgentNode(Node):
         self.actions_sent = 0
         self.answers_resent = 0
         self.transitions = 0
-        self.skipped_fallback = 0
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.drops_no_spec = 0
         self.drops_waiting_restore = 0
@@ -176,8 +173,7 @@ class AgentNode(Node):
         self.last_losses: dict[str, float] = {}
         self._latest: StepId | None = None  # newest observation seen
         self._answer: tuple[StepId, Float64MultiArray] | None = None
-        self._obs: dict[StepId, np.ndarray] = {}
-        self._rewards: dict[StepId, Reward] = {}
+        self.pairing = TransitionAssembler(self.cfg.learn_from_fallback)
         self._latency_ms: deque[float] = deque(maxlen=1000)
         self._created_at = time.monotonic()
         self._eval = EvalSchedule(self.cfg.eval_every)
@@ -325,8 +321,6 @@ class AgentNode(Node):
                 self._eval_episodes.append(obs.episode)
         evaluating = evaluating or obs.episode in self._eval_episodes
         learn = self.cfg.learn and not evaluating
-        if learn:
-            self._obs[obs.id] = obs.values
         if not obs.final:
             self.wait_for_learning()
             values = self.agent.act(obs.values, explore=self.cfg.explore and not evaluating)
@@ -338,7 +332,8 @@ class AgentNode(Node):
             self.actions_sent += 1
             self._latency_ms.append((time.perf_counter() - t0) * 1e3)
         if learn:
-            self._pair(StepId(obs.episode, obs.step - 1))
+            for tr in self.pairing.observation(obs):
+                self._learn_from(tr)
 
     def _on_reward(self, msg: Float64MultiArray) -> None:
         if self.spec is None:
@@ -351,35 +346,24 @@ class AgentNode(Node):
             return
         if not self.cfg.learn or rew.episode in self._eval_episodes:
             return
-        if rew.id in self._rewards or (self._latest is not None and rew.id.episode < self._latest.episode - 1):
-            self._drop("duplicate" if rew.id in self._rewards else "stale", f"reward {rew.id} already handled")
+        dropped, tr = self.pairing.reward(rew, self._latest)
+        if dropped:
+            self._drop(dropped, f"reward {rew.id} already handled")
             return
-        self._rewards[rew.id] = rew
-        self._pair(rew.id)
+        self._learn_from(tr)
 
     # ------------------------------------------------------------ learning
 
-    def _pair(self, sid: StepId) -> None:
-        """Complete the transition of step ``sid`` when its three parts are here."""
-        nxt = StepId(sid.episode, sid.step + 1)
-        if sid.step < 0 or sid not in self._obs or sid not in self._rewards or nxt not in self._obs:
+    def _learn_from(self, tr: Transition | None) -> None:
+        """Learn from a transition the pairing completed (on the learner thread if there is one)."""
+        if tr is None:
             return
-        rew = self._rewards[sid]
-        obs = self._obs.pop(sid)
-        self._rewards[sid] = rew  # kept (a marker) so that a re-sent copy is recognised
-        if rew.fallback and not self.cfg.learn_from_fallback:
-            self.skipped_fallback += 1
+        self.transitions += 1
+        if self._learner is None:
+            self._learn(tr)
         else:
-            tr = Transition(obs, rew.action, rew.reward, self._obs[nxt], rew.terminated, rew.truncated)
-            self.transitions += 1
-            if self._learner is None:
-                self._learn(tr)
-            else:
-                self.wait_for_learning()
-                self._learning = self._learner.submit(self._learn, tr)
-        if rew.done:
-            self._obs.pop(nxt, None)
-        self._forget_before(sid)
+            self.wait_for_learning()
+            self._learning = self._learner.submit(self._learn, tr)
 
     def _learn(self, tr: Transition) -> None:
         """observe + update: on the learner thread, or inline without one."""
@@ -407,14 +391,6 @@ class AgentNode(Node):
             self._learner.shutdown(wait=True)
         super().destroy_node()
 
-    def _forget_before(self, sid: StepId) -> None:
-        def old(i: StepId) -> bool:
-            return i.episode < sid.episode or i.step < sid.step - PAIRING_WINDOW
-
-        for d in (self._obs, self._rewards):
-            for k in [k for k in d if old(k)]:
-                del d[k]
-
     # ------------------------------------------------------------ stats
 
     def _drop(self, kind: str, reason: str) -> None:
@@ -441,7 +417,7 @@ class AgentNode(Node):
             "actions": self.actions_sent,
             "answers_resent": self.answers_resent,
             "transitions": self.transitions,
-            "skipped_fallback": self.skipped_fallback,
+            "skipped_fallback": self.pairing.skipped_fallback,
             "learn_errors": self.learn_errors,
             "eval_actions": self.eval_actions,
             "dropped_no_spec": self.drops_no_spec,

@@ -107,7 +107,8 @@ def test_recorder_rows_duplicates_and_episode_metrics() -> None:
     assert rec.add(rew(0, 0, 2.0), {}) == "stale"
     assert rec.steps == 2 == rec.run_steps and rec.episodes == 1 and rec.returns == [3.0]
     row = csv.rows[0]
-    assert (row["episode"], row["step"], row["return"], row["length"], row["q"], row["total"]) == (0, 2, 3.0, 2, 3.0, 7.0)
+    got = (row["episode"], row["step"], row["return"], row["length"], row["q"], row["total"])
+    assert got == (0, 2, 3.0, 2, 3.0, 7.0)
     step, scalars = tb.scalars_at[0]
     assert step == 2 and scalars["episode/return"] == 3.0 and scalars["agent/td"] == 0.5 and "agent/bad" not in scalars
     assert rec.best_value("return") == 3.0 and rec.best_value("missing") is None

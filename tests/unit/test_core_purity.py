@@ -52,7 +52,10 @@ def test_the_import_rule_between_the_packages() -> None:
 
 
 def test_the_bridge_step_protocol_imports_no_rclpy() -> None:
-    code = "import sys, sim_bridge.stepper\nprint(','.join(sorted(k for k in sys.modules if k.split('.')[0] == 'rclpy')))\n"
+    code = (
+        "import sys, sim_bridge.stepper\n"
+        "print(','.join(sorted(k for k in sys.modules if k.split('.')[0] == 'rclpy')))\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "", f"sim_bridge.stepper pulled in: {out.stdout.strip()}"
