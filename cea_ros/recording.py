@@ -14,7 +14,10 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+"""What a resume check turns checkpoint bytes into."""
 
 BASE_COLUMNS = ("episode", "step", "return", "length", "wall_s", "fallbacks")
 """The fixed first columns of metrics.csv; per-episode traffic/env metrics follow, by name."""
@@ -229,12 +232,10 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def resume_point(
-    run_dir: Path, check: Callable[[bytes], dict[str, Any]]
-) -> tuple[CheckpointInfo, dict[str, Any], bytes, list[str]]:
+def resume_point(run_dir: Path, check: Callable[[bytes], T]) -> tuple[CheckpointInfo, T, bytes, list[str]]:
     """The newest usable checkpoint of a run: (info, its state, its bytes, skipped reasons).
 
-    ``check`` turns bytes into the state (the checkpoint format's ``unpack_state``). Raises
+    ``check`` turns bytes into the state (``Envelope.unpack``). Raises
     ValueError naming the folder (and what was skipped) when there is none.
     """
     store = CheckpointStore(run_dir)

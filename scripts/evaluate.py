@@ -97,13 +97,13 @@ def load_checkpoint_policy(path: Path, spec: Any) -> Callable[[np.ndarray], np.n
 def load_checkpoint_agent(path: Path, spec: Any) -> Any:
     """The agent of a checkpoint file, restored whole (buffer and CEA augmenter included);
     ValueError if it was trained on another observation."""
-    from cea_ros.core.checkpoint import unpack_state
+    from cea_ros.core.checkpoint import Envelope
     from cea_ros.core.factory import build_agent
     from cea_ros.nodes.convert import space_from_spec
     from msgs_py.spec import EnvSpec
 
-    state = unpack_state(path.read_bytes())
-    theirs = EnvSpec.from_json(state["spec"])
+    state = Envelope.unpack(path.read_bytes())
+    theirs = EnvSpec.from_json(state.spec_json)
     if theirs.obs_labels != spec.obs_labels or theirs.action_mask != spec.action_mask:
         raise ValueError(
             f"{path} was trained on a {theirs.obs_size}-component observation "
@@ -111,11 +111,11 @@ def load_checkpoint_agent(path: Path, spec: Any) -> Any:
             f"gives {spec.obs_size} ({spec.extra.get('observation', 'default')}, mask {bool(spec.action_mask)}); "
             "pass the training run's --observation/--action-mask/--net flags"
         )
-    agent_state = state["agent"]
+    agent_state = state.agent
     overrides = {k: v for k, v in agent_state["config"].items() if k != "per"}
     if agent_state.get("augmenter") is not None:  # the STA comes from the checkpoint, not its file
         overrides["cea"] = {**agent_state["augmenter"]["config"], "sta_file": ""}
-    agent = build_agent(str(state["algo"]), space_from_spec(spec), 0, overrides)
+    agent = build_agent(state.algo, space_from_spec(spec), 0, overrides)
     agent.load_state_dict(agent_state)
     return agent
 

@@ -194,15 +194,15 @@ def _start_episode(cfg: StackConfig, run_dir: Path) -> int:
     """Where a resumed run's bridge starts (0 for a new run)."""
     if not cfg.resume:
         return 0
-    from cea_ros.core.checkpoint import unpack_state
+    from cea_ros.core.checkpoint import Envelope
     from cea_ros.recording import resume_point
     from msgs_py.spec import EnvSpec
 
-    info, state, _, _ = resume_point(run_dir, unpack_state)
-    env = EnvSpec.from_json(state["spec"]).env if "spec" in state else cfg.env
+    info, state, _, _ = resume_point(run_dir, Envelope.unpack)
+    env = EnvSpec.from_json(state.spec_json).env
     if env != cfg.env:
         raise ValueError(f"{info.path} is a checkpoint of env {env!r}; resume it with --env {env}")
-    return int(state.get("trainer", {}).get("next_episode", 0))
+    return state.trainer.get("next_episode", 0)
 
 
 def run_in_process(
@@ -375,10 +375,10 @@ def _run_live(
 
 def _check_checkpoint_file(path: Path) -> None:
     """ValueError (one line) unless ``path`` is a readable, intact checkpoint."""
-    from cea_ros.core.checkpoint import CheckpointError, unpack_state
+    from cea_ros.core.checkpoint import CheckpointError, Envelope
 
     try:
-        unpack_state(path.read_bytes())
+        Envelope.unpack(path.read_bytes())
     except OSError as exc:
         raise ValueError(f"checkpoint file {str(path)!r} cannot be read: {exc.strerror}") from None
     except CheckpointError as exc:

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import hashlib
 import io
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import torch
 
 MAGIC = b"CEACKPT1"
+FORMAT = 1
+"""Version of the :class:`Envelope` layout."""
 _DIGEST = 32
 
 
@@ -63,3 +66,62 @@ def unpack_state(data: bytes) -> dict[str, Any]:
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint holds a {type(state).__name__}, expected a dict")
     return state
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """What a checkpoint file holds: the agent's state dict and what it takes to resume it.
+
+    The agent node writes ``algo``, ``spec_json``, ``agent`` and ``node``; the trainer adds its own
+    counters (``trainer``) before it writes the file. One definition for every reader (the nodes,
+    ``run_stack.py``, ``evaluate.py``).
+    """
+
+    algo: str
+    """The agent's algorithm name (the factory's)."""
+    spec_json: str
+    """The EnvSpec the agent was built for, as JSON."""
+    agent: dict[str, Any]
+    """The agent's ``state_dict()``."""
+    node: dict[str, int] = field(default_factory=dict)
+    """The agent node's counters: ``actions``, ``transitions``."""
+    trainer: dict[str, int] = field(default_factory=dict)
+    """The trainer's counters when it asked: ``steps``, ``episodes``, ``next_episode``."""
+    format: int = FORMAT
+
+    def pack(self) -> bytes:
+        """The checkpoint bytes."""
+        return pack_state(
+            {
+                "format": self.format,
+                "algo": self.algo,
+                "spec": self.spec_json,
+                "agent": self.agent,
+                "node": dict(self.node),
+                "trainer": dict(self.trainer),
+            }
+        )
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Envelope:
+        """Check and read checkpoint bytes; :class:`CheckpointError` names what is wrong or missing."""
+        state = unpack_state(data)
+        missing = [k for k in ("algo", "spec", "agent") if k not in state]
+        if missing:
+            raise CheckpointError(f"checkpoint has no {', '.join(missing)}: it was not written by an agent node")
+        if state.get("format", FORMAT) != FORMAT:
+            raise CheckpointError(
+                f"checkpoint format {state.get('format')!r} is not {FORMAT}; this version reads {FORMAT}"
+            )
+        return cls(
+            algo=str(state["algo"]),
+            spec_json=str(state["spec"]),
+            agent=state["agent"],
+            node={k: int(v) for k, v in (state.get("node") or {}).items()},
+            trainer={k: int(v) for k, v in (state.get("trainer") or {}).items()},
+            format=int(state.get("format", FORMAT)),
+        )
+
+    def with_trainer(self, counters: dict[str, int]) -> Envelope:
+        """A copy carrying the trainer's counters."""
+        return replace(self, trainer=dict(counters))

@@ -25,7 +25,7 @@ from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from cea_ros.core.agent import Agent, Transition
-from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
+from cea_ros.core.checkpoint import CheckpointError, Envelope
 from cea_ros.core.schedule import EvalSchedule
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
@@ -225,15 +225,8 @@ class AgentNode(Node):
         """The agent's whole state, serialised (the learning in flight is finished first)."""
         assert self.agent is not None and self.spec is not None
         self.wait_for_learning()
-        return pack_state(
-            {
-                "format": 1,
-                "algo": self.algo_name,
-                "spec": self.spec.to_json(),
-                "agent": self.agent.state_dict(),
-                "node": {"actions": self.actions_sent, "transitions": self.transitions},
-            }
-        )
+        node = {"actions": self.actions_sent, "transitions": self.transitions}
+        return Envelope(self.algo_name, self.spec.to_json(), self.agent.state_dict(), node).pack()
 
     def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         if self.agent is None or self.spec is None:
@@ -257,8 +250,8 @@ class AgentNode(Node):
         self._restore_bytes = None
         assert self.agent is not None and self.spec is not None
         try:
-            state = unpack_state(data)
-            theirs = EnvSpec.from_json(state["spec"])
+            env = Envelope.unpack(data)
+            theirs = EnvSpec.from_json(env.spec_json)
             if space_from_spec(theirs) != space_from_spec(self.spec):
                 raise CheckpointError(
                     f"the checkpoint is for {theirs.env} (obs {theirs.obs_size}, action {theirs.action_kind} "
@@ -266,18 +259,16 @@ class AgentNode(Node):
                     f"(obs {self.spec.obs_size}, action {self.spec.action_kind} "
                     f"{self.spec.action_n or self.spec.action_size})"
                 )
-            if state["algo"] != self.algo_name:
-                raise CheckpointError(
-                    f"the checkpoint is of algo {state['algo']!r}, this agent runs {self.algo_name!r}"
-                )
+            if env.algo != self.algo_name:
+                raise CheckpointError(f"the checkpoint is of algo {env.algo!r}, this agent runs {self.algo_name!r}")
             self.wait_for_learning()
-            self.agent.load_state_dict(state["agent"])
+            self.agent.load_state_dict(env.agent)
         except (CheckpointError, ContractError, KeyError, ValueError) as exc:
             self.restore_error = str(exc)
             self.get_logger().error(f"checkpoint refused: {exc}")
             return
-        self.actions_sent = int(state["node"]["actions"])
-        self.transitions = int(state["node"]["transitions"])
+        self.actions_sent = env.node.get("actions", 0)
+        self.transitions = env.node.get("transitions", 0)
         self.restored, self.restore_error = True, ""
         self.get_logger().info(f"restored from a checkpoint ({len(data)} bytes, {self.transitions} transitions)")
 

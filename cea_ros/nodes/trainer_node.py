@@ -21,7 +21,7 @@ from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from cea_ros.checkpoint_schedule import CheckpointScheduler
-from cea_ros.core.checkpoint import CheckpointError, pack_state, unpack_state
+from cea_ros.core.checkpoint import CheckpointError, Envelope
 from cea_ros.core.schedule import EvalSchedule
 from cea_ros.episode_recorder import EpisodeRecorder
 from cea_ros.nodes.trainer_config import EARLY_LIMIT, FINAL_WAIT_S, TrainerConfig
@@ -146,12 +146,12 @@ class TrainerNode(Node):
 
     def _resume(self) -> tuple[int, int]:
         """Serve the newest valid checkpoint of run_dir; returns its (steps, episodes)."""
-        info, state, data, skipped = resume_point(self.run_dir, unpack_state)
+        info, env, data, skipped = resume_point(self.run_dir, Envelope.unpack)
         for why in skipped:
             self.get_logger().error(f"checkpoint skipped: {why}")
-        meta = state.get("trainer", {})
-        steps, episodes = int(meta.get("steps", 0)), int(meta.get("episodes", 0))
-        self.next_episode = int(meta.get("next_episode", 0))
+        meta = env.trainer
+        steps, episodes = meta.get("steps", 0), meta.get("episodes", 0)
+        self.next_episode = meta.get("next_episode", 0)
         self.resumed_from = str(info.path)
         self._publish_restore(data)
         self.get_logger().info(f"resuming from {info.path.name}: step {steps}, episode {self.next_episode}")
@@ -163,7 +163,7 @@ class TrainerNode(Node):
         except OSError as exc:
             raise ValueError(f"checkpoint file {str(path)!r} cannot be read: {exc.strerror}") from None
         try:
-            unpack_state(data)
+            Envelope.unpack(data)
         except CheckpointError as exc:
             raise ValueError(f"checkpoint file {str(path)!r}: {exc}") from None
         self._publish_restore(data)
@@ -224,18 +224,17 @@ class TrainerNode(Node):
             return  # a latched state from before: not asked for
         data = bytes(msg.data)
         try:
-            state = unpack_state(data)
             # The trainer's own counters ride in the checkpoint, so that resume restores them too.
             meta = dict(self._asked_meta)
-            state["trainer"] = meta
-            data = pack_state(state)
+            env = Envelope.unpack(data).with_trainer(meta)
+            data = env.pack()
             metric = self.recorder.best_value(self.cfg.best_metric)
             self.store.save(
                 meta["steps"],
                 data,
                 {
                     **meta,
-                    "algo": state.get("algo"),
+                    "algo": env.algo,
                     "env": self.spec.env if self.spec else None,
                     "versions": package_versions(),
                     "trainer_config": dataclasses.asdict(self.cfg),

@@ -84,3 +84,19 @@ def test_failed_write_leaves_the_previous_file(tmp_path: Path, monkeypatch) -> N
     with pytest.raises(OSError, match="disk gone"):
         write_bytes_atomic(target, b"new")
     assert target.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["x.ckpt"]
+
+
+def test_envelope_round_trip_and_its_errors() -> None:
+    from cea_ros.core.checkpoint import Envelope
+
+    env = Envelope("rdqn", '{"env": "fake"}', {"w": torch.arange(3.0)}, {"actions": 5, "transitions": 4})
+    back = Envelope.unpack(env.with_trainer({"steps": 7, "episodes": 1, "next_episode": 2}).pack())
+    assert (back.algo, back.spec_json, back.node, back.format) == ("rdqn", '{"env": "fake"}', env.node, 1)
+    assert back.trainer == {"steps": 7, "episodes": 1, "next_episode": 2} and env.trainer == {}
+    assert torch.equal(back.agent["w"], torch.arange(3.0))
+    with pytest.raises(CheckpointError, match="no algo, agent"):
+        Envelope.unpack(pack_state({"spec": "{}"}))
+    with pytest.raises(CheckpointError, match="format 9 is not 1"):
+        Envelope.unpack(pack_state({"format": 9, "algo": "x", "spec": "{}", "agent": {}}))
+    with pytest.raises(CheckpointError, match="not a cea-ros checkpoint"):
+        Envelope.unpack(b"garbage")
