@@ -29,7 +29,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
         "--reward",
         default=d.reward,
         choices=REWARDS,
-        help=f"reward (default {d.reward}); halting and wait are level rewards",
+        help=f"reward (default {d.reward}); halting, wait and delay are level rewards",
     )
     g.add_argument(
         "--observation",

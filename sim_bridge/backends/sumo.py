@@ -37,6 +37,7 @@ VALUE_RANGES: dict[str, tuple[float, float]] = {
     "diff-waiting-time": (-100.0, 100.0),
     "halting": (-100.0, 0.0),
     "wait": (-300.0, 0.0),
+    "delay": (-100.0, 0.0),
 }
 """Span of discounted returns (gamma 0.99) per reward; sets Rainbow's C51 support through
 ``spec.extra["value_range"]``. diff-waiting-time and halting from measured returns on the project's

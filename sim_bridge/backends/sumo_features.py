@@ -17,10 +17,13 @@ lane, normalised by the whole lane). ``traffic``: phase one-hot, min-green flag,
 and per incoming lane the queue, the approaching vehicles and their waiting time within
 ``detection_m`` of the stop line (:func:`traffic_features`)."""
 
-LEVEL_REWARDS = ("halting", "wait")
+LEVEL_REWARDS = ("halting", "wait", "delay")
 """Rewards of the traffic level (Markov in the ``traffic`` observation), computed by the worker:
 ``halting`` = minus the halting vehicles on the incoming lanes, / 10 per incoming lane; ``wait`` =
-minus the waiting seconds of the vehicles on the incoming lanes, / 100 per incoming lane."""
+minus the waiting seconds of the vehicles on the incoming lanes, / 100 per incoming lane;
+``delay`` = minus the vehicles' speed deficit on the incoming lanes, the sum of 1 - v / (the lane's
+speed limit), / 10 per incoming lane: the rate at which they accrue time loss (a halted vehicle
+counts 1, as in ``halting``; a slowed one its share)."""
 
 VEHICLE_SPACE_M = 7.5
 """Road length one queued vehicle takes (5 m car + 2.5 m gap): a detection range holds
@@ -87,6 +90,15 @@ def level_reward(name: str, sumo: Any, lanes: Sequence[str]) -> float:
         return -float(sum(sumo.lane.getLastStepHaltingNumber(lane) for lane in lanes)) / n / HALTING_SCALE
     if name == "wait":
         return -float(sum(sumo.lane.getWaitingTime(lane) for lane in lanes)) / n / WAIT_SCALE_S
+    if name == "delay":
+        lane_api = sumo.lane
+        deficit = 0.0
+        for lane in lanes:
+            count = lane_api.getLastStepVehicleNumber(lane)
+            if count:
+                limit = max(0.1, float(lane_api.getMaxSpeed(lane)))
+                deficit += count * max(0.0, 1.0 - float(lane_api.getLastStepMeanSpeed(lane)) / limit)
+        return -deficit / n / HALTING_SCALE
     raise ValueError(f"unknown level reward {name!r}; valid: {', '.join(LEVEL_REWARDS)}")
 
 

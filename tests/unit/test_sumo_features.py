@@ -28,6 +28,9 @@ def fake_sumo() -> SimpleNamespace:
         getLastStepVehicleIDs=on,
         getLastStepHaltingNumber=lambda l: sum(VEHICLES[v][2] < 0.1 for v in on(l)),
         getWaitingTime=lambda l: sum(VEHICLES[v][3] for v in on(l)),
+        getLastStepVehicleNumber=lambda l: len(on(l)),
+        getLastStepMeanSpeed=lambda l: sum(VEHICLES[v][2] for v in on(l)) / max(1, len(on(l))),
+        getMaxSpeed=lambda l: 12.5,
     )
     vehicle = SimpleNamespace(
         getLanePosition=lambda v: VEHICLES[v][1],
@@ -50,7 +53,9 @@ def test_level_rewards() -> None:
     s = fake_sumo()
     assert f.level_reward("halting", s, ["a", "b"]) == pytest.approx(-3 / 2 / 10)
     assert f.level_reward("wait", s, ["a", "b"]) == pytest.approx(-47 / 2 / 100)
-    with pytest.raises(ValueError, match="valid: halting, wait"):
+    # lane a: 1 - 10/12.5 + 1 + 1 - 0.05/12.5; lane b: 1 (halting)
+    assert f.level_reward("delay", s, ["a", "b"]) == pytest.approx(-(3 - 10.05 / 12.5 + 1) / 2 / 10)
+    with pytest.raises(ValueError, match="valid: halting, wait, delay"):
         f.level_reward("speed", s, ["a"])
 
 
