@@ -153,6 +153,7 @@ class EpisodeRecorder:
         n = len(self.returns)
         return {
             "steps": self.steps,
+            "run_steps": self.run_steps,
             "episodes": self.episodes,
             "partial_episode_steps": self.partial_steps,
             "partial_episodes_skipped": self.partial_episodes,

@@ -674,10 +674,47 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"run_stack: node processes failed: {bad}", file=sys.stderr)
         return 1
+    problem = recording_problem(summary)
+    if problem:
+        _mark_summary(Path(cfg.run_dir), {"recording_incomplete": problem})
+        print(f"run_stack: error: {problem}", file=sys.stderr)
+        return 1
     n_eval = args.final_eval if args.final_eval is not None else (2 if cfg.env == "sumo" else 0)
     if n_eval and not cfg.live_checkpoint and cfg.algo != "random":
         return _final_evaluation(cfg, n_eval)
     return 0
+
+
+def _mark_summary(run_dir: Path, extra: dict[str, Any]) -> None:
+    """Add ``extra`` to run_dir/summary.json (when there is one)."""
+    from cea_ros.recording import write_json_atomic
+
+    path = run_dir / "summary.json"
+    if path.exists():
+        write_json_atomic(path, {**json.loads(path.read_text()), **extra})
+
+
+RECORD_TAIL = 1
+"""Steps the trainer may miss at the end of a run (the last reward of a bridge that was stopped)."""
+
+
+def recording_problem(summary: dict[str, Any]) -> str:
+    """Why a finished run's record is incomplete: the trainer recorded none of the steps the bridge
+    ran, or more than :data:`RECORD_TAIL` fewer. Empty when it is complete or no bridge ran."""
+    bridge = summary.get("bridge") or summary.get("node_stats", {}).get("bridge", {})
+    try:
+        ran = int(float(bridge.get("steps", "")))
+    except ValueError:
+        return ""  # no bridge in this run (live mode) or it never reported
+    recorded = int(summary.get("run_steps", summary.get("steps", 0)))
+    if ran and recorded == 0:
+        return (
+            f"the trainer recorded none of the {ran} steps the bridge ran: it did not take the bridge's "
+            "spec or rewards (its log says why; is another publisher on the spec topic?)"
+        )
+    if ran - recorded > RECORD_TAIL:
+        return f"the trainer recorded {recorded} of the {ran} steps the bridge ran: {ran - recorded} are missing"
+    return ""
 
 
 def _final_evaluation(cfg: StackConfig, n: int) -> int:

@@ -225,3 +225,15 @@ def test_eval_every_runs_greedy_episodes_logged_apart(tmp_path: Path) -> None:
     assert train_ids.isdisjoint({e["episode"] for e in evals})
     # Nothing was learned from the evaluation steps (the last transition may still be pending).
     assert s["steps"] - eval_steps - 2 <= int(agent["transitions"]) <= s["steps"] - eval_steps
+
+
+def test_an_incomplete_record_is_named() -> None:
+    from scripts.run_stack import RECORD_TAIL, recording_problem
+
+    assert recording_problem({"bridge": {"steps": 200}, "run_steps": 200}) == ""
+    assert recording_problem({"bridge": {"steps": 200}, "run_steps": 200 - RECORD_TAIL}) == ""
+    assert "recorded none of the 200 steps" in recording_problem({"bridge": {"steps": 200}, "run_steps": 0})
+    assert "recorded 150 of the 200" in recording_problem(
+        {"node_stats": {"bridge": {"steps": "200"}}, "run_steps": 150}
+    )
+    assert recording_problem({"run_steps": 0}) == ""  # no bridge (live mode)
