@@ -1,0 +1,258 @@
+"""One episode of sumo-rl inside the worker process (imports sumo-rl there, never in the parent)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any
+
+import numpy as np
+
+from sim_bridge.backends import sumo_features as features
+from sim_bridge.backends.sumo.config import HALTING_SPEED, SUMO_RL_REWARDS, SumoConfig
+from sim_bridge.backends.sumo.program import program_action, program_slots
+from sim_bridge.backends.sumo.scenario import read_program, trip_delay
+
+
+class EpisodeSession:
+    """One episode of sumo-rl inside the worker process."""
+
+    def __init__(self, cfg: SumoConfig, tripinfo: str) -> None:
+        from sumo_rl import SumoEnvironment  # imported by the zygote, with libsumo or TraCI chosen
+
+        session = self
+
+        class _CountingEnv(SumoEnvironment):
+            def _sumo_step(self) -> None:
+                super()._sumo_step()
+                session._count_second()
+
+        self.cfg = cfg
+        self.tripinfo = tripinfo
+        extra = [
+            "--tripinfo-output",
+            tripinfo,
+            "--tripinfo-output.write-unfinished",
+            "true",
+            "--tripinfo-output.write-undeparted",
+            "true",
+            "--no-step-log",
+            "true",
+        ]
+        self.env = _CountingEnv(
+            net_file=cfg.net,
+            route_file=",".join(cfg.route_files),
+            begin_time=cfg.begin,
+            num_seconds=cfg.seconds,
+            delta_time=cfg.delta_time,
+            yellow_time=cfg.yellow_time,
+            min_green=cfg.sumo_rl_min_green,
+            single_agent=True,
+            reward_fn=cfg.reward if cfg.reward in SUMO_RL_REWARDS else "queue",
+            add_system_info=False,
+            add_per_agent_info=False,
+            sumo_warnings=cfg.sumo_warnings,
+            additional_sumo_cmd=" ".join(extra),
+        )
+        self.ts_id = self.env.ts_ids[0]
+        self.program = read_program(cfg.net, self.ts_id)
+        self.slots: tuple[int, ...] = ()
+        self.departed = self.arrived = self.departed_total = self.arrived_total = 0
+        self.closed = False
+        self._truncated = False
+        self.probed = False
+        """:meth:`outcomes` ran: SUMO's tripinfo may then hold trips of the probes too."""
+
+    def _count_second(self) -> None:
+        sim = self.env.sumo.simulation
+        d, a = sim.getDepartedNumber(), sim.getArrivedNumber()
+        self.departed += d
+        self.arrived += a
+        self.departed_total += d
+        self.arrived_total += a
+
+    @property
+    def ts(self) -> Any:
+        return self.env.traffic_signals[self.ts_id]
+
+    def describe(self) -> dict[str, Any]:
+        """Facts the parent needs for the spec (valid after reset)."""
+        ts = self.ts
+        links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
+        return {
+            "ts_id": self.ts_id,
+            "lanes": list(ts.lanes),
+            "out_lanes": list(ts.out_lanes),
+            "green_states": [p.state for p in ts.green_phases],
+            "links": [[(c[0], c[1]) for c in link] for link in links],
+            "program": self.program,
+            "slots": list(self.slots),
+            "obs_size": int(ts.observation_space.shape[0]),
+        }
+
+    def _phase_lanes(self) -> list[tuple[list[str], list[str]]]:
+        links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
+        out = []
+        for p in self.ts.green_phases:
+            ins: dict[str, None] = {}
+            outs: dict[str, None] = {}
+            for i, link in enumerate(links):
+                if i < len(p.state) and p.state[i] in "Gg":
+                    for conn in link:
+                        ins[conn[0]] = None
+                        outs[conn[1]] = None
+            out.append((list(ins), list(outs)))
+        return out
+
+    def reset(self, seed: int, route: str = "") -> dict[str, Any]:
+        if route:
+            self.env._route = route  # sumo-rl starts SUMO with this route file at reset
+        obs, _ = self.env.reset(seed=int(seed))
+        self.slots = program_slots(self.program, self.cfg.delta_time, self.cfg.yellow_time, self.cfg.sumo_rl_min_green)
+        if len(self.slots) != self.ts.num_green_phases:
+            self.slots = ()  # program and sumo-rl disagree on the greens: the fallback holds
+        self.phase_lanes = self._phase_lanes()
+        links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
+        self.movements = features.phase_movements(
+            [[(c[0], c[1]) for c in link] for link in links], [p.state for p in self.ts.green_phases]
+        )
+        self.lane_lengths = [float(self.env.sumo.lane.getLength(l)) for l in self.ts.lanes]
+        self.departed = self.arrived = self.departed_total = self.arrived_total = 0
+        return {
+            "obs": self._observation(obs),
+            "program": self._program(),
+            "time": self.env.sim_step,
+            "describe": self.describe(),
+        }
+
+    def _program(self) -> int:
+        ts = self.ts
+        return program_action(int(ts.green_phase), float(ts.time_since_last_phase_change), self.slots)
+
+    def _observation(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        cfg, ts = self.cfg, self.ts
+        parts = [obs]
+        if cfg.observation == "traffic":  # the one-hot and min-green flag of sumo-rl, then ours
+            n = ts.num_green_phases
+            elapsed = min(1.0, float(ts.time_since_last_phase_change) / features.ELAPSED_SCALE_S)
+            parts = [
+                obs[: n + 1],
+                np.array([elapsed]),
+                features.traffic_features(self.env.sumo, ts.lanes, self.lane_lengths, cfg.detection_m),
+            ]
+        if cfg.action_mask:
+            parts.append(self._feasible())
+        if cfg.controller_obs:
+            parts.append(self._controller_features())
+        return np.concatenate(parts) if len(parts) > 1 else obs
+
+    def _feasible(self) -> np.ndarray:
+        """1.0 for each phase that would be shown after the next decision if asked for."""
+        ts = self.ts
+        mask = np.zeros(ts.num_green_phases)
+        if ts.time_since_last_phase_change < self.cfg.yellow_time + self.cfg.sumo_rl_min_green:
+            mask[int(ts.green_phase)] = 1.0
+        else:
+            mask[:] = 1.0
+        return mask
+
+    def _controller_features(self) -> np.ndarray:
+        lane = self.env.sumo.lane
+        halting: dict[str, int] = {}
+
+        def h(l: str) -> int:
+            if l not in halting:
+                halting[l] = lane.getLastStepHaltingNumber(l)
+            return halting[l]
+
+        queues = [float(sum(h(l) for l in ins)) for ins, _ in self.phase_lanes]
+        pressures = features.movement_pressures(h, self.movements)
+        extra = [float(self.ts.time_since_last_phase_change), float(self._program())]
+        return np.concatenate([extra, queues, pressures])
+
+    def _metrics(self) -> dict[str, float]:
+        sumo = self.env.sumo
+        vehicles = sumo.vehicle.getIDList()
+        speeds = [sumo.vehicle.getSpeed(v) for v in vehicles]
+        waits = [sumo.vehicle.getAccumulatedWaitingTime(v) for v in vehicles]
+        lanes = self.ts.lanes
+        lane_halting = sum(sumo.lane.getLastStepHaltingNumber(l) for l in lanes)
+        return {
+            "mean_waiting_time": float(np.mean(waits)) if waits else 0.0,
+            "mean_speed": float(np.mean(speeds)) if speeds else 0.0,
+            "total_stopped": float(sum(1 for s in speeds if s < HALTING_SPEED)),
+            "mean_stopped": float(lane_halting) / max(1, len(lanes)),
+            "departed": float(self.departed),
+            "arrived": float(self.arrived),
+            "departed_total": float(self.departed_total),
+            "arrived_total": float(self.arrived_total),
+            "trip_delay": 0.0,
+        }
+
+    def step(self, action: int) -> dict[str, Any]:
+        """The first part of a step's reply: what the agent needs (see :meth:`step_metrics`)."""
+        self.departed = self.arrived = 0
+        obs, reward, _terminated, truncated, _ = self.env.step(int(action))
+        self._truncated = bool(truncated)
+        if self.cfg.reward in features.LEVEL_REWARDS:
+            reward = features.level_reward(self.cfg.reward, self.env.sumo, self.ts.lanes)
+        return {
+            "obs": self._observation(obs),
+            "reward": float(reward),
+            "truncated": bool(truncated),
+            "program": self._program(),
+            "time": float(self.env.sim_step),
+        }
+
+    def step_metrics(self) -> dict[str, Any]:
+        """The second part: the traffic metrics of the step just taken (and at the episode's end
+        the trip delay, which needs SUMO closed). Computed after the first part was sent, while
+        the parent publishes the observation and the agent decides."""
+        metrics = self._metrics()
+        if self._truncated:
+            self.close()  # SUMO writes the tripinfo of unfinished/undeparted vehicles at close
+            metrics["trip_delay"] = math.nan if self.probed else trip_delay(self.tripinfo)[0]
+            try:
+                os.unlink(self.tripinfo)
+            except OSError:
+                pass
+        return {"metrics": metrics}
+
+    def outcomes(self, actions: list[int]) -> list[dict[str, Any]]:
+        """What each action would give from now: the reply of :meth:`step` for each, computed in a
+        forked copy of this process (SUMO runs in-process with libsumo: the copy holds its whole
+        state, random state included), so the episode itself is untouched. (SUMO's own
+        saveState / loadState was tried first: each reload added vehicles, 348 -> 830 after 60.)"""
+        if not self.cfg.use_libsumo:
+            raise ValueError("outcomes() needs libsumo (SUMO in this process); TraCI runs it apart")
+        out = []
+        for a in actions:
+            rfd, wfd = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # the copy: one step, its reply down the pipe, then gone without cleanup
+                code = 1
+                try:
+                    os.close(rfd)
+                    reply = self.step(int(a))
+                    data = json.dumps({**reply, "obs": np.asarray(reply["obs"]).tolist()}).encode()
+                    with os.fdopen(wfd, "wb") as f:
+                        f.write(data)
+                    code = 0
+                finally:
+                    os._exit(code)
+            os.close(wfd)
+            with os.fdopen(rfd, "rb") as f:
+                data = f.read()
+            _, status = os.waitpid(pid, 0)
+            if status != 0 or not data:
+                raise RuntimeError(f"the probe of action {a} failed (exit status {status})")
+            out.append(json.loads(data))
+        self.probed = True
+        return out
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.env.close()
