@@ -249,148 +249,60 @@ def resume_point(run_dir: Path, check: Callable[[bytes], T]) -> tuple[Checkpoint
 
 
 # --------------------------------------------------------------------------- TensorBoard scalars
-# The event-file format is small enough to write without the tensorboard package: TFRecord framing
-# (length, masked CRC-32C of the length, payload, masked CRC-32C of the payload) around Event
-# protobufs {wall_time: 1 (double), step: 2 (int64), file_version: 3 (string), summary: 5
-# {value: 1 {tag: 1 (string), simple_value: 2 (float)}}}.
-
-
-def _crc32c_table() -> list[int]:
-    table = []
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
-        table.append(c)
-    return table
-
-
-_CRC_TABLE = _crc32c_table()
-
-
-def crc32c(data: bytes) -> int:
-    """CRC-32C (Castagnoli), as TFRecord frames use it."""
-    c = 0xFFFFFFFF
-    for b in data:
-        c = _CRC_TABLE[(c ^ b) & 0xFF] ^ (c >> 8)
-    return c ^ 0xFFFFFFFF
-
-
-def _masked_crc(data: bytes) -> int:
-    c = crc32c(data)
-    return (((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        b = n & 0x7F
-        n >>= 7
-        out.append(b | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
-
-
-def _field_bytes(num: int, payload: bytes) -> bytes:
-    return _varint(num << 3 | 2) + _varint(len(payload)) + payload
-
-
-def _event(wall_time: float, step: int, body: bytes) -> bytes:
-    import struct
-
-    return b"\x09" + struct.pack("<d", wall_time) + b"\x10" + _varint(step & 0xFFFFFFFFFFFFFFFF) + body
 
 
 class ScalarWriter:
-    """Appends scalars to ``run_dir/tb/events.out.tfevents.<time>.cea-ros`` (TensorBoard reads it)."""
+    """Scalars for TensorBoard in ``run_dir/tb/`` (tensorboardX's SummaryWriter; flushed per call)."""
 
     def __init__(self, run_dir: Path) -> None:
-        import time as _time
+        from tensorboardX import SummaryWriter
 
-        folder = Path(run_dir) / "tb"
-        folder.mkdir(parents=True, exist_ok=True)
-        self.path = folder / f"events.out.tfevents.{int(_time.time())}.cea-ros"
-        self._file = self.path.open("ab")
-        self._write(_event(_time.time(), 0, _field_bytes(3, b"brain.Event:2")))
+        self.folder = Path(run_dir) / "tb"
+        self._writer = SummaryWriter(logdir=str(self.folder), flush_secs=5)
+        self._closed = False
 
-    def _write(self, record: bytes) -> None:
-        import struct
-
-        head = struct.pack("<Q", len(record))
-        self._file.write(head + struct.pack("<I", _masked_crc(head)) + record + struct.pack("<I", _masked_crc(record)))
+    @property
+    def path(self) -> Path:
+        """The newest event file of the folder."""
+        if not self._closed:
+            self._writer.flush()
+        return max(self.folder.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime_ns)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
-        """One event with a scalar per finite entry of ``values`` at ``step``; flushed."""
-        import math as _math
-        import struct
-        import time as _time
-
-        items = b""
+        """A scalar per finite entry of ``values`` at ``step``, flushed to the file."""
         for tag, v in values.items():
-            if isinstance(v, (int, float)) and _math.isfinite(float(v)):
-                items += _field_bytes(1, _field_bytes(1, tag.encode()) + b"\x15" + struct.pack("<f", float(v)))
-        if items:
-            self._write(_event(_time.time(), step, _field_bytes(5, items)))
-            self._file.flush()
+            if isinstance(v, (int, float)) and math.isfinite(float(v)):
+                self._writer.add_scalar(tag, float(v), step)
+        self._writer.flush()
 
     def close(self) -> None:
-        """Close the file (idempotent)."""
-        if not self._file.closed:
-            self._file.close()
+        """Flush and close (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self._writer.close()
 
 
 def read_scalars(path: Path) -> list[tuple[int, str, float]]:
-    """Read back (step, tag, value) from an event file written by :class:`ScalarWriter`, checking
-    every frame's CRC (ValueError on a damaged frame). For tests and quick looks."""
+    """(step, tag, value) of every scalar in a TensorBoard event file, checking each frame's
+    CRC (ValueError on a damaged frame). For tests and quick looks."""
     import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+    from tensorboardX.record_writer import masked_crc32c
 
     data = Path(path).read_bytes()
     out: list[tuple[int, str, float]] = []
     pos = 0
-
-    def varint(buf: bytes, i: int) -> tuple[int, int]:
-        shift = n = 0
-        while True:
-            b = buf[i]
-            i += 1
-            n |= (b & 0x7F) << shift
-            shift += 7
-            if not b & 0x80:
-                return n, i
-
-    def fields(buf: bytes) -> list[tuple[int, int, Any]]:
-        i, res = 0, []
-        v: int | bytes
-        while i < len(buf):
-            key, i = varint(buf, i)
-            num, wt = key >> 3, key & 7
-            if wt == 0:
-                v, i = varint(buf, i)
-            elif wt == 1:
-                v, i = buf[i : i + 8], i + 8
-            elif wt == 5:
-                v, i = buf[i : i + 4], i + 4
-            else:
-                ln, i = varint(buf, i)
-                v, i = buf[i : i + ln], i + ln
-            res.append((num, wt, v))
-        return res
-
     while pos < len(data):
         head = data[pos : pos + 8]
         (length,) = struct.unpack("<Q", head)
-        if struct.unpack("<I", data[pos + 8 : pos + 12])[0] != _masked_crc(head):
+        if struct.unpack("<I", data[pos + 8 : pos + 12])[0] != masked_crc32c(head):
             raise ValueError(f"{path}: bad length CRC at byte {pos}")
         rec = data[pos + 12 : pos + 12 + length]
-        if struct.unpack("<I", data[pos + 12 + length : pos + 16 + length])[0] != _masked_crc(rec):
+        if struct.unpack("<I", data[pos + 12 + length : pos + 16 + length])[0] != masked_crc32c(rec):
             raise ValueError(f"{path}: bad record CRC at byte {pos}")
         pos += 16 + length
-        step = 0
-        for num, _, v in fields(rec):
-            if num == 2:
-                step = v
-            elif num == 5:
-                for _, _, value in fields(v):
-                    f = {n: x for n, _, x in fields(value)}
-                    out.append((step, f[1].decode(), struct.unpack("<f", f[2])[0]))
+        event = Event.FromString(rec)
+        for value in event.summary.value:
+            out.append((int(event.step), value.tag, float(value.simple_value)))
     return out

@@ -1,15 +1,10 @@
-"""The TensorBoard event writer: CRC-32C, framing, and scalars read back exactly."""
+"""The TensorBoard scalars (tensorboardX's writer): read back exactly, damage detected."""
 
 from pathlib import Path
 
 import pytest
 
-from cea_ros.recording import ScalarWriter, crc32c, read_scalars
-
-
-def test_crc32c_known_vectors() -> None:
-    assert crc32c(b"123456789") == 0xE3069283  # the standard check value of CRC-32C
-    assert crc32c(b"") == 0
+from cea_ros.recording import ScalarWriter, read_scalars
 
 
 def test_scalars_round_trip_and_damage_is_detected(tmp_path: Path) -> None:
