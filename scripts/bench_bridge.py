@@ -22,15 +22,11 @@ import statistics
 import sys
 import tempfile
 import time
-from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from cea_ros.core.random_agent import RandomAgent  # noqa: E402
-from cea_ros.nodes.convert import space_from_spec  # noqa: E402
-from scripts.run_stack import StackConfig, run_in_process  # noqa: E402
-from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend  # noqa: E402
+from cea_ros.core.random_agent import RandomAgent
+from cea_ros.nodes.convert import space_from_spec
+from scripts.run_stack import StackConfig, run_in_process
+from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend
 
 
 def direct_steps_per_s(env: str, steps: int, seed: int, backend: dict[str, object]) -> float:

@@ -16,18 +16,13 @@ observation in -> action out, learning wait included).
 from __future__ import annotations
 
 import json
-import sys
 import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from scripts.common import OneLineParser, parse_set  # noqa: E402
-from scripts.run_stack import StackConfig, run_in_process, run_processes  # noqa: E402
-from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend  # noqa: E402
+from scripts.common import OneLineParser, parse_set
+from scripts.run_stack import StackConfig, run_in_process, run_processes
+from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend
 
 DEFAULT_SETS = ("warmup=500",)
 

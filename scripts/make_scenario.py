@@ -12,13 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-if __package__ in (None, ""):  # run as a file: make the project importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from scripts.common import OneLineParser  # noqa: E402
-from sim_bridge.scenarios.intersection import (  # noqa: E402
+from scripts.common import OneLineParser
+from sim_bridge.scenarios.intersection import (
     EPISODE_BEGIN_S,
     EPISODE_SECONDS,
     IntersectionConfig,

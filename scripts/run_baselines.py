@@ -25,12 +25,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-if __package__ in (None, ""):  # run as a file: make the project importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S  # noqa: E402
-from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options  # noqa: E402
-from sim_bridge.backends.sumo import METRIC_NAMES  # noqa: E402
+from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S
+from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options
+from sim_bridge.backends.sumo import METRIC_NAMES
 
 REPORT_KEYS = ("trip_delay", *(m for m in METRIC_NAMES if m != "trip_delay"))
 """Traffic metrics printed for every episode (names of the SUMO backend's metrics)."""

@@ -23,12 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-if __package__ in (None, ""):  # run as a file: make the project importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from node_common.runtime import EXECUTORS, freeze_startup_objects, make_executor  # noqa: E402
-from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options  # noqa: E402
-from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, check_backend  # noqa: E402
+from node_common.runtime import EXECUTORS, freeze_startup_objects, make_executor
+from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
+from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions, check_backend
 
 SWITCH_INTERVAL_S = 0.0005
 """GIL switch interval while the stack runs in one process: the bridge thread, woken by an action,

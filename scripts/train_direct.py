@@ -17,11 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-if __package__ in (None, ""):  # run as a file: make the project importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from cea_ros.nodes.convert import space_from_spec, spec_overrides  # noqa: E402
-from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options  # noqa: E402
+from cea_ros.nodes.convert import space_from_spec, spec_overrides
+from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
 
 ENVS = ("cartpole", "highway", "pendulum", "lunar", "sumo")
 """Valid values of ``--env``."""

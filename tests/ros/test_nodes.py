@@ -468,3 +468,19 @@ def test_final_checkpoint_asked_while_a_periodic_one_is_in_flight_is_still_writt
     # that reward whenever the bridge's "finished" comes first (the rule: test_checkpoint_schedule.py).
     assert trainer.checkpoints_written == 2 and trainer.checkpoint_errors == 0
     assert (tmp_path / "checkpoints" / "step-000000040.ckpt").exists()
+
+
+def test_every_node_parameter_is_described_by_its_field_docstring(ros_context) -> None:
+    from node_common.params import field_docs
+    from sim_bridge.config import BridgeConfig
+
+    docs = field_docs(BridgeConfig)
+    assert docs["resend_after_s"].startswith("Lockstep: re-send reward + observation")
+    bridge = BridgeNode(FakeBackend(), {"ns": NS}, context=ros_context)
+    try:
+        for name in ("env", "resend_after_s", "overlap_metrics", "reward", "min_phase"):
+            desc = bridge.describe_parameter(name).description
+            assert desc, name
+        assert bridge.describe_parameter("resend_after_s").description == docs["resend_after_s"]
+    finally:
+        bridge.destroy_node()
