@@ -67,17 +67,21 @@ def build_parser() -> OneLineParser:
 def curve_with_wall(run: Path) -> list[tuple[int, float, float]]:
     """``(step, training wall seconds so far, evaluation trip delay)`` per evaluated checkpoint of a
     run folder: SB3's (``train_wall_s`` in its eval_curve.csv) or ours (the wall time of the episodes
-    in metrics.csv up to the checkpoint's step)."""
+    in metrics.csv up to the checkpoint's step, and the elapsed share of the one in progress)."""
     with open(run / "eval_curve.csv") as f:
         rows = list(csv.DictReader(f))
     if rows and "train_wall_s" in rows[0]:
         return [(int(r["step"]), float(r["train_wall_s"]), float(r["trip_delay"])) for r in rows]
     with open(run / "metrics.csv") as f:
-        episodes = [(int(r["step"]), float(r["wall_s"])) for r in csv.DictReader(f)]
+        episodes = [(int(r["step"]), float(r["wall_s"]), int(r["length"])) for r in csv.DictReader(f)]
     out = []
     for r in rows:
         step = int(r["step"])
-        out.append((step, sum(w for s, w in episodes if s <= step), float(r["trip_delay"])))
+        wall = sum(w for s, w, _ in episodes if s <= step)
+        nxt = next(((s, w, n) for s, w, n in episodes if s > step), None)
+        if nxt is not None and nxt[2]:  # the episode in progress at the checkpoint: its share
+            wall += nxt[1] * max(0.0, 1.0 - (nxt[0] - step) / nxt[2])
+        out.append((step, wall, float(r["trip_delay"])))
     return out
 
 
