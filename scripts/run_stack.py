@@ -637,7 +637,7 @@ def main(argv: list[str] | None = None) -> int:
                 **(sumo_backend_options(args) if args.env == "sumo" else {}),
             },
         )
-        from cea_ros.nodes.agent_node import check_algo
+        from cea_ros.nodes.agent_config import check_algo
 
         check_algo(cfg.algo)  # a bad --algo fails here, before any node starts
         if cfg.live_checkpoint:

@@ -1,0 +1,101 @@
+"""The agent node's parameters, its algorithm names and the factory that builds its agent."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from cea_ros.core.agent import Agent
+from cea_ros.core.spaces import SpaceSpec
+from cea_ros.nodes.convert import resolve_algo, spec_overrides
+from msgs_py.spec import EnvSpec
+
+AgentFactory = Callable[[SpaceSpec, int], Agent]
+"""(space, seed) -> agent. The node calls it once, when the spec arrives."""
+
+STAND_IN_ALGOS = ("random",)
+"""Agents available without the learning core: the random stand-in (tests, foundation)."""
+
+
+@dataclass(frozen=True)
+class AgentNodeConfig:
+    """Parameters of the agent node (each is a ROS parameter of the same name)."""
+
+    ns: str = ""
+    """Namespace of the entity's topics (the bridge's namespace); required."""
+    algo: str = "auto"
+    """Which agent to build from the spec: ``auto`` (rdqn-cea for discrete actions, ddpg-cea for
+    box actions), an algo of cea_ros.core.factory.ALGOS, or ``random`` (the stand-in, for tests)."""
+    overrides: str = ""
+    """JSON object of config overrides for the algorithm (e.g. '{"lr": 0.0005, "cea": {...}}')."""
+    seed: int = 0
+    """Seed of the agent's RNGs."""
+    explore: bool = True
+    """Act with exploration (training); False for evaluation / deployment."""
+    learn: bool = True
+    """Record transitions and run the agent's updates."""
+    learn_from_fallback: bool = True
+    """Learn from steps where the bridge applied its fallback (the executed action is used)."""
+    learn_in_background: bool = False
+    """Run observe + update on the node's learner thread (its own "callback group") instead of
+    right after publishing the action. Either way the order is fixed: act(t), then learn from
+    transition t-1, then act(t+1). Off by default: on 2 cores the thread's GIL hand-offs made
+    acting slower (SUMO act latency p99 22.7 ms threaded vs 1.6 ms inline, Pendulum stack/direct
+    1.55 vs 0.96; scripts/bench_stack.py)."""
+    stats_period_s: float = 1.0
+    """Period of the stats topic (wall clock)."""
+    eval_every: int = 0
+    """After every N training steps the next episode is a greedy evaluation episode (no
+    exploration, no learning); the trainer, given the same N, logs it apart. 0 = never."""
+    torch_threads: int = 1
+    """torch intra-op threads of the agent's process (0 = torch's default, one per core). One is
+    faster for these small networks and leaves the other core to the simulator."""
+    wait_for_restore: bool = False
+    """Do not act until a checkpoint arrived on agent/restore (resume, deployment)."""
+
+    def __post_init__(self) -> None:
+        if not self.ns:
+            raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
+        if not self.stats_period_s > 0:
+            raise ValueError(f"stats_period_s must be > 0, got {self.stats_period_s}")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0 (0 = no evaluation), got {self.eval_every}")
+        if self.torch_threads < 0:
+            raise ValueError(f"torch_threads must be >= 0 (0 = torch's default), got {self.torch_threads}")
+        check_algo(self.algo)
+        try:
+            parsed = json.loads(self.overrides) if self.overrides else {}
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"overrides is not valid JSON ({exc}); give a JSON object") from None
+        if not isinstance(parsed, dict):
+            raise ValueError("overrides must be a JSON object, e.g. '{\"lr\": 0.0005}'")
+
+    def override_dict(self) -> dict[str, Any]:
+        """The parsed ``overrides``."""
+        return json.loads(self.overrides) if self.overrides else {}
+
+
+def check_algo(algo: str) -> None:
+    """ValueError listing the valid names unless ``algo`` is one."""
+    from cea_ros.core.factory import ALGOS
+
+    valid = ("auto",) + STAND_IN_ALGOS + tuple(ALGOS)
+    if algo not in valid:
+        raise ValueError(f"algo {algo!r} is not valid; choose one of: {', '.join(valid)}")
+
+
+def default_agent_factory(algo: str, spec: EnvSpec, overrides: dict[str, Any] | None = None) -> AgentFactory:
+    """Factory for ``algo`` on this spec: the random stand-in, or an algorithm of the learning core
+    (``auto`` resolved by action kind; the spec's own overrides, then ``overrides``, applied)."""
+    check_algo(algo)
+    if algo == "random":
+        from cea_ros.core.random_agent import RandomAgent
+
+        return lambda space, seed: RandomAgent(space, seed)
+    from cea_ros.core.factory import build_agent
+
+    name = resolve_algo(algo, spec)
+    opts = {**spec_overrides(name, spec), **(overrides or {})}
+    return lambda space, seed: build_agent(name, space, seed, opts)
