@@ -57,6 +57,18 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
         "(default 0 = yellow 2 + min green 5)",
     )
     g.add_argument(
+        "--max-green-s",
+        type=int,
+        default=d.max_green_s,
+        help="safety layer: longest green, yellow included; then the longest-waiting phase (default 0 = none)",
+    )
+    g.add_argument(
+        "--max-red-s",
+        type=int,
+        default=d.max_red_s,
+        help="safety layer: longest a phase may wait for its green (default 0 = none)",
+    )
+    g.add_argument(
         "--demand-scale",
         type=float,
         default=d.demand_scale,
@@ -86,6 +98,8 @@ def sumo_backend_options(args: argparse.Namespace, controller_obs: bool = False)
         "detection_m": args.detection_m,
         "action_mask": args.action_mask,
         "min_phase": args.min_phase_s,
+        "max_green_s": args.max_green_s,
+        "max_red_s": args.max_red_s,
         "demand_scale": args.demand_scale,
         "demand_per_episode": args.demand_per_episode,
     }

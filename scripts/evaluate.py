@@ -143,7 +143,8 @@ def summarise(name: str, rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: Sequence[int]) -> list[dict[str, Any]]:
     """Greedy evaluation of a run's newest step checkpoint and of the signal's own program on the
     same ``seeds``: their summaries (see :func:`summarise`), the checkpoint's first.
-    ``options``: the run's BackendOptions overrides (the program runs without ``min_phase``)."""
+    ``options``: the run's BackendOptions overrides (the program runs as timed: without
+    ``min_phase`` or the safety layer)."""
     import torch
 
     from cea_ros.core.controllers import build_controller
@@ -168,7 +169,7 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
         return lambda o: program.act(o, explore=False)
 
     # the program runs as the signal was timed: without the learner's minimum phase
-    as_timed = {k: v for k, v in options.items() if k != "min_phase"}
+    as_timed = {k: v for k, v in options.items() if k not in ("min_phase", "max_green_s", "max_red_s")}
     return [
         run(
             f"learned ({newest.name})",

@@ -206,6 +206,8 @@ class Stepper:
             "run_s": round(max(self._t_last - self._t_first, 0.0), 6),
         }
         d.update({f"dropped_{k}": v for k, v in self.drops.items()})
+        overrides: dict[str, int] = getattr(self.backend, "safety_overrides", {})
+        d.update({f"safety_{k}": v for k, v in overrides.items()})
         return d
 
     # ------------------------------------------------------------ episode flow

@@ -38,6 +38,11 @@ class BackendOptions:
     """sumo: declare which phases are feasible (``mask:<k>`` components, the spec's action_mask)."""
     min_phase: int = 0
     """sumo: minimum seconds a phase is shown, its yellow included (0 = yellow 2 + min green 5)."""
+    max_green_s: int = 0
+    """sumo, safety layer: longest green, yellow included (0 = none); then the phase that has waited
+    longest is served, whatever the agent asks."""
+    max_red_s: int = 0
+    """sumo, safety layer: longest a phase may wait for its green (0 = none): no approach starves."""
     demand_scale: float = 1.0
     """sumo, the project's intersection: multiplies its 4000 vehicles (congested demand: > 1)."""
     demand_per_episode: bool = False
@@ -71,6 +76,10 @@ class BackendOptions:
             raise ValueError(f"detection_m must be > 0 m, got {self.detection_m}")
         if self.min_phase < 0:
             raise ValueError(f"min_phase must be >= 0 s (0 = yellow + min green), got {self.min_phase}")
+        if self.max_green_s < 0 or self.max_red_s < 0:
+            raise ValueError(
+                f"max_green_s and max_red_s must be >= 0 s (0 = none), got {self.max_green_s}, {self.max_red_s}"
+            )
         if not self.demand_scale > 0:
             raise ValueError(f"demand_scale must be > 0, got {self.demand_scale}")
 
@@ -111,6 +120,8 @@ def _sumo(o: BackendOptions) -> SimBackend:
             detection_m=float(o.detection_m),
             action_mask=o.action_mask,
             min_phase=o.min_phase,
+            max_green_s=o.max_green_s,
+            max_red_s=o.max_red_s,
         )
     )
 
@@ -168,6 +179,18 @@ def check_backend(env: str, options: BackendOptions | None = None) -> None:
                 min_phase=o.min_phase,
             )
         )
+        if o.max_green_s or o.max_red_s:  # the rules a signal of two phases could keep (more: at start)
+            from sim_bridge.safety import SafetyConfig
+
+            cfg = scenario_config(min_phase=o.min_phase)
+            SafetyConfig(
+                min_green_s=cfg.sumo_rl_min_green,
+                max_green_s=o.max_green_s,
+                max_red_s=o.max_red_s,
+                yellow_s=cfg.yellow_time,
+                decision_s=cfg.delta_time,
+                n_phases=2,
+            )
 
 
 def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:

@@ -390,3 +390,40 @@ def test_bad_files_and_times(tmp_path: Path, scenario_dir: str) -> None:
         scenario_config(net=net, route=route, seconds=100, episode_steps=10)
     assert scenario_config(net=net, route=route, episode_steps=10).seconds == 50
     assert scenario_config(scenario_dir=scenario_dir).begin == 1000
+
+
+def test_safety_layer_ends_long_greens_and_serves_every_phase(scenario_dir: str) -> None:
+    # An agent that only ever asks for phase 0: the signal still ends its greens at 30 s and no
+    # phase waits more than 60 s; the executed phases are what the rewards report.
+    b = make_backend("sumo", _options(scenario_dir, max_green_s=30, max_red_s=60))
+    assert isinstance(b, SumoBackend)
+    try:
+        b.reset(3)
+        shown, done = [], False
+        while not done:
+            r = b.step(np.array([0.0]))
+            shown.append(int(r.executed_action[0]))
+            done = r.truncated
+        overrides = b.safety_overrides
+    finally:
+        b.close()
+    stretches: list[list[int]] = []
+    for p in shown:
+        if stretches and stretches[-1][0] == p:
+            stretches[-1][1] += 1
+        else:
+            stretches.append([p, 1])
+    assert set(shown) == set(range(b.spec.action_n))
+    assert max(k for _, k in stretches) * 5 <= 30
+    for q in range(b.spec.action_n):
+        wait = longest = 0
+        for p in shown:
+            wait = 0 if p == q else wait + 5
+            longest = max(longest, wait)
+        assert longest <= 60, (q, longest)
+    assert overrides["max_green"] + overrides["max_red"] > 0 and overrides["min_green"] > 0
+
+
+def test_safety_rules_that_cannot_be_kept_are_named(scenario_dir: str) -> None:
+    with pytest.raises(ValueError, match="max_red_s"):
+        make_backend("sumo", _options(scenario_dir, max_red_s=10))

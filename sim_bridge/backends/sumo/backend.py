@@ -18,6 +18,7 @@ from sim_bridge.backends.base import BackendError, StepResult
 from sim_bridge.backends.sumo.config import EPISODE_METRICS, METRIC_NAMES, VALUE_RANGES, SumoConfig, resolve_sumo_home
 from sim_bridge.backends.sumo.scenario import check_scenario_files
 from sim_bridge.backends.sumo.worker import Worker, Zygote
+from sim_bridge.safety import SafetyConfig, SignalSafety
 
 
 class SumoBackend:
@@ -53,6 +54,21 @@ class SumoBackend:
             raise
         self._info = info
         self._spec = self._build_spec(info)
+        self._safety: SignalSafety | None = None
+        if config.max_green_s or config.max_red_s:
+            try:
+                rules = SafetyConfig(
+                    min_green_s=float(config.sumo_rl_min_green),
+                    max_green_s=float(config.max_green_s),
+                    max_red_s=float(config.max_red_s),
+                    yellow_s=float(config.yellow_time),
+                    decision_s=float(config.delta_time),
+                    n_phases=int(self._spec.action_n),
+                )
+            except ValueError:
+                self.close()
+                raise
+            self._safety = SignalSafety(rules)
         if config.prestart:
             self._spare = self._spawn()
 
@@ -177,7 +193,10 @@ class SumoBackend:
         self._metrics_due = self._result_due = False
         self._time = float(reply["time"])
         self._program = int(reply["program"])
-        return np.asarray(reply["obs"], dtype=np.float64)
+        obs = np.asarray(reply["obs"], dtype=np.float64)
+        if self._safety is not None:
+            self._safety.reset(int(np.argmax(obs[: self._spec.action_n])))
+        return obs
 
     def _episode_route(self, seed: int) -> str:
         """With ``route_per_episode``: write this episode's demand (seeded ``seed``); else ''."""
@@ -219,6 +238,8 @@ class SumoBackend:
             raise BackendError("no episode is running (it ended or failed); call reset(seed)")
         if self._result_due:
             raise BackendError("step_result() was not called after the previous start_step()")
+        if self._safety is not None:
+            a = self._safety.decide(a)
         try:
             self._current.send(("step", a), f"at t={self._time:.0f} s")
         except BackendError:
@@ -238,15 +259,17 @@ class SumoBackend:
         truncated = bool(reply["truncated"])
         self._done = truncated
         obs = np.asarray(reply["obs"], dtype=np.float64)
-        n = self._spec.action_n
+        # The green shown now (the phase one-hot leads the observation): the asked-for phase, the
+        # old one when sumo-rl held it because min green had not passed, or the safety layer's.
+        shown = int(np.argmax(obs[: self._spec.action_n]))
+        if self._safety is not None:
+            self._safety.advance(shown)
         return StepResult(
             observation=obs,
             reward=float(reply["reward"]),
             terminated=False,
             truncated=truncated,
-            # The green shown now (the phase one-hot leads the observation): the asked-for phase,
-            # or the old one when sumo-rl held it because min green had not passed.
-            executed_action=np.array([float(np.argmax(obs[:n]))]),
+            executed_action=np.array([float(shown)]),
         )
 
     def finish_step(self) -> dict[str, float]:
@@ -308,6 +331,11 @@ class SumoBackend:
                 )
             )
         return results
+
+    @property
+    def safety_overrides(self) -> dict[str, int]:
+        """Decisions the safety layer changed, by rule (empty without it)."""
+        return dict(self._safety.overrides) if self._safety is not None else {}
 
     def fallback_action(self) -> np.ndarray:
         """The phase the signal's own program shows now (see the module docstring)."""

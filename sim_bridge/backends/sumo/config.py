@@ -88,6 +88,10 @@ class SumoConfig:
     min_phase: int = 0
     """Minimum seconds a phase is shown (its yellow included) before a change is accepted; 0 =
     ``yellow_time + min_green``. Must be >= ``yellow_time + min_green``."""
+    max_green_s: int = 0
+    """Safety layer: longest green, yellow included (0: none); then the longest-waiting phase is served."""
+    max_red_s: int = 0
+    """Safety layer: longest a phase may wait for its green (0: none)."""
     reward: str = "diff-waiting-time"
     """Reward: one of :data:`REWARDS`."""
     observation: str = "default"
