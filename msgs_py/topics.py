@@ -66,17 +66,24 @@ CLOCK_TOPIC = "/clock"
 
 
 def normalize_ns(ns: str) -> str:
-    """``"tl1"``, ``"/tl1"``, ``"/tl1/"`` -> ``"/tl1"``; rejects empty and malformed names."""
-    name = ns.strip().strip("/")
-    if not name or not all(
-        part and (part[0].isalpha() or part[0] == "_") and all(c.isalnum() or c == "_" for c in part)
-        for part in name.split("/")
-    ):
+    """``"tl1"``, ``"/tl1"``, ``"/tl1/"`` -> ``"/tl1"``; rejects empty and malformed names (rclpy's
+    own namespace validation, imported here only)."""
+    from rclpy.exceptions import InvalidNamespaceException
+    from rclpy.validate_namespace import validate_namespace
+
+    name = "/" + ns.strip().strip("/")
+    why = "it is empty" if name == "/" else ""
+    if not why:
+        try:
+            validate_namespace(name)
+        except InvalidNamespaceException as exc:
+            why = str(exc).splitlines()[0].removeprefix("Invalid namespace: ").rstrip(":")
+    if why:
         raise ValueError(
-            f"namespace {ns!r} is not a valid ROS name: use letters, digits and '_' "
+            f"namespace {ns!r} is not a valid ROS name ({why}): use letters, digits and '_' "
             "(each part starting with a letter or '_'), parts separated by '/'"
         )
-    return "/" + name
+    return name
 
 
 @dataclass(frozen=True)
