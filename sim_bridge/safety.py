@@ -3,13 +3,14 @@
 Each decision asks for a green phase for the next ``decision_s`` seconds. The unit holds the
 current green until it has shown ``min_green_s``, ends it after ``max_green_s`` (switching to the
 phase that has waited longest), and serves a phase that would otherwise stay red longer than
-``max_red_s``. A change always starts with the ``yellow_s`` intergreen, which counts towards the new
-phase's time (as SUMO and sumo-rl count it). Every override is counted by rule. Property tests in
-tests/unit/test_safety.py.
+``max_red_s`` while a vehicle waits for it. A change always starts with the ``yellow_s``
+intergreen, which counts towards the new phase's time (as SUMO and sumo-rl count it). Every
+override is counted by rule. Property tests in tests/unit/test_safety.py.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 
@@ -107,8 +108,11 @@ class SignalSafety:
         )
         return all(w + lock + j * self.cfg.shortest_phase_s <= self.cfg.max_red_s for j, w in enumerate(waits))
 
-    def advance(self, shown: int) -> None:
-        """One decision period passed with phase ``shown`` (a change to it began at its start)."""
+    def advance(self, shown: int, calls: Sequence[bool] | None = None) -> None:
+        """One decision period passed with phase ``shown`` (a change to it began at its start).
+        ``calls``: per phase, whether a vehicle waits for it now; a phase nobody waits for is not
+        kept waiting (its clock restarts), so the longest-red rule never serves an empty phase.
+        None: every phase counts as called."""
         d = self.cfg.decision_s
         if shown != self.phase:
             self.red_s[self.phase] = 0.0
@@ -116,4 +120,4 @@ class SignalSafety:
         self.shown_s += d
         for q in range(self.cfg.n_phases):
             if q != self.phase:
-                self.red_s[q] += d
+                self.red_s[q] = self.red_s[q] + d if calls is None or calls[q] else 0.0

@@ -394,15 +394,16 @@ def test_bad_files_and_times(tmp_path: Path, scenario_dir: str) -> None:
 
 def test_safety_layer_ends_long_greens_and_serves_every_phase(scenario_dir: str) -> None:
     # An agent that only ever asks for phase 0: the signal still ends its greens at 30 s and no
-    # phase waits more than 60 s; the executed phases are what the rewards report.
+    # phase with a halted vehicle waits more than 60 s; the executed phases are what the rewards report.
     b = make_backend("sumo", _options(scenario_dir, max_green_s=30, max_red_s=60))
     assert isinstance(b, SumoBackend)
     try:
         b.reset(3)
-        shown, done = [], False
+        shown, calls, done = [], [], False
         while not done:
             r = b.step(np.array([0.0]))
             shown.append(int(r.executed_action[0]))
+            calls.append(b.calls)
             done = r.truncated
         overrides = b.safety_overrides
     finally:
@@ -417,10 +418,11 @@ def test_safety_layer_ends_long_greens_and_serves_every_phase(scenario_dir: str)
     assert max(k for _, k in stretches) * 5 <= 30
     for q in range(b.spec.action_n):
         wait = longest = 0
-        for p in shown:
-            wait = 0 if p == q else wait + 5
+        for p, called in zip(shown, calls):
+            wait = wait + 5 if p != q and called[q] else 0
             longest = max(longest, wait)
         assert longest <= 60, (q, longest)
+    assert any(all(c) for c in calls) and not all(all(c) for c in calls)  # the calls came and went
     assert overrides["max_green"] + overrides["max_red"] > 0 and overrides["min_green"] > 0
 
 

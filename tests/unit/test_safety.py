@@ -10,12 +10,12 @@ from hypothesis import strategies as st
 from sim_bridge.safety import SafetyConfig, SignalSafety
 
 
-def run(cfg: SafetyConfig, requests: list[int]) -> list[int]:
+def run(cfg: SafetyConfig, requests: list[int], calls: list[list[bool]] | None = None) -> list[int]:
     unit = SignalSafety(cfg)
     shown = []
-    for r in requests:
+    for i, r in enumerate(requests):
         p = unit.decide(r % cfg.n_phases)
-        unit.advance(p)
+        unit.advance(p, calls[i] if calls else None)
         shown.append(p)
     return shown
 
@@ -56,9 +56,10 @@ configs = st.builds(
 
 
 @settings(max_examples=500, deadline=None)
-@given(configs, st.lists(st.integers(0, 3), min_size=1, max_size=200))
-def test_no_request_sequence_breaks_the_rules(cfg: SafetyConfig, requests: list[int]) -> None:
-    shown = run(cfg, requests)
+@given(configs, st.lists(st.tuples(st.integers(0, 4), st.lists(st.booleans(), min_size=5, max_size=5)), min_size=1))
+def test_no_request_sequence_breaks_the_rules(cfg: SafetyConfig, steps: list[tuple[int, list[bool]]]) -> None:
+    requests, calls = [r for r, _ in steps], [c[: cfg.n_phases] for _, c in steps]
+    shown = run(cfg, requests, calls)
     stretches = runs(shown)
     for i, (p, k) in enumerate(stretches):
         first = i == 0 and p == 0  # the phase the episode starts in: green from the start
@@ -67,12 +68,13 @@ def test_no_request_sequence_breaks_the_rules(cfg: SafetyConfig, requests: list[
         if i < len(stretches) - 1:  # a green that ended: at least min green
             assert green_s >= cfg.min_green_s, (i, stretches)
         assert shown_s <= cfg.max_green_s, (i, stretches)
-    for q in range(cfg.n_phases):  # the longest wait of each phase for its green
+    for q in range(cfg.n_phases):  # the longest wait of each phase for its green, while called
         wait = longest = 0.0
-        for p in shown:
-            wait = 0.0 if p == q else wait + cfg.decision_s
+        for p, called in zip(shown, calls):
+            wait = wait + cfg.decision_s if p != q and called[q] else 0.0
             longest = max(longest, wait)
         assert longest <= cfg.max_red_s, (q, shown)
+    assert run(cfg, requests) == run(cfg, requests, [[True] * cfg.n_phases] * len(requests))
 
 
 @given(st.lists(st.integers(0, 1), min_size=1, max_size=100))

@@ -55,6 +55,7 @@ class SumoBackend:
         self._info = info
         self._spec = self._build_spec(info)
         self._safety: SignalSafety | None = None
+        self.calls: list[bool] = []  # per green phase after the last step: a vehicle halts on a lane it serves
         if config.max_green_s or config.max_red_s:
             try:
                 rules = SafetyConfig(
@@ -262,8 +263,9 @@ class SumoBackend:
         # The green shown now (the phase one-hot leads the observation): the asked-for phase, the
         # old one when sumo-rl held it because min green had not passed, or the safety layer's.
         shown = int(np.argmax(obs[: self._spec.action_n]))
+        self.calls = list(reply.get("calls", []))
         if self._safety is not None:
-            self._safety.advance(shown)
+            self._safety.advance(shown, self.calls or None)
         return StepResult(
             observation=obs,
             reward=float(reply["reward"]),

@@ -124,6 +124,7 @@ class EpisodeSession:
             "program": self._program(),
             "time": self.env.sim_step,
             "describe": self.describe(),
+            "calls": self._calls(),
         }
 
     def _program(self) -> int:
@@ -147,6 +148,11 @@ class EpisodeSession:
         if cfg.controller_obs:
             parts.append(self._controller_features())
         return np.concatenate(parts) if len(parts) > 1 else obs
+
+    def _calls(self) -> list[bool]:
+        """Per green phase: a vehicle halts on a lane it serves (the safety layer's call)."""
+        lane = self.env.sumo.lane
+        return [any(lane.getLastStepHaltingNumber(l) > 0 for l in ins) for ins, _ in self.phase_lanes]
 
     def _feasible(self) -> np.ndarray:
         """1.0 for each phase that would be shown after the next decision if asked for."""
@@ -204,6 +210,7 @@ class EpisodeSession:
             "truncated": bool(truncated),
             "program": self._program(),
             "time": float(self.env.sim_step),
+            "calls": self._calls(),
         }
 
     def step_metrics(self) -> dict[str, Any]:
