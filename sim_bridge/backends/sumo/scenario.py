@@ -1,4 +1,4 @@
-"""Reading scenario files: XML checks, the signal's program, traffic lights, tripinfo trip delay."""
+"""Reading scenario files (sumolib): XML checks, the signal's program, traffic lights, tripinfo trip delay."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from sim_bridge.backends.sumo.config import SumoConfig
 
 
 def _xml_root_tag(path: str, what: str, flag: str, valid: str) -> str:
-    """Check that ``path`` is a readable, well-formed XML file (parsing all of it); return its root tag."""
+    """Check that ``path`` is a readable, well-formed XML file (parsing all of it); return its root tag.
+    (ElementTree here: sumolib's readers skip what they do not match, so they cannot vouch for a file.)"""
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{what} file {path!r} not found; pass {flag} an existing {valid}")
@@ -28,20 +29,22 @@ def _xml_root_tag(path: str, what: str, flag: str, valid: str) -> str:
 
 def read_program(net: str, ts_id: str) -> list[tuple[str, float]]:
     """The first static program of ``ts_id`` in ``net`` as ``(state, duration_s)`` phases."""
-    for _, elem in ET.iterparse(net, events=("end",)):
-        if elem.tag == "tlLogic" and elem.get("id") == ts_id:
-            return [(ph.get("state", ""), float(ph.get("duration", "0"))) for ph in elem.findall("phase")]
+    import sumolib
+
+    for tl in sumolib.xml.parse(net, "tlLogic"):
+        if tl.id == ts_id:
+            return [(str(ph.state or ""), float(ph.duration or 0)) for ph in (tl.phase or [])]
     return []
 
 
 def traffic_lights(net: str) -> list[str]:
     """Ids of the traffic lights defined in ``net`` (in file order, no duplicates)."""
+    import sumolib
+
     ids: list[str] = []
-    for _, elem in ET.iterparse(net, events=("end",)):
-        if elem.tag == "tlLogic" and elem.get("id") not in ids:
-            ids.append(str(elem.get("id")))
-        elif elem.tag in ("edge", "lane", "junction", "connection"):
-            elem.clear()
+    for tl in sumolib.xml.parse(net, "tlLogic"):
+        if tl.id not in ids:
+            ids.append(str(tl.id))
     return ids
 
 
@@ -72,12 +75,12 @@ def trip_delay(tripinfo: str | Path) -> tuple[float, int]:
     every vehicle that was due: arrived, still running (delay so far) and never inserted
     (departDelay = end - scheduled departure, timeLoss 0).
     """
+    import sumolib
+
     total, count = 0.0, 0
-    for _, elem in ET.iterparse(str(tripinfo), events=("end",)):
-        if elem.tag == "tripinfo":
-            depart_delay = float(elem.get("departDelay", "0"))
-            if depart_delay >= 0.0:  # a negative delay would be a vehicle not yet due: not counted
-                total += float(elem.get("timeLoss", "0")) + depart_delay
-                count += 1
-            elem.clear()
+    for trip in sumolib.xml.parse(str(tripinfo), "tripinfo"):
+        depart_delay = float(trip.departDelay or 0)
+        if depart_delay >= 0.0:  # a negative delay would be a vehicle not yet due: not counted
+            total += float(trip.timeLoss or 0) + depart_delay
+            count += 1
     return (total / count if count else 0.0), count
