@@ -25,7 +25,7 @@ import time
 
 from cea_ros.core.random_agent import RandomAgent
 from cea_ros.nodes.convert import space_from_spec
-from scripts.run_stack import StackConfig, run_in_process
+from scripts.stack import StackConfig, run_in_process
 from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend
 
 

@@ -21,7 +21,7 @@ import time
 from typing import Any
 
 from scripts.common import OneLineParser, parse_set
-from scripts.run_stack import StackConfig, run_in_process, run_processes
+from scripts.stack import StackConfig, run_in_process, run_processes
 from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend
 
 DEFAULT_SETS = ("warmup=500",)

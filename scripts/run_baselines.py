@@ -118,7 +118,7 @@ def run_bridge(
 ) -> list[dict[str, Any]]:
     """The controller as the agent of the ROS stack (bridge, agent, trainer in one process)."""
     from cea_ros.core.controllers import build_controller
-    from scripts.run_stack import StackConfig, run_in_process
+    from scripts.stack import StackConfig, run_in_process
 
     cfg = StackConfig(env=env, steps=0, episodes=episodes, seed=seed, run_dir=run_dir, backend=options)
     summary = run_in_process(

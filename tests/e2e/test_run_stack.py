@@ -228,7 +228,7 @@ def test_eval_every_runs_greedy_episodes_logged_apart(tmp_path: Path) -> None:
 
 
 def test_an_incomplete_record_is_named() -> None:
-    from scripts.run_stack import RECORD_TAIL, recording_problem
+    from scripts.stack import RECORD_TAIL, recording_problem
 
     assert recording_problem({"bridge": {"steps": 200}, "run_steps": 200}) == ""
     assert recording_problem({"bridge": {"steps": 200}, "run_steps": 200 - RECORD_TAIL}) == ""

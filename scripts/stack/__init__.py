@@ -1,0 +1,27 @@
+"""The stack behind ``scripts/run_stack.py``: its configuration, the one-process and the
+three-process runs, their progress, and how a finished run is judged.
+
+``config`` (StackConfig, what each node is started with), ``composed`` (one process, one
+executor), ``processes`` (a process per node, the stats monitor), ``progress``, ``outcome`` (the
+record check, the final greedy evaluation).
+"""
+
+from scripts.stack.composed import run_in_process
+from scripts.stack.config import DEFAULT_STEPS, StackConfig, check_checkpoint_file, start_episode
+from scripts.stack.outcome import RECORD_TAIL, final_evaluation, mark_summary, recording_problem
+from scripts.stack.processes import run_processes
+from scripts.stack.progress import Progress
+
+__all__ = [
+    "DEFAULT_STEPS",
+    "RECORD_TAIL",
+    "Progress",
+    "StackConfig",
+    "check_checkpoint_file",
+    "final_evaluation",
+    "mark_summary",
+    "recording_problem",
+    "run_in_process",
+    "run_processes",
+    "start_episode",
+]

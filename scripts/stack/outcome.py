@@ -1,0 +1,67 @@
+"""What a finished run is judged by: a complete record, and the final greedy evaluation."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from scripts.stack.config import StackConfig
+
+
+def mark_summary(run_dir: Path, extra: dict[str, Any]) -> None:
+    """Add ``extra`` to run_dir/summary.json (when there is one)."""
+    from cea_ros.recording import write_json_atomic
+
+    path = run_dir / "summary.json"
+    if path.exists():
+        write_json_atomic(path, {**json.loads(path.read_text()), **extra})
+
+
+RECORD_TAIL = 1
+"""Steps the trainer may miss at the end of a run (the last reward of a bridge that was stopped)."""
+
+
+def recording_problem(summary: dict[str, Any]) -> str:
+    """Why a finished run's record is incomplete: the trainer recorded none of the steps the bridge
+    ran, or more than :data:`RECORD_TAIL` fewer. Empty when it is complete or no bridge ran."""
+    bridge = summary.get("bridge") or summary.get("node_stats", {}).get("bridge", {})
+    try:
+        ran = int(float(bridge.get("steps", "")))
+    except ValueError:
+        return ""  # no bridge in this run (live mode) or it never reported
+    recorded = int(summary.get("run_steps", summary.get("steps", 0)))
+    if ran and recorded == 0:
+        return (
+            f"the trainer recorded none of the {ran} steps the bridge ran: it did not take the bridge's "
+            "spec or rewards (its log says why; is another publisher on the spec topic?)"
+        )
+    if ran - recorded > RECORD_TAIL:
+        return f"the trainer recorded {recorded} of the {ran} steps the bridge ran: {ran - recorded} are missing"
+    return ""
+
+
+def final_evaluation(cfg: StackConfig, n: int) -> int:
+    """Print (and write to RUN_DIR/final_eval.json) the learned controller beside the program."""
+    from scripts.evaluate import EVAL_SEEDS, evaluate_run_beside_program
+
+    if cfg.env != "sumo":
+        print("run_stack: --final-eval evaluates SUMO controllers only; skipped", file=sys.stderr)
+        return 0
+    seeds = [EVAL_SEEDS[0] + i for i in range(n)]
+    print(f"run_stack: greedy evaluation on demand seeds {seeds[0]}..{seeds[-1]} (never trained on):", flush=True)
+    try:
+        rows = evaluate_run_beside_program(Path(cfg.run_dir), cfg.backend, seeds)
+    except (ValueError, RuntimeError) as exc:
+        print(f"run_stack: error: final evaluation failed: {exc}", file=sys.stderr)
+        return 1
+    for r in rows:
+        print(
+            f"  {r['controller']:<32} trip delay {r['trip_delay']:7.1f} s   wait {r['mean_waiting_time']:6.1f} s   "
+            f"arrived {r['arrived_total']:.0f}/{r['departed_total']:.0f}"
+        )
+    (Path(cfg.run_dir) / "final_eval.json").write_text(
+        json.dumps({"seeds": seeds, "controllers": rows}, indent=2) + "\n"
+    )
+    return 0

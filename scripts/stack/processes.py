@@ -1,0 +1,158 @@
+"""The stack as three OS processes talking over DDS, and the stats monitor that draws their progress."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from scripts.stack.config import StackConfig, agent_params, bridge_params, start_episode, trainer_params
+from scripts.stack.progress import Progress
+
+
+def ros_params(d: dict[str, Any]) -> list[str]:
+    out: list[str] = []
+    for k, v in d.items():
+        val = str(v).lower() if isinstance(v, bool) else (json.dumps(v) if isinstance(v, str) else str(v))
+        out += ["-p", f"{k}:={val}"]
+    return out
+
+
+def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[str] = ()) -> dict[str, Any]:
+    """Run each node in its own OS process (DDS between them); returns the summary."""
+    run_dir = cfg.resolved_run_dir()
+    py = [sys.executable, "-m"]
+    common = ["-p", f"use_sim_time:={'true' if cfg.sim_time else 'false'}"]
+    cmds = {
+        "trainer": py
+        + ["cea_ros.nodes.trainer_node", "--ros-args", *common, *ros_params(trainer_params(cfg, run_dir)), *ros_args],
+        "agent": py + ["cea_ros.nodes.agent_node", "--ros-args", *common, *ros_params(agent_params(cfg)), *ros_args],
+        "bridge": py
+        + [
+            "sim_bridge.node",
+            "--ros-args",
+            *ros_params({**bridge_params(cfg, start_episode(cfg, run_dir)), **cfg.backend}),
+            *ros_args,
+        ],
+    }
+    root = str(Path(__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    interrupted = ""
+
+    def forward(signum: int, _frame: Any) -> None:
+        # Stop the bridge first: it says "stopped", the trainer takes the final checkpoint from
+        # the still running agent and exits; the agent is stopped last (below).
+        nonlocal interrupted
+        interrupted = signal.Signals(signum).name
+        bridge = procs.get("bridge")
+        if bridge is not None and bridge.poll() is None:
+            bridge.send_signal(signal.SIGINT)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    bar = Progress(cfg.steps, progress)
+    try:
+        for name in ("trainer", "agent", "bridge"):
+            procs[name] = subprocess.Popen(cmds[name], env=env, start_new_session=True)
+        monitor = Monitor(cfg.namespace)
+        reported: set[str] = set()
+        while procs["bridge"].poll() is None:
+            monitor.poll(0.2)
+            bar.update(monitor.steps, monitor.episodes, monitor.last_return)
+            for name in ("agent", "trainer"):
+                if procs[name].poll() is not None and name not in reported and not interrupted:
+                    # The bridge carries on (fallback actions without an agent); say so once.
+                    reported.add(name)
+                    print(
+                        f"run_stack: the {name} process exited with code {procs[name].returncode}; the bridge goes on",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+        bar.update(monitor.steps, monitor.episodes, monitor.last_return)
+        monitor.close()
+        try:  # the trainer exits by itself once the final checkpoint is written
+            procs["trainer"].wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            pass
+    finally:
+        bar.close()
+        for name in ("bridge", "trainer", "agent"):
+            p = procs.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    pass
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for s, h in old.items():
+            signal.signal(s, h)
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {"run_dir": str(run_dir)}
+    summary["interrupted"] = interrupted
+    summary["exit_codes"] = {n: p.returncode for n, p in procs.items()}
+    summary["config"] = {**dataclasses.asdict(cfg), "run_dir": str(run_dir)}
+    if summary_path.exists():
+        from cea_ros.recording import write_json_atomic
+
+        write_json_atomic(summary_path, summary)
+    return summary
+
+
+class Monitor:
+    """Follows the bridge's stats topic from run_stack's own process to draw the progress bar.
+
+    It does not read the reward topic, so that it never counts as one of the readers the bridge
+    waits for before it starts.
+    """
+
+    def __init__(self, ns: str) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        from msgs_py.topics import STATS_QOS, Topics
+
+        self._ctx = Context()
+        rclpy.init(context=self._ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self._node = rclpy.create_node("run_stack_monitor", context=self._ctx)
+        self._node.create_subscription(DiagnosticArray, Topics.of(ns).stats, self._on_stats, STATS_QOS)
+        self._ex = SingleThreadedExecutor(context=self._ctx)
+        self._ex.add_node(self._node)
+        self.steps = 0
+        self.episodes = 0
+        self.last_return: float | None = None
+
+    def _on_stats(self, msg: Any) -> None:
+        from msgs_py.codecs import decode_stats
+
+        bridge = decode_stats(msg).get("bridge")
+        if bridge:
+            self.steps = int(bridge["steps"])
+            self.episodes = int(bridge["episodes"])
+            self.last_return = float(bridge["last_return"]) if bridge.get("last_return") else None
+
+    def poll(self, seconds: float) -> None:
+        """Spin for about ``seconds``."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self._ex.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        """Leave the graph."""
+        self._ex.shutdown()
+        self._node.destroy_node()
+        self._ctx.try_shutdown()
