@@ -17,32 +17,39 @@ from scripts.stack.config import StackConfig, agent_params, bridge_params, start
 from scripts.stack.progress import Progress
 
 
-def ros_params(d: dict[str, Any]) -> list[str]:
-    out: list[str] = []
-    for k, v in d.items():
-        val = str(v).lower() if isinstance(v, bool) else (json.dumps(v) if isinstance(v, str) else str(v))
-        out += ["-p", f"{k}:={val}"]
-    return out
+def write_params_file(path: Path, nodes: dict[str, dict[str, Any]]) -> Path:
+    """A ROS 2 parameters file (``--ros-args --params-file``) with each node's parameters; it stays
+    in the run folder, so a node can be restarted by hand with the same configuration."""
+    import yaml
+
+    doc = {name: {"ros__parameters": dict(params)} for name, params in nodes.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
 
 
 def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[str] = ()) -> dict[str, Any]:
     """Run each node in its own OS process (DDS between them); returns the summary."""
     run_dir = cfg.resolved_run_dir()
-    py = [sys.executable, "-m"]
-    common = ["-p", f"use_sim_time:={'true' if cfg.sim_time else 'false'}"]
-    cmds = {
-        "trainer": py
-        + ["cea_ros.nodes.trainer_node", "--ros-args", *common, *ros_params(trainer_params(cfg, run_dir)), *ros_args],
-        "agent": py + ["cea_ros.nodes.agent_node", "--ros-args", *common, *ros_params(agent_params(cfg)), *ros_args],
-        "bridge": py
-        + [
-            "sim_bridge.node",
-            "--ros-args",
-            *ros_params({**bridge_params(cfg, start_episode(cfg, run_dir)), **cfg.backend}),
-            *ros_args,
-        ],
+    sim_time = {"use_sim_time": cfg.sim_time}
+    params = write_params_file(
+        run_dir / "params.yaml",
+        {
+            "trainer": {**sim_time, **trainer_params(cfg, run_dir)},
+            "agent": {**sim_time, **agent_params(cfg)},
+            "bridge": {**bridge_params(cfg, start_episode(cfg, run_dir)), **cfg.backend},
+        },
+    )
+    modules = {
+        "trainer": "cea_ros.nodes.trainer_node",
+        "agent": "cea_ros.nodes.agent_node",
+        "bridge": "sim_bridge.node",
     }
-    root = str(Path(__file__).resolve().parent.parent)
+    cmds = {
+        name: [sys.executable, "-m", module, "--ros-args", "--params-file", str(params), *ros_args]
+        for name, module in modules.items()
+    }
+    root = str(Path(__file__).resolve().parents[2])  # the repository (scripts/stack/processes.py)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)}
     procs: dict[str, subprocess.Popen[bytes]] = {}
     interrupted = ""
