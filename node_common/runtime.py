@@ -59,13 +59,15 @@ def run_node_main(
     on_exit: Callable[[N, SpinUntil], None] | None = None,
     linger_s: float = 1.0,
     executor: str = "events",
+    failure: Callable[[N], str] | None = None,
 ) -> int:
     """Run one node until SIGINT / SIGTERM or until ``finished(node)``; returns the exit code.
 
     Signals only set a flag (rclpy's own handlers would shut the context down under a running
     callback), so ``on_exit(node, spin_until)`` still runs with a live context: the trainer asks
     for a final checkpoint there, the bridge says it stopped. After ``finished``, the node spins
-    ``linger_s`` more so its last reliable messages get out.
+    ``linger_s`` more so its last reliable messages get out. ``failure(node)``: a reason to stop
+    and exit 1 (printed), empty while there is none.
     """
     argv = sys.argv if args is None else args
     stop: list[int] = []
@@ -92,7 +94,7 @@ def run_node_main(
             return 2
         ex.add_node(node)
         freeze_startup_objects()
-        while rclpy.ok() and not stop and not (finished and finished(node)):
+        while rclpy.ok() and not stop and not (finished and finished(node)) and not (failure and failure(node)):
             ex.spin_once(timeout_sec=0.1)
         if finished and not stop:
             spin_until(lambda: False, linger_s)
@@ -107,4 +109,8 @@ def run_node_main(
         rclpy.try_shutdown()
         for sig, handler in old.items():
             signal.signal(sig, handler)
+    reason = failure(node) if failure is not None and node is not None else ""
+    if reason:
+        print(f"{prog}: {reason}", file=sys.stderr)
+        return 1
     return 0

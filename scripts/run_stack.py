@@ -23,6 +23,7 @@ from scripts.stack import (
     final_evaluation,
     mark_summary,
     recording_problem,
+    role_conflicts,
     run_in_process,
     run_processes,
     start_episode,
@@ -91,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="agent and trainer use_sim_time (follow /clock; costs two callbacks per step)",
     )
+    p.add_argument(
+        "--exclusive-roles",
+        action="store_true",
+        help="stop and exit 1 when a second publisher appears on a role topic (another stack on the "
+        "namespace); default: warn, name it, go on",
+    )
     add_sumo_args(p)
     return p
 
@@ -140,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
             live_checkpoint=args.checkpoint,
             sim_time=args.sim_time,
             eval_every=args.eval_every,
+            exclusive_roles=args.exclusive_roles,
             backend={
                 **({"episode_steps": args.episode_steps} if args.episode_steps else {}),
                 **(sumo_backend_options(args) if args.env == "sumo" else {}),
@@ -172,6 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         f"run_stack: {summary.get('steps', 0)} steps, {summary.get('episodes', 0)} episodes, "
         f"mean return {mean_s}{state}; run directory: {cfg.run_dir}"
     )
+    conflicts = role_conflicts(summary)
+    if conflicts:
+        level = "error" if cfg.exclusive_roles else "warning"
+        print(f"run_stack: {level}: another publisher on this run's topics: {conflicts}", file=sys.stderr)
+        if cfg.exclusive_roles:
+            return 1
     if summary.get("interrupted"):
         return 130 if summary["interrupted"] == "SIGINT" else 143
     bad = {n: c for n, c in summary.get("exit_codes", {}).items() if c not in (0, None)}

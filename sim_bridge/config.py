@@ -43,6 +43,9 @@ class BridgeConfig:
     """Clip out-of-bounds box actions (counted) instead of rejecting them."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
+    exclusive_roles: bool = False
+    """Stop, and exit 1, when a second publisher appears on a topic this node takes a role's messages
+    from (deployments); False: log it once, naming both, and show it on the stats."""
     overlap_metrics: bool = True
     """Lockstep with a simulator that steps in two parts (SUMO): publish the observation as soon
     as it is there and the reward once the simulator has computed its metrics (meanwhile the agent

@@ -20,6 +20,7 @@ from msgs_py.codecs import Observation, Reward
 from msgs_py.errors import ContractError
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 from node_common.params import declare_config
+from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
 from sim_bridge.backends import BackendOptions, SimBackend, make_backend
 from sim_bridge.config import MODES, BridgeConfig
@@ -60,6 +61,7 @@ class BridgeNode(Node):
             f"readers of {self.topics.reward})"
         )
         self.stepper = Stepper(self.backend, self.cfg, self, self._agent_present, absent=absent)
+        self.roles = RoleWatch(self, [self.topics.action], fatal=self.cfg.exclusive_roles)
         self._spec_pub.publish(codecs.encode_spec(self.spec))
         self._publish_clock()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -75,6 +77,11 @@ class BridgeNode(Node):
     def finished(self) -> bool:
         """The run reached its limits (or the simulator could not be reset)."""
         return self.stepper.finished
+
+    @property
+    def role_failure(self) -> str:
+        """With ``exclusive_roles``: the second publisher that stopped the bridge ("" if none)."""
+        return self.roles.conflict if self.roles.fatal else ""
 
     def _agent_present(self) -> bool:
         return (
@@ -150,10 +157,13 @@ class BridgeNode(Node):
 
     def stats(self) -> dict[str, float | int | str]:
         """Current counters (the content of the stats topic)."""
-        return self.stepper.stats()
+        return {**self.stepper.stats(), **self.roles.stats()}
 
     def publish_stats(self) -> None:
-        """Publish the stats topic now."""
+        """Publish the stats topic now (after a look at who else publishes actions)."""
+        if self.roles.check() and self.roles.fatal and not self.stepper.halted:
+            self.stepper.halt()
+            self.stepper.stopped = True
         self._stats_pub.publish(codecs.encode_stats("bridge", self.stats(), self.get_clock().now().to_msg()))
 
     def halt(self) -> None:
@@ -187,7 +197,14 @@ def main(args: list[str] | None = None) -> int:
             node.publish_stats()
             spin_until(lambda: False, 0.5)
 
-    return run_node_main("cea-bridge", BridgeNode, args, finished=lambda n: n.finished, on_exit=on_exit)
+    return run_node_main(
+        "cea-bridge",
+        BridgeNode,
+        args,
+        finished=lambda n: n.finished,
+        on_exit=on_exit,
+        failure=lambda n: n.role_failure,
+    )
 
 
 if __name__ == "__main__":

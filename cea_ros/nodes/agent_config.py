@@ -52,6 +52,9 @@ class AgentNodeConfig:
     torch_threads: int = 1
     """torch intra-op threads of the agent's process (0 = torch's default, one per core). One is
     faster for these small networks and leaves the other core to the simulator."""
+    exclusive_roles: bool = False
+    """Stop, and exit 1, when a second publisher appears on a topic this node takes a role's messages
+    from (deployments); False: log it once, naming both, and show it on the stats."""
     wait_for_restore: bool = False
     """Do not act until a checkpoint arrived on agent/restore (resume, deployment)."""
 

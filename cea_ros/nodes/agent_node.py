@@ -33,6 +33,7 @@ from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 from node_common.params import declare_config
+from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
 
 __all__ = ["AgentFactory", "AgentNode", "AgentNodeConfig", "check_algo", "default_agent_factory", "main"]
@@ -66,6 +67,9 @@ class AgentNode(Node):
         self._act_pub: Publisher | None = None  # created once the agent is built: a lockstep bridge
         # starts when it sees an action publisher, so it never waits on an agent still building
         self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
+        self.roles = RoleWatch(
+            self, [self.topics.spec, self.topics.observation, self.topics.reward], fatal=self.cfg.exclusive_roles
+        )
         self.create_timer(self.cfg.stats_period_s, self.publish_stats, clock=self._steady)
         self._state_pub = self.create_publisher(UInt8MultiArray, self.topics.agent_state, STATE_QOS)
         self.create_service(Trigger, self.topics.agent_save, self._on_save)
@@ -185,6 +189,8 @@ class AgentNode(Node):
 
     def _on_observation(self, msg: Float64MultiArray) -> None:
         t0 = time.perf_counter()
+        if self.role_failure:
+            return  # exclusive_roles: another publisher is on a topic the agent reads; it stopped
         if self.spec is None or self.agent is None:
             self.drops_no_spec += 1
             self.get_logger().warning(
@@ -325,6 +331,7 @@ class AgentNode(Node):
             "dropped_no_spec": self.drops_no_spec,
             "dropped_waiting_restore": self.drops_waiting_restore,
             "restored": int(self.restored),
+            **self.roles.stats(),
             "spec_mismatch": self.spec_mismatch,
             "act_latency_ms_p50": round(self.latency_ms(0.5), 4),
             "act_latency_ms_p99": round(self.latency_ms(0.99), 4),
@@ -333,8 +340,14 @@ class AgentNode(Node):
         d.update({f"loss_{k}": v for k, v in self.last_losses.items()})
         return d
 
+    @property
+    def role_failure(self) -> str:
+        """With ``exclusive_roles``: the second publisher that stopped the agent ("" if none)."""
+        return self.roles.conflict if self.roles.fatal else ""
+
     def publish_stats(self) -> None:
-        """Publish the stats topic now."""
+        """Publish the stats topic now (after a look at who else publishes what the agent reads)."""
+        self.roles.check()
         msg = codecs.encode_stats(
             "agent", self.stats(), self.get_clock().now().to_msg(), level=0 if self.spec is not None else 1
         )
@@ -343,7 +356,7 @@ class AgentNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run an agent node alone: ``cea-agent --ros-args -p ns:=fake``."""
-    return run_node_main("cea-agent", AgentNode, args)
+    return run_node_main("cea-agent", AgentNode, args, failure=lambda n: n.role_failure)
 
 
 if __name__ == "__main__":

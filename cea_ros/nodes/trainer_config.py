@@ -35,6 +35,9 @@ class TrainerConfig:
     """Serve this checkpoint file on agent/restore (deployment: an inference-only agent)."""
     checkpoint_timeout_s: float = 10.0
     """Give up on a checkpoint the agent has not delivered after this long (it may be dead)."""
+    exclusive_roles: bool = False
+    """Stop, and exit 1, when a second publisher appears on a topic this node takes a role's messages
+    from (deployments); False: log it once, naming both, and show it on the stats."""
     resume: bool = False
     """Continue the run in run_dir: serve its newest valid checkpoint on agent/restore, keep the
     counters, and append to metrics.csv (rows after that checkpoint are dropped: that work is lost)."""

@@ -39,6 +39,7 @@ from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 from node_common.params import declare_config
+from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
 
 
@@ -87,6 +88,7 @@ class TrainerNode(Node):
             self.cfg.checkpoint_every, self.cfg.checkpoint_timeout_s, FINAL_WAIT_S, steps
         )
         self._early: list[Float64MultiArray] = []  # rewards that came before the spec
+        self.roles = RoleWatch(self, [self.topics.spec, self.topics.reward], fatal=self.cfg.exclusive_roles)
 
     # The recorder's counters, as the scripts and tests read them.
     steps = property(lambda self: self.recorder.steps, doc="Recorded steps, the resumed ones included.")
@@ -197,7 +199,13 @@ class TrainerNode(Node):
         fut.add_done_callback(self._on_save_answer)
         return True
 
+    @property
+    def role_failure(self) -> str:
+        """With ``exclusive_roles``: the second publisher that stopped the recording ("" if none)."""
+        return self.roles.conflict if self.roles.fatal else ""
+
     def _check_checkpoint_timeout(self) -> None:
+        self.roles.check()
         self._maybe_final()
         if self.schedule.timed_out():
             self.checkpoint_errors += 1
@@ -250,6 +258,8 @@ class TrainerNode(Node):
             self._settled()
 
     def _on_reward(self, msg: Float64MultiArray) -> None:
+        if self.role_failure:
+            return  # exclusive_roles: another publisher on the spec or reward topic; recording stopped
         if self.spec is None or self.csv is None:
             if len(self._early) < EARLY_LIMIT:
                 self._early.append(msg)  # decoded once the (latched) spec arrives
@@ -282,6 +292,7 @@ class TrainerNode(Node):
             "checkpoint_errors": self.checkpoint_errors,
             "resumed_from": self.resumed_from,
             "trainer_drops": {**{k: v for k, v in self.drops.items()}, "no_spec": self.drops_no_spec},
+            **self.roles.stats(),
             "node_stats": self.node_stats,
         }
 
@@ -311,7 +322,9 @@ def main(args: list[str] | None = None) -> int:
             spin_until(lambda: node.done, 30.0)
         node.finalize()
 
-    return run_node_main("cea-trainer", TrainerNode, args, finished=lambda n: n.done, on_exit=on_exit)
+    return run_node_main(
+        "cea-trainer", TrainerNode, args, finished=lambda n: n.done, on_exit=on_exit, failure=lambda n: n.role_failure
+    )
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ record check, the final greedy evaluation).
 
 from scripts.stack.composed import run_in_process
 from scripts.stack.config import DEFAULT_STEPS, StackConfig, check_checkpoint_file, start_episode
-from scripts.stack.outcome import RECORD_TAIL, final_evaluation, mark_summary, recording_problem
+from scripts.stack.outcome import RECORD_TAIL, final_evaluation, mark_summary, recording_problem, role_conflicts
 from scripts.stack.processes import run_processes
 from scripts.stack.progress import Progress
 
@@ -21,6 +21,7 @@ __all__ = [
     "final_evaluation",
     "mark_summary",
     "recording_problem",
+    "role_conflicts",
     "run_in_process",
     "run_processes",
     "start_episode",

@@ -82,7 +82,14 @@ def run_in_process(
             sys.setswitchinterval(SWITCH_INTERVAL_S)
             bridge_thread.start()
         try:
-            while not bridge.finished and not stop and (bridge_thread.is_alive() or not threaded):
+            while (
+                not bridge.finished
+                and not bridge.role_failure
+                and not agent.role_failure
+                and not trainer.role_failure
+                and not stop
+                and (bridge_thread.is_alive() or not threaded)
+            ):
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(
                     bridge.stepper.total_steps,

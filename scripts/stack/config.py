@@ -59,6 +59,8 @@ class StackConfig:
     than ``single``, measured) or ``single`` (SingleThreadedExecutor)."""
     backend: dict[str, Any] = field(default_factory=dict)
     """BackendOptions overrides (episode_steps, ...)."""
+    exclusive_roles: bool = False
+    """Every node stops, and the run exits 1, when a second publisher appears on a topic of its role."""
 
     def __post_init__(self) -> None:
         if self.env not in ENV_NAMES:
@@ -101,6 +103,7 @@ def bridge_params(cfg: StackConfig, start_episode: int = 0) -> dict[str, Any]:
         "max_episodes": cfg.episodes,
         "min_reward_readers": 2,
         "start_episode": start_episode,
+        "exclusive_roles": cfg.exclusive_roles,
     }
 
 
@@ -111,6 +114,7 @@ def trainer_params(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
             "run_dir": str(run_dir),
             "checkpoint_file": cfg.live_checkpoint,
             "final_checkpoint": False,
+            "exclusive_roles": cfg.exclusive_roles,
         }
     return {
         "ns": cfg.namespace,
@@ -119,6 +123,7 @@ def trainer_params(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
         "checkpoint_every": cfg.checkpoint_every,
         "eval_every": cfg.eval_every,
         "keep_last": cfg.keep_last,
+        "exclusive_roles": cfg.exclusive_roles,
     }
 
 
@@ -133,6 +138,7 @@ def agent_params(cfg: StackConfig) -> dict[str, Any]:
         "explore": not live,
         "learn": not live,
         "eval_every": 0 if live else cfg.eval_every,
+        "exclusive_roles": cfg.exclusive_roles,
     }
 
 

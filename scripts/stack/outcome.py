@@ -19,6 +19,17 @@ def mark_summary(run_dir: Path, extra: dict[str, Any]) -> None:
         write_json_atomic(path, {**json.loads(path.read_text()), **extra})
 
 
+def role_conflicts(summary: dict[str, Any]) -> str:
+    """The second publishers any node saw on its role topics, in words ("" when none did)."""
+    stats = summary.get("node_stats", {})
+    seen = [
+        str(s.get("role_conflict", ""))
+        for s in (summary.get("bridge") or stats.get("bridge", {}), summary.get("agent") or stats.get("agent", {}))
+    ]
+    seen.append(str(summary.get("role_conflict", "")))
+    return "; ".join(dict.fromkeys(c for c in seen if c))
+
+
 RECORD_TAIL = 1
 """Steps the trainer may miss at the end of a run (the last reward of a bridge that was stopped)."""
 

@@ -237,3 +237,34 @@ def test_an_incomplete_record_is_named() -> None:
         {"node_stats": {"bridge": {"steps": "200"}}, "run_steps": 150}
     )
     assert recording_problem({"run_steps": 0}) == ""  # no bridge (live mode)
+
+
+def test_a_second_bridge_on_the_namespace_stops_an_exclusive_run(tmp_path: Path) -> None:
+    # An operator launches a second bridge on the run's namespace: with --exclusive-roles the run
+    # stops at once and exits 1 naming the two publishers; without, it says so and goes on.
+    other = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge.node", "--ros-args", "-p", "env:=fake", "-p", "wait_for_agent_s:=600.0"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        time.sleep(2.0)
+        base = SCRIPT + ["--env", "fake", "--no-progress", "--final-eval", "0"]
+        out = subprocess.run(
+            base + ["--steps", "200000", "--exclusive-roles", "--run-dir", str(tmp_path / "x")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        # (the two bridges' observations clash at the agent: steps fall back after 2 s, so keep it short)
+        warned = subprocess.run(
+            base + ["--steps", "8", "--run-dir", str(tmp_path / "w")], capture_output=True, text=True, timeout=120
+        )
+    finally:
+        other.terminate()
+        other.wait(timeout=15)
+    assert out.returncode == 1, out.stderr[-2000:]
+    assert "another publisher on this run's topics" in out.stderr and "publishers on /fake/spec" in out.stderr
+    summary = json.loads((tmp_path / "x" / "summary.json").read_text())
+    assert summary["steps"] < 200000
+    assert warned.returncode == 0 and "run_stack: warning: another publisher" in warned.stderr

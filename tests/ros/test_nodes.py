@@ -484,3 +484,34 @@ def test_every_node_parameter_is_described_by_its_field_docstring(ros_context) -
         assert bridge.describe_parameter("resend_after_s").description == docs["resend_after_s"]
     finally:
         bridge.destroy_node()
+
+
+def test_a_second_publisher_on_a_role_topic_is_named(ros_context, tmp_path) -> None:
+    # A stranger publishes on the bridge's action topic and the agent's observation topic: each node
+    # names it on its stats; with exclusive_roles the bridge stops and says why.
+    bridge = BridgeNode(FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 40}, context=ros_context)
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
+    probe = Probe(ros_context)  # it has publishers on the action and observation topics
+    ex = make_executor(ros_context, bridge, agent, probe.node)
+    try:
+        assert spin_until(ex, lambda: bridge.finished, 20)
+        assert spin_until(ex, lambda: "2 publishers" in str(agent.stats()["role_conflict"]), 5)
+        bridge.publish_stats()
+    finally:
+        teardown(ex, bridge, agent, probe.node)
+    assert f"2 publishers on {T.action}" in str(bridge.stats()["role_conflict"])  # the agent and the probe
+    assert "/probe" in str(bridge.stats()["role_conflict"]) and "/agent" in str(bridge.stats()["role_conflict"])
+    assert f"on {T.observation}" in str(agent.stats()["role_conflict"]) and int(agent.stats()["role_conflicts"]) >= 1
+    assert bridge.stepper.total_steps == 40  # warned, not stopped
+
+    bridge = BridgeNode(FakeBackend(), {"ns": NS, "exclusive_roles": True}, context=ros_context)
+    probe = Probe(ros_context)
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
+    ex = make_executor(ros_context, bridge, agent, probe.node)
+    try:
+        assert spin_until(ex, lambda: bool(bridge.role_failure), 10)
+        steps = bridge.stepper.total_steps
+        spin_for(ex, 0.5)
+    finally:
+        teardown(ex, bridge, agent, probe.node)
+    assert bridge.stepper.halted and bridge.stepper.total_steps == steps and bridge.stats()["state"] == "stopped"
