@@ -1,6 +1,9 @@
-"""Run-directory files: metrics.csv and summary.json. File IO lives here, outside the core.
+"""Run-directory files: metrics.csv / eval.csv, summary.json, the checkpoint store (atomic writes,
+keep-last, best, resume) and TensorBoard scalars. File IO lives here, outside the core.
 
-Used by the trainer node and by the scripts (the direct loop writes the same metrics.csv).
+Used by the trainer node and by the scripts (the direct loop writes the same metrics.csv). The
+atomic writes and the checkpoint format stay hand-written: a few lines each, and no library gives
+write-then-rename with fsync or a digest-checked, pickle-free torch payload.
 """
 
 from __future__ import annotations
