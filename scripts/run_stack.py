@@ -17,7 +17,6 @@ from pathlib import Path
 from node_common.runtime import EXECUTORS
 from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
 from scripts.stack import (
-    DEFAULT_STEPS,
     StackConfig,
     check_checkpoint_file,
     final_evaluation,
@@ -33,16 +32,17 @@ from sim_bridge.backends import ENV_NAMES, BackendOptions, check_backend
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of run_stack."""
+    d = StackConfig()  # the one set of defaults
     p = OneLineParser(prog="run_stack.py", description=__doc__.splitlines()[0] if __doc__ else None)
-    p.add_argument("--env", default="fake", choices=ENV_NAMES, help="simulator (default: fake)")
-    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help=f"decisions to run (default {DEFAULT_STEPS})")
-    p.add_argument("--episodes", type=int, default=0, help="stop after N episodes (0 = no limit)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--run-dir", default="", help="output folder (default runs/<env>-<time>)")
-    p.add_argument("--ns", default="", help="entity namespace (default: the env's own)")
+    p.add_argument("--env", default=d.env, choices=ENV_NAMES, help=f"simulator (default: {d.env})")
+    p.add_argument("--steps", type=int, default=d.steps, help=f"decisions to run (default {d.steps})")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="stop after N episodes (0 = no limit)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--run-dir", default=d.run_dir, help="output folder (default runs/<env>-<time>)")
+    p.add_argument("--ns", default=d.ns, help="entity namespace (default: the env's own)")
     p.add_argument(
         "--algo",
-        default="auto",
+        default=d.algo,
         help="auto (default: rdqn-cea for discrete, ddpg-cea for box actions), rdqn, rdqn-per, "
         "rdqn-cea, rdqn-cea-per, ddpg, ddpg-per, ddpg-cea, ddpg-cea-per, or random (stand-in)",
     )
@@ -53,20 +53,22 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="algorithm config override, repeatable (cea.KEY for the augmenter)",
     )
-    p.add_argument("--mode", default="lockstep", choices=("lockstep", "live"))
+    p.add_argument("--mode", default=d.mode, choices=("lockstep", "live"))
     p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
-    p.add_argument("--checkpoint-every", type=int, default=0, help="checkpoint every N steps (0: final only)")
+    p.add_argument(
+        "--checkpoint-every", type=int, default=d.checkpoint_every, help="checkpoint every N steps (0: final only)"
+    )
     p.add_argument(
         "--keep-last",
         type=int,
-        default=StackConfig.keep_last,
+        default=d.keep_last,
         help=f"step checkpoints kept (default {StackConfig.keep_last})",
     )
     p.add_argument(
         "--eval-every",
         type=int,
-        default=0,
+        default=d.eval_every,
         help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)",
     )
     p.add_argument(
@@ -85,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
     p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="ROS topic remap (repeatable)")
     p.add_argument("--processes", action="store_true", help="each node in its own OS process")
-    p.add_argument("--executor", default="events", choices=EXECUTORS, help="rclpy executor (default: events)")
+    p.add_argument("--executor", default=d.executor, choices=EXECUTORS, help=f"rclpy executor (default: {d.executor})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--sim-time",
