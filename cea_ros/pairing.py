@@ -1,4 +1,4 @@
-"""The agent's pairing of messages into transitions, without ROS.
+"""The agent's pairing of messages into transitions, and which observations it acts on, without ROS.
 
 Observation s_t, reward r_t (which carries the executed action) and observation s_{t+1} of one
 (episode, step) arrive on two topics in any order; a transition is complete when all three are
@@ -8,9 +8,12 @@ applied the fallback to is skipped unless asked otherwise. Tested in tests/unit/
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from cea_ros.core.agent import Transition
+from cea_ros.core.schedule import EvalSchedule
 from msgs_py.codecs import Observation, Reward, StepId
 
 PAIRING_WINDOW = 64
@@ -72,3 +75,35 @@ class TransitionAssembler:
         for d in (self._obs, self._rewards):
             for k in [k for k in d if old(k)]:
                 del d[k]
+
+
+class ObservationGate:
+    """Which observations the agent acts on: the newest only (older ones are stale, a repeat of the
+    newest a duplicate), a re-sent copy of the one it answered is answered again, and the
+    evaluation episodes (greedy, not learned from) are marked by the same schedule the trainer runs."""
+
+    def __init__(self, eval_every: int = 0) -> None:
+        self.latest: StepId | None = None  # newest observation seen
+        self.answered: StepId | None = None  # the observation the last action answered
+        self._eval = EvalSchedule(eval_every)
+        self._eval_episodes: deque[int] = deque(maxlen=8)  # recent evaluation episodes
+
+    def classify(self, obs: Observation) -> tuple[str, bool]:
+        """``(kind, evaluating)``: kind ``act`` (the newest: act on it unless final, learn from it),
+        ``resend`` (answer again), ``stale`` or ``duplicate`` (drop); ``evaluating``: it belongs to
+        an evaluation episode."""
+        if self.answered is not None and obs.id == self.answered:
+            return "resend", False
+        if self.latest is not None and obs.id <= self.latest:
+            return ("stale" if obs.id < self.latest else "duplicate"), False
+        self.latest = obs.id
+        evaluating = False
+        if not obs.final:
+            evaluating = self._eval.is_eval(obs.episode)
+            if evaluating and (not self._eval_episodes or self._eval_episodes[-1] != obs.episode):
+                self._eval_episodes.append(obs.episode)
+        return "act", evaluating or obs.episode in self._eval_episodes
+
+    def is_eval_episode(self, episode: int) -> bool:
+        """``episode`` is one of the recent evaluation episodes."""
+        return episode in self._eval_episodes

@@ -23,12 +23,11 @@ from std_srvs.srv import Trigger
 
 from cea_ros.core.agent import Agent, Transition
 from cea_ros.core.checkpoint import CheckpointError, Envelope
-from cea_ros.core.schedule import EvalSchedule
 from cea_ros.nodes.agent_config import AgentFactory, AgentNodeConfig, check_algo, default_agent_factory
 from cea_ros.nodes.convert import resolve_algo, space_from_spec
-from cea_ros.pairing import TransitionAssembler
+from cea_ros.pairing import ObservationGate, TransitionAssembler
 from msgs_py import codecs
-from msgs_py.codecs import Action, StepId
+from msgs_py.codecs import Action
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
@@ -86,13 +85,11 @@ class AgentNode(Node):
         self.drops_waiting_restore = 0
         self.spec_mismatch = 0
         self.last_losses: dict[str, float] = {}
-        self._latest: StepId | None = None  # newest observation seen
-        self._answer: tuple[StepId, Float64MultiArray] | None = None
+        self.gate = ObservationGate(self.cfg.eval_every)
+        self._answer: Float64MultiArray | None = None  # the last action sent (for a re-sent observation)
         self.pairing = TransitionAssembler(self.cfg.learn_from_fallback)
         self._latency_ms: deque[float] = deque(maxlen=1000)
         self._created_at = time.monotonic()
-        self._eval = EvalSchedule(self.cfg.eval_every)
-        self._eval_episodes: deque[int] = deque(maxlen=8)  # recent evaluation episodes
         self.eval_actions = 0
         self._learner = ThreadPoolExecutor(1, thread_name_prefix="learner") if self.cfg.learn_in_background else None
         self._learning: Future[None] | None = None
@@ -210,24 +207,16 @@ class AgentNode(Node):
         except ContractError as exc:
             self._drop(exc.kind, f"observation: {exc.reason}")
             return
-        if self._answer is not None and obs.id == self._answer[0]:
+        newest = self.gate.latest
+        kind, evaluating = self.gate.classify(obs)
+        if kind == "resend":
             self.answers_resent += 1  # the bridge re-sent: our action may have been lost
-            assert self._act_pub is not None
-            self._act_pub.publish(self._answer[1])
+            assert self._act_pub is not None and self._answer is not None
+            self._act_pub.publish(self._answer)
             return
-        if self._latest is not None and obs.id <= self._latest:
-            self._drop(
-                "stale" if obs.id < self._latest else "duplicate",
-                f"observation {obs.id} is not newer than {self._latest}",
-            )
+        if kind != "act":
+            self._drop(kind, f"observation {obs.id} is not newer than {newest}")
             return
-        self._latest = obs.id
-        evaluating = False
-        if not obs.final:
-            evaluating = self._eval.is_eval(obs.episode)
-            if evaluating and (not self._eval_episodes or self._eval_episodes[-1] != obs.episode):
-                self._eval_episodes.append(obs.episode)
-        evaluating = evaluating or obs.episode in self._eval_episodes
         learn = self.cfg.learn and not evaluating
         if not obs.final:
             self.wait_for_learning()
@@ -236,7 +225,7 @@ class AgentNode(Node):
             out = codecs.encode_action(Action(obs.episode, obs.step, np.asarray(values, dtype=np.float64)))
             assert self._act_pub is not None  # made with the agent
             self._act_pub.publish(out)
-            self._answer = (obs.id, out)
+            self._answer, self.gate.answered = out, obs.id
             self.actions_sent += 1
             self._latency_ms.append((time.perf_counter() - t0) * 1e3)
         if learn:
@@ -252,9 +241,9 @@ class AgentNode(Node):
         except ContractError as exc:
             self._drop(exc.kind, f"reward: {exc.reason}")
             return
-        if not self.cfg.learn or rew.episode in self._eval_episodes:
+        if not self.cfg.learn or self.gate.is_eval_episode(rew.episode):
             return
-        dropped, tr = self.pairing.reward(rew, self._latest)
+        dropped, tr = self.pairing.reward(rew, self.gate.latest)
         if dropped:
             self._drop(dropped, f"reward {rew.id} already handled")
             return

@@ -72,3 +72,23 @@ def test_old_steps_are_forgotten_beyond_the_window() -> None:
     p.reward(rew(1, 0), None)
     assert len(p.observation(obs(1, 1))) == 1
     assert all(k.episode == 1 for k in p._obs) and all(k.episode == 1 for k in p._rewards)
+
+
+def test_the_gate_acts_on_the_newest_answers_a_resend_and_marks_evaluation() -> None:
+    from cea_ros.pairing import ObservationGate
+
+    g = ObservationGate()
+    assert g.classify(obs(0, 0)) == ("act", False)
+    g.answered = StepId(0, 0)
+    assert g.classify(obs(0, 0)) == ("resend", False)  # the bridge re-sent: answer again
+    assert g.classify(obs(0, 1)) == ("act", False)
+    assert g.classify(obs(0, 1)) == ("duplicate", False)  # not answered yet, seen: drop
+    assert g.classify(obs(0, 0)) == ("resend", False)
+    g.answered = StepId(0, 1)
+    assert g.classify(obs(0, 0)) == ("stale", False)
+    g = ObservationGate(eval_every=3)  # after 3 training steps the next episode evaluates
+    kinds = [g.classify(obs(0, t)) for t in range(3)] + [g.classify(obs(0, 3, final=True))]
+    assert all(k == ("act", False) for k in kinds)
+    assert g.classify(obs(1, 0)) == ("act", True) and g.classify(obs(1, 1, final=True)) == ("act", True)
+    assert g.is_eval_episode(1) and not g.is_eval_episode(0)
+    assert g.classify(obs(2, 0)) == ("act", False)
