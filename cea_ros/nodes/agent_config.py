@@ -8,8 +8,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from cea_ros.core.agent import Agent
+from cea_ros.core.checkpoint import CheckpointError, Envelope
 from cea_ros.core.spaces import SpaceSpec
-from cea_ros.nodes.convert import resolve_algo, spec_overrides
+from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
 from msgs_py.spec import EnvSpec
 
 AgentFactory = Callable[[SpaceSpec, int], Agent]
@@ -102,3 +103,16 @@ def default_agent_factory(algo: str, spec: EnvSpec, overrides: dict[str, Any] | 
     name = resolve_algo(algo, spec)
     opts = {**spec_overrides(name, spec), **(overrides or {})}
     return lambda space, seed: build_agent(name, space, seed, opts)
+
+
+def check_restorable(envelope: Envelope, spec: EnvSpec, algo: str) -> None:
+    """CheckpointError naming both sides unless the checkpoint is of ``algo`` on this spec's spaces."""
+    theirs = EnvSpec.from_json(envelope.spec_json)
+    if space_from_spec(theirs) != space_from_spec(spec):
+        raise CheckpointError(
+            f"the checkpoint is for {theirs.env} (obs {theirs.obs_size}, action {theirs.action_kind} "
+            f"{theirs.action_n or theirs.action_size}) but the bridge speaks {spec.env} "
+            f"(obs {spec.obs_size}, action {spec.action_kind} {spec.action_n or spec.action_size})"
+        )
+    if envelope.algo != algo:
+        raise CheckpointError(f"the checkpoint is of algo {envelope.algo!r}, this agent runs {algo!r}")

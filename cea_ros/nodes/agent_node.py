@@ -23,7 +23,13 @@ from std_srvs.srv import Trigger
 
 from cea_ros.core.agent import Agent, Transition
 from cea_ros.core.checkpoint import CheckpointError, Envelope
-from cea_ros.nodes.agent_config import AgentFactory, AgentNodeConfig, check_algo, default_agent_factory
+from cea_ros.nodes.agent_config import (
+    AgentFactory,
+    AgentNodeConfig,
+    check_algo,
+    check_restorable,
+    default_agent_factory,
+)
 from cea_ros.nodes.convert import resolve_algo, space_from_spec
 from cea_ros.pairing import ObservationGate, TransitionAssembler
 from msgs_py import codecs
@@ -163,16 +169,7 @@ class AgentNode(Node):
         assert self.agent is not None and self.spec is not None
         try:
             env = Envelope.unpack(data)
-            theirs = EnvSpec.from_json(env.spec_json)
-            if space_from_spec(theirs) != space_from_spec(self.spec):
-                raise CheckpointError(
-                    f"the checkpoint is for {theirs.env} (obs {theirs.obs_size}, action {theirs.action_kind} "
-                    f"{theirs.action_n or theirs.action_size}) but the bridge speaks {self.spec.env} "
-                    f"(obs {self.spec.obs_size}, action {self.spec.action_kind} "
-                    f"{self.spec.action_n or self.spec.action_size})"
-                )
-            if env.algo != self.algo_name:
-                raise CheckpointError(f"the checkpoint is of algo {env.algo!r}, this agent runs {self.algo_name!r}")
+            check_restorable(env, self.spec, self.algo_name)
             self.wait_for_learning()
             self.agent.load_state_dict(env.agent)
         except (CheckpointError, ContractError, KeyError, ValueError) as exc:
