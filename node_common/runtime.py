@@ -60,6 +60,7 @@ def run_node_main(
     linger_s: float = 1.0,
     executor: str = "events",
     failure: Callable[[N], str] | None = None,
+    verdict: Callable[[N], str] | None = None,
 ) -> int:
     """Run one node until SIGINT / SIGTERM or until ``finished(node)``; returns the exit code.
 
@@ -67,7 +68,8 @@ def run_node_main(
     callback), so ``on_exit(node, spin_until)`` still runs with a live context: the trainer asks
     for a final checkpoint there, the bridge says it stopped. After ``finished``, the node spins
     ``linger_s`` more so its last reliable messages get out. ``failure(node)``: a reason to stop
-    and exit 1 (printed), empty while there is none.
+    and exit 1 (printed), empty while there is none; ``verdict(node)``: asked once at the end, a
+    reason to exit 1 (a run that recorded nothing).
     """
     argv = sys.argv if args is None else args
     stop: list[int] = []
@@ -110,6 +112,8 @@ def run_node_main(
         for sig, handler in old.items():
             signal.signal(sig, handler)
     reason = failure(node) if failure is not None and node is not None else ""
+    if not reason and verdict is not None and node is not None:
+        reason = verdict(node)
     if reason:
         print(f"{prog}: {reason}", file=sys.stderr)
         return 1

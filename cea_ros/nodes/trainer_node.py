@@ -280,6 +280,21 @@ class TrainerNode(Node):
             self.request_checkpoint()
         self._maybe_final()
 
+    def record_problem(self) -> str:
+        """Why this run's record is incomplete: no step recorded, or fewer than the bridge reported
+        (beyond its last one); empty when complete."""
+        try:
+            reported = int(float(self.node_stats.get("bridge", {}).get("steps", "0")))
+        except ValueError:
+            reported = 0
+        if self.run_steps == 0:
+            return (
+                f"recorded no step: no reward came on {self.topics.reward} (is a bridge running on {self.topics.ns}?)"
+            )
+        if reported - self.run_steps > 1:
+            return f"recorded {self.run_steps} of the {reported} steps the bridge reported"
+        return ""
+
     def summary(self) -> dict[str, Any]:
         """Totals of the run so far."""
         return {
@@ -323,7 +338,13 @@ def main(args: list[str] | None = None) -> int:
         node.finalize()
 
     return run_node_main(
-        "cea-trainer", TrainerNode, args, finished=lambda n: n.done, on_exit=on_exit, failure=lambda n: n.role_failure
+        "cea-trainer",
+        TrainerNode,
+        args,
+        finished=lambda n: n.done,
+        on_exit=on_exit,
+        failure=lambda n: n.role_failure,
+        verdict=lambda n: n.record_problem(),
     )
 
 

@@ -268,3 +268,31 @@ def test_a_second_bridge_on_the_namespace_stops_an_exclusive_run(tmp_path: Path)
     summary = json.loads((tmp_path / "x" / "summary.json").read_text())
     assert summary["steps"] < 200000
     assert warned.returncode == 0 and "run_stack: warning: another publisher" in warned.stderr
+
+
+def test_a_trainer_that_recorded_nothing_exits_1(tmp_path: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cea_ros.nodes.trainer_node", "--ros-args", "-p", "ns:=nobody_here"]
+        + ["-p", f"run_dir:={tmp_path / 'r'}", "-p", "final_checkpoint:=false"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    watcher = rclpy.create_node("watcher", context=ctx)
+    try:  # SIGTERM once the trainer is up (before, Python's default handler would just kill it)
+        deadline = time.monotonic() + 60
+        while "trainer" not in watcher.get_node_names() and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        watcher.destroy_node()
+        rclpy.shutdown(context=ctx)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1, err[-1000:]
+    assert "recorded no step: no reward came on /nobody_here/reward" in err
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["steps"] == 0
