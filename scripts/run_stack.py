@@ -175,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:
         print(f"run_stack.py: error: {exc}", file=sys.stderr)
         return 1
+    except ValueError as exc:  # an option the simulator refuses once it has started (e.g. its phase count)
+        print(f"run_stack.py: error: {exc}", file=sys.stderr)
+        return 2
     mean = summary.get("mean_return")
     mean_s = "-" if mean is None else f"{mean:.3f}"
     state = f" (interrupted by {summary['interrupted']})" if summary.get("interrupted") else ""

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from sim_bridge.backends.base import BackendError, SimBackend, StepResult
 from sim_bridge.backends.sumo_features import OBSERVATIONS, REWARDS
+
+if TYPE_CHECKING:
+    from sim_bridge.backends.sumo import SumoConfig
 
 
 @dataclass(frozen=True)
@@ -99,31 +103,36 @@ def _gym(name: str) -> Callable[[BackendOptions], SimBackend]:
     return make
 
 
-def _sumo(o: BackendOptions) -> SimBackend:
-    from sim_bridge.backends.sumo import SumoBackend, scenario_config
+def _sumo_config(o: BackendOptions) -> SumoConfig:
+    """The SumoConfig these options describe (ValueError naming a bad one)."""
+    from sim_bridge.backends.sumo import scenario_config
 
-    return SumoBackend(
-        scenario_config(
-            net=o.net,
-            route=o.route,
-            begin=o.begin,
-            seconds=o.seconds,
-            episode_steps=o.episode_steps,
-            scenario_dir=o.scenario_dir,
-            scenario_seed=o.scenario_seed,
-            demand_scale=o.demand_scale,
-            demand_per_episode=o.demand_per_episode,
-            reward=o.reward,
-            use_libsumo=o.use_libsumo,
-            controller_obs=o.controller_obs,
-            observation=o.observation,
-            detection_m=float(o.detection_m),
-            action_mask=o.action_mask,
-            min_phase=o.min_phase,
-            max_green_s=o.max_green_s,
-            max_red_s=o.max_red_s,
-        )
+    return scenario_config(
+        net=o.net,
+        route=o.route,
+        begin=o.begin,
+        seconds=o.seconds,
+        episode_steps=o.episode_steps,
+        scenario_dir=o.scenario_dir,
+        scenario_seed=o.scenario_seed,
+        demand_scale=o.demand_scale,
+        demand_per_episode=o.demand_per_episode,
+        reward=o.reward,
+        use_libsumo=o.use_libsumo,
+        controller_obs=o.controller_obs,
+        observation=o.observation,
+        detection_m=float(o.detection_m),
+        action_mask=o.action_mask,
+        min_phase=o.min_phase,
+        max_green_s=o.max_green_s,
+        max_red_s=o.max_red_s,
     )
+
+
+def _sumo(o: BackendOptions) -> SimBackend:
+    from sim_bridge.backends.sumo import SumoBackend
+
+    return SumoBackend(_sumo_config(o))
 
 
 def _highway(o: BackendOptions) -> SimBackend:
@@ -164,33 +173,11 @@ def check_backend(env: str, options: BackendOptions | None = None) -> None:
         raise ValueError(f"unknown env {env!r}; valid: {', '.join(ENV_NAMES)}")
     o = options or BackendOptions()
     if env == "sumo":
-        from sim_bridge.backends.sumo import check_scenario_files, scenario_config
+        from sim_bridge.backends.sumo import check_scenario_files
 
-        check_scenario_files(
-            scenario_config(
-                net=o.net,
-                route=o.route,
-                begin=o.begin,
-                seconds=o.seconds,
-                scenario_dir=o.scenario_dir,
-                scenario_seed=o.scenario_seed,
-                demand_scale=o.demand_scale,
-                demand_per_episode=o.demand_per_episode,
-                min_phase=o.min_phase,
-            )
-        )
-        if o.max_green_s or o.max_red_s:  # the rules a signal of two phases could keep (more: at start)
-            from sim_bridge.safety import SafetyConfig
-
-            cfg = scenario_config(min_phase=o.min_phase)
-            SafetyConfig(
-                min_green_s=cfg.sumo_rl_min_green,
-                max_green_s=o.max_green_s,
-                max_red_s=o.max_red_s,
-                yellow_s=cfg.yellow_time,
-                decision_s=cfg.delta_time,
-                n_phases=2,
-            )
+        cfg = _sumo_config(o)
+        check_scenario_files(cfg)
+        cfg.safety_rules(n_phases=2)  # the rules a signal of two phases could keep (more: when it starts)
 
 
 def make_backend(env: str, options: BackendOptions | None = None) -> SimBackend:

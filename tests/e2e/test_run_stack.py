@@ -51,6 +51,10 @@ def test_unknown_env_and_bad_flags_exit_2_with_one_line(tmp_path: Path) -> None:
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     r = run(["--env", "fake", "--algo", "nosuch", "--run-dir", str(tmp_path)])
     assert r.returncode == 2 and "random" in r.stderr
+    # A safety rule the intersection's four phases cannot keep: refused once SUMO says how many
+    r = run(["--env", "sumo", "--max-red-s", "30", "--steps", "5", "--run-dir", str(tmp_path / "s"), "--no-progress"])
+    err = [line for line in r.stderr.splitlines() if "[INFO]" not in line]
+    assert r.returncode == 2 and len(err) == 1 and "max_red_s (30.0) cannot be kept with 4 phases" in err[0], r.stderr
 
 
 def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[str, str]]:

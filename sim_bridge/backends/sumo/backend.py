@@ -18,7 +18,7 @@ from sim_bridge.backends.base import BackendError, StepResult
 from sim_bridge.backends.sumo.config import EPISODE_METRICS, METRIC_NAMES, VALUE_RANGES, SumoConfig, resolve_sumo_home
 from sim_bridge.backends.sumo.scenario import check_scenario_files
 from sim_bridge.backends.sumo.worker import Worker, Zygote
-from sim_bridge.safety import SafetyConfig, SignalSafety
+from sim_bridge.safety import SignalSafety
 
 
 class SumoBackend:
@@ -54,22 +54,13 @@ class SumoBackend:
             raise
         self._info = info
         self._spec = self._build_spec(info)
-        self._safety: SignalSafety | None = None
         self.calls: list[bool] = []  # per green phase after the last step: a vehicle halts on a lane it serves
-        if config.max_green_s or config.max_red_s:
-            try:
-                rules = SafetyConfig(
-                    min_green_s=float(config.sumo_rl_min_green),
-                    max_green_s=float(config.max_green_s),
-                    max_red_s=float(config.max_red_s),
-                    yellow_s=float(config.yellow_time),
-                    decision_s=float(config.delta_time),
-                    n_phases=int(self._spec.action_n),
-                )
-            except ValueError:
-                self.close()
-                raise
-            self._safety = SignalSafety(rules)
+        try:
+            rules = config.safety_rules(int(self._spec.action_n))
+        except ValueError:
+            self.close()
+            raise
+        self._safety = SignalSafety(rules) if rules is not None else None
         if config.prestart:
             self._spare = self._spawn()
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from sim_bridge.backends import sumo_features as features
+from sim_bridge.safety import SafetyConfig
 
 SUMO_RL_REWARDS = features.SUMO_RL_REWARDS
 REWARDS = features.REWARDS
@@ -164,6 +165,20 @@ class SumoConfig:
     def episode_steps(self) -> int:
         """Decisions per episode."""
         return self.seconds // self.delta_time
+
+    def safety_rules(self, n_phases: int) -> SafetyConfig | None:
+        """The safety layer's rules for a signal of ``n_phases`` green phases (None without
+        max_green_s and max_red_s); ValueError when they cannot be kept."""
+        if not (self.max_green_s or self.max_red_s):
+            return None
+        return SafetyConfig(
+            min_green_s=float(self.sumo_rl_min_green),
+            max_green_s=float(self.max_green_s),
+            max_red_s=float(self.max_red_s),
+            yellow_s=float(self.yellow_time),
+            decision_s=float(self.delta_time),
+            n_phases=n_phases,
+        )
 
     @property
     def sumo_rl_min_green(self) -> int:
