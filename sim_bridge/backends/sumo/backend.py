@@ -54,7 +54,9 @@ class SumoBackend:
             raise
         self._info = info
         self._spec = self._build_spec(info)
-        self.calls: list[bool] = []  # per green phase after the last step: a vehicle halts on a lane it serves
+        self.calls: list[
+            bool
+        ] = []  # per green phase after the last step: a vehicle halts on a lane it serves (with max_red_s)
         try:
             rules = config.safety_rules(int(self._spec.action_n))
         except ValueError:

@@ -124,7 +124,7 @@ class EpisodeSession:
             "program": self._program(),
             "time": self.env.sim_step,
             "describe": self.describe(),
-            "calls": self._calls(),
+            "calls": self._calls() if self.cfg.max_red_s else [],
         }
 
     def _program(self) -> int:
@@ -210,7 +210,7 @@ class EpisodeSession:
             "truncated": bool(truncated),
             "program": self._program(),
             "time": float(self.env.sim_step),
-            "calls": self._calls(),
+            "calls": self._calls() if self.cfg.max_red_s else [],
         }
 
     def step_metrics(self) -> dict[str, Any]:
