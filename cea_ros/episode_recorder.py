@@ -162,3 +162,17 @@ class EpisodeRecorder:
             "last_episode": self.last_row,
             "eval_episodes": self.eval_rows,
         }
+
+
+RECORD_TAIL = 1
+"""Steps a trainer may miss at the end of a run (the last reward of a bridge that was stopped)."""
+
+
+def record_gap(recorded: int, ran: int) -> str:
+    """Why a record of ``recorded`` of the ``ran`` steps a bridge reported is incomplete: none
+    recorded, or more than :data:`RECORD_TAIL` missing. Empty when complete."""
+    if ran and recorded == 0:
+        return f"recorded none of the {ran} steps the bridge ran"
+    if ran - recorded > RECORD_TAIL:
+        return f"recorded {recorded} of the {ran} steps the bridge ran: {ran - recorded} are missing"
+    return ""

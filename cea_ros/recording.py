@@ -309,3 +309,17 @@ def read_scalars(path: Path) -> list[tuple[int, str, float]]:
         for value in event.summary.value:
             out.append((int(event.step), value.tag, float(value.simple_value)))
     return out
+
+
+def read_checkpoint_file(path: Path) -> bytes:
+    """The bytes of an intact checkpoint file; ValueError (one line) naming the file and the cause."""
+    from cea_ros.core.checkpoint import CheckpointError, Envelope
+
+    try:
+        data = Path(path).read_bytes()
+        Envelope.unpack(data)
+    except OSError as exc:
+        raise ValueError(f"checkpoint file {str(path)!r} cannot be read: {exc.strerror}") from None
+    except CheckpointError as exc:
+        raise ValueError(f"checkpoint file {str(path)!r}: {exc}") from None
+    return data

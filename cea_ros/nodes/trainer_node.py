@@ -23,7 +23,7 @@ from std_srvs.srv import Trigger
 from cea_ros.checkpoint_schedule import CheckpointScheduler
 from cea_ros.core.checkpoint import CheckpointError, Envelope
 from cea_ros.core.schedule import EvalSchedule
-from cea_ros.episode_recorder import EpisodeRecorder
+from cea_ros.episode_recorder import EpisodeRecorder, record_gap
 from cea_ros.nodes.trainer_config import EARLY_LIMIT, FINAL_WAIT_S, TrainerConfig
 from cea_ros.recording import (
     CheckpointStore,
@@ -31,6 +31,7 @@ from cea_ros.recording import (
     ScalarWriter,
     keep_rows_before,
     package_versions,
+    read_checkpoint_file,
     resume_point,
     write_json_atomic,
 )
@@ -160,14 +161,7 @@ class TrainerNode(Node):
         return steps, episodes
 
     def _serve_file(self, path: Path) -> None:
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise ValueError(f"checkpoint file {str(path)!r} cannot be read: {exc.strerror}") from None
-        try:
-            Envelope.unpack(data)
-        except CheckpointError as exc:
-            raise ValueError(f"checkpoint file {str(path)!r}: {exc}") from None
+        data = read_checkpoint_file(path)
         self._publish_restore(data)
         self.resumed_from = str(path)
         self.get_logger().info(f"serving {path} ({len(data)} bytes) on {self.topics.agent_restore}")
@@ -283,17 +277,15 @@ class TrainerNode(Node):
     def record_problem(self) -> str:
         """Why this run's record is incomplete: no step recorded, or fewer than the bridge reported
         (beyond its last one); empty when complete."""
-        try:
-            reported = int(float(self.node_stats.get("bridge", {}).get("steps", "0")))
-        except ValueError:
-            reported = 0
         if self.run_steps == 0:
             return (
                 f"recorded no step: no reward came on {self.topics.reward} (is a bridge running on {self.topics.ns}?)"
             )
-        if reported - self.run_steps > 1:
-            return f"recorded {self.run_steps} of the {reported} steps the bridge reported"
-        return ""
+        try:
+            reported = int(float(self.node_stats.get("bridge", {}).get("steps", "0")))
+        except ValueError:
+            reported = 0
+        return record_gap(self.run_steps, reported)
 
     def summary(self) -> dict[str, Any]:
         """Totals of the run so far."""

@@ -6,9 +6,10 @@ executor), ``processes`` (a process per node, the stats monitor), ``progress``, 
 record check, the final greedy evaluation).
 """
 
+from cea_ros.episode_recorder import RECORD_TAIL
 from scripts.stack.composed import run_in_process
 from scripts.stack.config import DEFAULT_STEPS, StackConfig, check_checkpoint_file, start_episode
-from scripts.stack.outcome import RECORD_TAIL, final_evaluation, mark_summary, recording_problem, role_conflicts
+from scripts.stack.outcome import final_evaluation, mark_summary, recording_problem, role_conflicts
 from scripts.stack.processes import run_processes
 from scripts.stack.progress import Progress
 

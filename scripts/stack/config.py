@@ -159,11 +159,6 @@ def start_episode(cfg: StackConfig, run_dir: Path) -> int:
 
 def check_checkpoint_file(path: Path) -> None:
     """ValueError (one line) unless ``path`` is a readable, intact checkpoint."""
-    from cea_ros.core.checkpoint import CheckpointError, Envelope
+    from cea_ros.recording import read_checkpoint_file
 
-    try:
-        Envelope.unpack(path.read_bytes())
-    except OSError as exc:
-        raise ValueError(f"checkpoint file {str(path)!r} cannot be read: {exc.strerror}") from None
-    except CheckpointError as exc:
-        raise ValueError(f"checkpoint file {str(path)!r}: {exc}") from None
+    read_checkpoint_file(path)

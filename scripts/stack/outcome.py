@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from cea_ros.episode_recorder import record_gap
 from scripts.stack.config import StackConfig
 
 
@@ -30,27 +31,22 @@ def role_conflicts(summary: dict[str, Any]) -> str:
     return "; ".join(dict.fromkeys(c for c in seen if c))
 
 
-RECORD_TAIL = 1
-"""Steps the trainer may miss at the end of a run (the last reward of a bridge that was stopped)."""
-
-
 def recording_problem(summary: dict[str, Any]) -> str:
     """Why a finished run's record is incomplete: the trainer recorded none of the steps the bridge
-    ran, or more than :data:`RECORD_TAIL` fewer. Empty when it is complete or no bridge ran."""
+    ran, or more than ``RECORD_TAIL`` fewer (``record_gap``: the trainer's own rule). Empty when it
+    is complete or no bridge ran."""
     bridge = summary.get("bridge") or summary.get("node_stats", {}).get("bridge", {})
     try:
         ran = int(float(bridge.get("steps", "")))
     except ValueError:
         return ""  # no bridge in this run (live mode) or it never reported
     recorded = int(summary.get("run_steps", summary.get("steps", 0)))
-    if ran and recorded == 0:
-        return (
-            f"the trainer recorded none of the {ran} steps the bridge ran: it did not take the bridge's "
-            "spec or rewards (its log says why; is another publisher on the spec topic?)"
+    gap = record_gap(recorded, ran)
+    if gap and recorded == 0:
+        gap += (
+            ": it did not take the bridge's spec or rewards (its log says why; is another publisher on the spec topic?)"
         )
-    if ran - recorded > RECORD_TAIL:
-        return f"the trainer recorded {recorded} of the {ran} steps the bridge ran: {ran - recorded} are missing"
-    return ""
+    return f"the trainer {gap}" if gap else ""
 
 
 def final_evaluation(cfg: StackConfig, n: int) -> int:
