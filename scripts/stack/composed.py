@@ -54,7 +54,7 @@ def run_in_process(
         agent = AgentNode(agent_factory, agent_params(cfg), parameter_overrides=sim_time)
         if cfg.live_checkpoint:
             return run_live(cfg, trainer, agent, bar, stop, run_dir)
-        bridge = BridgeNode(config=bridge_params(cfg, trainer.next_episode), backend_options=cfg.backend)
+        bridge = BridgeNode(config=bridge_params(cfg, trainer.session.next_episode), backend_options=cfg.backend)
         ex = make_executor(cfg.executor)
         for n in (trainer, agent):
             ex.add_node(n)
@@ -119,7 +119,7 @@ def run_in_process(
             interrupted = stop[0] if stop else ""
             bar.close()
             # The latest counters, in the same shape as the stats topic gives them.
-            trainer.node_stats.update(
+            trainer.session.node_stats.update(
                 {n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, agent)}
             )
             summary = trainer.finalize(
@@ -152,7 +152,7 @@ def progress_tail(trainer: Any, agent: Any) -> str:
     delay = trainer.last_row.get("trip_delay")
     if isinstance(delay, float):
         out += f"  delay {delay:.1f} s"
-    losses = agent.last_losses
+    losses = agent.session.last_losses
     if "n_real" in losses:
         out += f"  pool {int(losses['n_real'])} real / {int(losses.get('n_cf', 0))} cf"
     return out
@@ -176,7 +176,7 @@ def run_live(
                 print(f"run_stack: agent {state}", file=sys.stderr, flush=True)
     finally:
         bar.close()
-        trainer.node_stats.update({"agent": {k: str(v) for k, v in agent.stats().items()}})
+        trainer.session.node_stats.update({"agent": {k: str(v) for k, v in agent.stats().items()}})
         summary = trainer.finalize(
             {
                 "interrupted": stop[0] if stop else "",

@@ -255,20 +255,20 @@ def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(r
         return m
 
     try:
-        assert spin_until(ex, lambda: agent.spec is not None and probe.obs_pub.get_subscription_count() > 0, 10)
+        assert spin_until(ex, lambda: agent.session.spec is not None and probe.obs_pub.get_subscription_count() > 0, 10)
         probe.obs_pub.publish(obs([0, 0, 0, 0, float("nan"), 0, 0, 0]))  # NaN
         probe.obs_pub.publish(obs([0, 0, 0, 0, 1, 2]))  # wrong size
-        assert spin_until(ex, lambda: agent.drops["malformed"] == 2, 5)
+        assert spin_until(ex, lambda: agent.session.drops["malformed"] == 2, 5)
         probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4]))
         assert spin_until(ex, lambda: len(actions) == 1, 5)
         probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4]))  # a re-send of the same step
         assert spin_until(ex, lambda: len(actions) == 2, 5)
         probe.obs_pub.publish(obs([5, 2, 0, 0, 1, 2, 3, 4]))  # older than the newest
-        assert spin_until(ex, lambda: agent.drops["stale"] == 1, 5)
+        assert spin_until(ex, lambda: agent.session.drops["stale"] == 1, 5)
     finally:
         teardown(ex, bridge, agent, probe.node)
     assert actions[0] == actions[1] and actions[0][:2] == [5, 3]
-    assert agent.answers_resent == 1 and agent.actions_sent == 1
+    assert agent.session.answers_resent == 1 and agent.session.actions_sent == 1
     assert agent.stats()["dropped_malformed"] == 2
 
 
@@ -466,7 +466,7 @@ def test_final_checkpoint_asked_while_a_periodic_one_is_in_flight_is_still_writt
         teardown(ex, bridge, agent, trainer)
     # Two writes: the periodic one (due at the 40th reward), then the final one, which waits for
     # that reward whenever the bridge's "finished" comes first (the rule: test_checkpoint_schedule.py).
-    assert trainer.checkpoints_written == 2 and trainer.checkpoint_errors == 0
+    assert trainer.session.checkpoints_written == 2 and trainer.session.checkpoint_errors == 0
     assert (tmp_path / "checkpoints" / "step-000000040.ckpt").exists()
 
 

@@ -1,0 +1,76 @@
+"""The trainer node's files and rules without ROS: record, checkpoint, resume, summary."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cea_ros.core.checkpoint import Envelope
+from cea_ros.nodes.trainer_config import TrainerConfig
+from cea_ros.trainer_session import TrainerSession
+from msgs_py.codecs import Reward
+from msgs_py.spec import EnvSpec
+
+SPEC = EnvSpec(env="fake", obs_labels=("a",), action_kind="discrete", action_n=2)
+
+
+def session(tmp_path: Path, logs: list[str], **cfg: object) -> TrainerSession:
+    return TrainerSession(
+        TrainerConfig(ns="fake", run_dir=str(tmp_path), **cfg),  # type: ignore[arg-type]
+        warn=logs.append,
+        error=logs.append,
+        info=logs.append,
+    )
+
+
+def rew(e: int, t: int, done: bool = False) -> Reward:
+    return Reward(e, t, 1.0, False, done, False, float(t), np.array([0.0]), {})
+
+
+def state(n: int) -> bytes:
+    return Envelope("random", SPEC.to_json(), {"n": n}, {}).pack()
+
+
+def test_episodes_checkpoints_and_the_summary(tmp_path: Path) -> None:
+    logs: list[str] = []
+    s = session(tmp_path, logs, checkpoint_every=4)
+    assert s.on_spec(SPEC) and not s.on_spec(SPEC)
+    due = [s.on_reward(rew(e, t, done=t == 3)) for e in range(2) for t in range(4)]
+    assert due == [False, False, False, True] * 2
+    assert s.on_reward(rew(1, 3, done=True)) is False and s.drops["duplicate"] == 1
+    s.asked(final=False)
+    s.save_state(state(1))
+    s.schedule.settled()
+    s.asked(final=False)
+    s.save_state(b"not a checkpoint")
+    assert s.checkpoints_written == 1 and s.checkpoint_errors == 1 and "checkpoint not written" in logs[-1]
+    s.on_stats({"bridge": {"state": "finished", "steps": "8"}})
+    assert s.record_problem("/fake/reward") == ""
+    s.finalize({**s.summary(), "extra": 1})
+    out = json.loads((tmp_path / "summary.json").read_text())
+    assert out["episodes"] == 2 and out["checkpoints_written"] == 1 and out["extra"] == 1
+    assert len((tmp_path / "metrics.csv").read_text().splitlines()) == 3  # header + 2 episodes
+
+
+def test_resume_serves_the_newest_checkpoint_and_keeps_its_counters(tmp_path: Path) -> None:
+    logs: list[str] = []
+    s = session(tmp_path, logs, checkpoint_every=4)
+    s.on_spec(SPEC)
+    for t in range(4):
+        s.on_reward(rew(0, t, done=t == 3))
+    s.asked(final=True)
+    s.save_state(state(7))
+    r = session(tmp_path, logs, checkpoint_every=4, resume=True)
+    assert r.restore_bytes is not None and Envelope.unpack(r.restore_bytes).agent == {"n": 7}
+    assert r.next_episode == 1 and r.recorder.steps == 4 and "resuming from" in logs[-1]
+    assert r.record_problem("/fake/reward").startswith("recorded no step")
+
+
+def test_bad_configurations_name_the_fix(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="not both"):
+        session(tmp_path, [], resume=True, checkpoint_file="x.ckpt")
+    with pytest.raises(ValueError, match="no usable checkpoint"):
+        session(tmp_path / "empty", [], resume=True)
