@@ -21,6 +21,9 @@ class BridgeConfig:
     """Episode k is reset with seed + k."""
     start_episode: int = 0
     """Id of the first episode (a resumed run continues the ids and the seeds)."""
+    autostart: bool = True
+    """Configure (start the simulator) and activate (start stepping) when the node is built; False:
+    wait for a lifecycle manager (``ros2 lifecycle set /bridge configure``, then ``activate``)."""
     mode: str = "lockstep"
     """``lockstep`` (wait for each action) or ``live`` (decide on a deadline)."""
     max_steps: int = 0

@@ -11,14 +11,15 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray, String
 
 from msgs_py import codecs
 from msgs_py.codecs import Observation, Reward
 from msgs_py.errors import ContractError
+from msgs_py.spec import EnvSpec
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
+from node_common.lifecycle import ManagedNode
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
@@ -29,8 +30,14 @@ from sim_bridge.stepper import Stepper
 __all__ = ["MODES", "BridgeConfig", "BridgeNode", "main"]
 
 
-class BridgeNode(Node):
-    """Owns the simulator through its :class:`Stepper` (``self.stepper``: the counters)."""
+class BridgeNode(ManagedNode):
+    """Owns the simulator through its :class:`Stepper` (``self.stepper``: the counters). A
+    lifecycle node: the simulator and the topics are made on configure, stepping starts on activate
+    (both at construction with ``autostart``)."""
+
+    backend: SimBackend
+    spec: EnvSpec
+    stepper: Stepper
 
     def __init__(
         self,
@@ -41,21 +48,26 @@ class BridgeNode(Node):
     ) -> None:
         super().__init__("bridge", **node_kwargs)
         self.cfg = declare_config(self, BridgeConfig, config)
-        opts = declare_config(self, BackendOptions, backend_options)
-        self.backend = backend if backend is not None else make_backend(self.cfg.env, opts)
-        self.spec = self.backend.spec
+        self._options = declare_config(self, BackendOptions, backend_options)
+        self._given_backend = backend
         self.topics = Topics.of(self.cfg.namespace)
+        self._obs_msg: Float64MultiArray | None = None  # the asked observation, for re-sends
+        self._rew_msg: Float64MultiArray | None = None
+        self._logged_at: dict[str, float] = {}  # throttle key -> last logged
+        if self.cfg.autostart:
+            self.start()
 
+    def configure(self) -> None:
+        """Start the simulator, publish the spec and make the topics and timers."""
+        given, self._given_backend = self._given_backend, None
+        self.backend = given if given is not None else make_backend(self.cfg.env, self._options)
+        self.spec = self.backend.spec
         self._spec_pub = self.create_publisher(String, self.topics.spec, SPEC_QOS)
         self._obs_pub = self.create_publisher(Float64MultiArray, self.topics.observation, HOT_QOS)
         self._rew_pub = self.create_publisher(Float64MultiArray, self.topics.reward, REWARD_QOS)
         self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
         self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
         self.create_subscription(Float64MultiArray, self.topics.action, self._on_action, HOT_QOS)
-        self._obs_msg: Float64MultiArray | None = None  # the asked observation, for re-sends
-        self._rew_msg: Float64MultiArray | None = None
-        self._logged_at: dict[str, float] = {}  # throttle key -> last logged
-
         absent = (
             f"no agent on {self.topics.action} (or fewer than {self.cfg.min_reward_readers} "
             f"readers of {self.topics.reward})"
@@ -72,6 +84,12 @@ class BridgeNode(Node):
             f"obs {self.spec.obs_size}, action {self.spec.action_kind} "
             f"{self.spec.action_n or list(zip(self.spec.action_low, self.spec.action_high))}"
         )
+
+    def release(self) -> None:
+        """Close the simulator (once)."""
+        backend = self.__dict__.pop("backend", None)
+        if backend is not None:
+            backend.close()
 
     @property
     def finished(self) -> bool:
@@ -140,6 +158,9 @@ class BridgeNode(Node):
 
     def _on_action(self, msg: Float64MultiArray) -> None:
         s = self.stepper
+        if not self.active:
+            s.drop("ahead", "the bridge is not active (lifecycle): no action is awaited")
+            return
         if s.halted:
             return
         if s.expected is None:
@@ -153,11 +174,15 @@ class BridgeNode(Node):
         s.on_action(act)
 
     def _on_tick(self) -> None:
-        self.stepper.tick()
+        if self.active:
+            self.stepper.tick()
 
     def stats(self) -> dict[str, float | int | str]:
         """Current counters (the content of the stats topic)."""
-        return {**self.stepper.stats(), **self.roles.stats()}
+        out = {**self.stepper.stats(), **self.roles.stats()}
+        if not self.active and not self.stepper.finished:
+            out["state"] = "inactive (lifecycle: activate to step)"
+        return out
 
     def publish_stats(self) -> None:
         """Publish the stats topic now (after a look at who else publishes actions)."""
@@ -181,7 +206,7 @@ class BridgeNode(Node):
     def destroy_node(self) -> None:
         """Close the simulator, then the node."""
         try:
-            self.backend.close()
+            self.release()
         finally:
             super().destroy_node()
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 EARLY_LIMIT = 10_000
-"""Rewards kept while the spec has not arrived yet (beyond that they are dropped and counted)."""
+"""Rewards kept while the spec has not arrived or the trainer is inactive (beyond that dropped and counted)."""
 FINAL_WAIT_S = 2.0
 """Longest wait, once the bridge says it is done, for the rewards of the steps it reported."""
 
@@ -16,6 +16,10 @@ class TrainerConfig:
 
     ns: str = ""
     """Namespace of the entity's topics (the bridge's namespace); required."""
+    autostart: bool = True
+    """Configure (open run_dir, read a resume) and activate (start recording) when the node is
+    built; False: wait for a lifecycle manager (``ros2 lifecycle set /trainer configure``, then
+    ``activate``)."""
     run_dir: str = "runs/latest"
     """Folder for metrics.csv, summary.json and checkpoints/ (created if missing)."""
     checkpoint_every: int = 0

@@ -13,7 +13,7 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -22,18 +22,29 @@ from cea_ros.trainer_session import TrainerSession
 from msgs_py import codecs
 from msgs_py.errors import ContractError
 from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
+from node_common.lifecycle import ManagedNode
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
 
 
-class TrainerNode(Node):
-    """Records episodes from the reward topic; asks the agent for checkpoints and serves one back."""
+class TrainerNode(ManagedNode):
+    """Records episodes from the reward topic; asks the agent for checkpoints and serves one back.
+    A lifecycle node: the run folder is opened (and a resume read) on configure, recording starts
+    on activate (both at construction with ``autostart``)."""
+
+    session: TrainerSession
 
     def __init__(self, config: dict[str, Any] | None = None, **node_kwargs: Any) -> None:
         super().__init__("trainer", **node_kwargs)
         self.cfg = declare_config(self, TrainerConfig, config)
         self.topics = Topics.of(self.cfg.ns)
+        self._early: list[Float64MultiArray] = []  # rewards before the spec or the activation
+        if self.cfg.autostart:
+            self.start()
+
+    def configure(self) -> None:
+        """Open the run folder (read the resume point) and make the topics, service client and timer."""
         log = self.get_logger()
         self.session = TrainerSession(self.cfg, warn=log.warning, error=log.error, info=log.info)
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
@@ -47,8 +58,19 @@ class TrainerNode(Node):
             data = self.session.restore_bytes
             self._restore_pub.publish(UInt8MultiArray(data=array.array("B", data)))
             log.info(f"serving {self.session.resumed_from} ({len(data)} bytes) on {self.topics.agent_restore}")
-        self._early: list[Float64MultiArray] = []  # rewards that came before the spec
         self.roles = RoleWatch(self, [self.topics.spec, self.topics.reward], fatal=self.cfg.exclusive_roles)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Start recording (the rewards held while inactive first)."""
+        ret = super().on_activate(state)
+        self._replay_early()
+        return ret
+
+    def _replay_early(self) -> None:
+        if self.session.spec is not None and self.active:
+            early, self._early = self._early, []
+            for m in early:
+                self._on_reward(m)
 
     # The recorder's counters, as the scripts and tests read them.
     steps = property(lambda self: self.session.recorder.steps, doc="Recorded steps, the resumed ones included.")
@@ -72,17 +94,15 @@ class TrainerNode(Node):
             self.get_logger().warning(f"dropped spec ({exc.kind}): {exc.reason}")
             return
         if self.session.on_spec(spec):
-            early, self._early = self._early, []
-            for m in early:
-                self._on_reward(m)
+            self._replay_early()
 
     def _on_reward(self, msg: Float64MultiArray) -> None:
         if self.role_failure:
             return  # exclusive_roles: another publisher on the spec or reward topic; recording stopped
         spec = self.session.spec
-        if spec is None:
+        if spec is None or not self.active:
             if len(self._early) < EARLY_LIMIT:
-                self._early.append(msg)  # decoded once the (latched) spec arrives
+                self._early.append(msg)  # decoded once the (latched) spec arrives and the node is active
             else:
                 self.session.drops_no_spec += 1
             return

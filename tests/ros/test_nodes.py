@@ -515,3 +515,60 @@ def test_a_second_publisher_on_a_role_topic_is_named(ros_context, tmp_path) -> N
     finally:
         teardown(ex, bridge, agent, probe.node)
     assert bridge.stepper.halted and bridge.stepper.total_steps == steps and bridge.stats()["state"] == "stopped"
+
+
+def test_managed_bridge_and_trainer_wait_for_their_lifecycle_transitions(ros_context, tmp_path) -> None:
+    """autostart false: nothing is opened or published until configure (here over the ROS
+    change_state service for the bridge), nothing is stepped or recorded until activate."""
+    from lifecycle_msgs.msg import Transition as LcTransition
+    from lifecycle_msgs.srv import ChangeState
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    closed: list[bool] = []
+
+    class ClosingFake(FakeBackend):
+        def close(self) -> None:
+            closed.append(True)
+
+    bridge = BridgeNode(
+        ClosingFake(episode_steps=5), {"ns": NS, "max_steps": 10, "autostart": False}, context=ros_context
+    )
+    trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path / "run"), "autostart": False}, context=ros_context)
+    agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
+    probe = Probe(ros_context)
+    change = probe.node.create_client(ChangeState, "/bridge/change_state")
+    ex = make_executor(ros_context, bridge, agent, trainer, probe.node)
+    try:
+        spin_for(ex, 1.0)
+        assert agent.session.spec is None and not (tmp_path / "run").exists() and probe.obs == []
+        assert change.wait_for_service(timeout_sec=5.0)
+        req = ChangeState.Request()
+        req.transition.id = LcTransition.TRANSITION_CONFIGURE
+        fut = change.call_async(req)
+        assert spin_until(ex, lambda: fut.done(), 5) and fut.result().success
+        assert spin_until(ex, lambda: agent.session.spec is not None, 5)  # the spec is out
+        assert trainer.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        spin_for(ex, 1.0)
+        assert probe.obs == [] and bridge.stepper.total_steps == 0 and "inactive" in str(bridge.stats()["state"])
+        assert bridge.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        assert spin_until(ex, lambda: bridge.finished, 10)
+        spin_for(ex, 0.5)
+        assert trainer.steps == 0  # not active: the rewards are held, not recorded
+        assert trainer.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        assert spin_until(ex, lambda: trainer.steps == 10 and trainer.episodes == 2, 5)
+    finally:
+        teardown(ex, bridge, agent, trainer, probe.node)
+    assert closed == [True]  # once, by destroy_node
+
+
+def test_a_failed_configure_is_refused_and_kept(ros_context, tmp_path) -> None:
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    trainer = TrainerNode({"ns": NS, "run_dir": str(tmp_path), "resume": True, "autostart": False}, context=ros_context)
+    try:
+        assert trainer.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert "no usable checkpoint" in str(trainer.configure_error)
+    finally:
+        trainer.destroy_node()
+    with pytest.raises(ValueError, match="no usable checkpoint"):  # autostart raises it
+        TrainerNode({"ns": NS, "run_dir": str(tmp_path), "resume": True}, context=ros_context)
