@@ -32,7 +32,7 @@ def _in_range(name: str, value: float, lo: float, hi: float, lo_open: bool = Fal
         raise ValueError(f"{name} must be a finite number in {lb}{lo}, {hi}{rb}, got {value!r}")
 
 
-def _check_per(cfg: RainbowConfig | DDPGConfig) -> None:
+def _check_per(cfg: RainbowConfig | DDPGConfig | SACConfig) -> None:
     _in_range("alpha", cfg.alpha, 0.0, math.inf, hi_open=True)
     _in_range("beta", cfg.beta, 0.0, 1.0)
     _in_range("prior_eps", cfg.prior_eps, 0.0, math.inf, lo_open=True, hi_open=True)
@@ -172,7 +172,73 @@ class DDPGConfig:
         _check_per(self)
 
 
-C = TypeVar("C", RainbowConfig, DDPGConfig)
+@dataclass(frozen=True)
+class SACConfig:
+    """Soft actor-critic: twin Q critics with soft targets and a learned temperature; a softmax
+    policy for discrete actions (SAC-discrete), a tanh-squashed Gaussian for boxes; PER optional.
+    Defaults: the paper's SAC-discrete table, for both action kinds."""
+
+    actor_lr: float = 5e-4
+    """Actor Adam learning rate (paper: 5e-4)."""
+    critic_lr: float = 5e-3
+    """Critic Adam learning rate (paper: 5e-3)."""
+    alpha_lr: float = 1e-3
+    """Adam learning rate of log(alpha), the temperature (paper: 1e-3)."""
+    init_alpha: float = 0.01
+    """Starting temperature (the paper's table gives none; a small one keeps the entropy bonus from
+    swamping the first rewards)."""
+    hidden: int = 128
+    """Width of each hidden layer of actor and critics (paper: 128)."""
+    hidden_layers: int = 2
+    """Hidden layers in actor and critics (the paper gives the width only)."""
+    gamma: float = 0.98
+    """Discount factor (paper: 0.98). Must be in [0, 1)."""
+    tau: float = 0.005
+    """Soft target update rate (paper: 0.005), in (0, 1]."""
+    buffer_size: int = 20000
+    """Replay capacity in transitions, real and counterfactual together (paper: 20000)."""
+    warmup: int = 500
+    """Real transitions before the first gradient step (paper's "minimal size": 500)."""
+    batch_size: int = 64
+    """Transitions per gradient step (paper: 64)."""
+    target_entropy_ratio: float = 0.98
+    """Discrete: the target entropy is this fraction of the uniform policy's, log(n) (paper: 0.98).
+    Box: the target entropy is minus the action dimension (the SAC paper's rule)."""
+    train_every: int = 1
+    """Env steps per training round (1 = a round after every env step)."""
+    gradient_steps: int = 1
+    """Gradient steps in one training round: the most work one ``update()`` call does."""
+    max_grad_norm: float = 0.0
+    """Gradient-norm clip for actor and critics; 0 (the default) disables it."""
+    per: bool = False
+    """Prioritised replay (the ``-per`` algos). Set by the factory from the algo name."""
+    alpha: float = 0.2
+    """PER priority exponent (as the paper's Rainbow: 0.2)."""
+    beta: float = 0.6
+    """PER importance-sampling exponent at the start (as the paper's Rainbow: 0.6), in [0, 1]."""
+    prior_eps: float = 1e-6
+    """Added to every priority (the mean |TD error| of the two critics) so that none is 0."""
+    beta_anneal_steps: int = 0
+    """Gradient steps over which beta rises linearly to 1; 0 keeps it fixed."""
+
+    def __post_init__(self) -> None:
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+            _in_range(name, getattr(self, name), 0.0, math.inf, lo_open=True, hi_open=True)
+        for name in ("hidden", "hidden_layers", "buffer_size", "batch_size", "train_every", "gradient_steps"):
+            _positive_int(name, getattr(self, name))
+        _nonneg_int("warmup", self.warmup)
+        _in_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        _in_range("tau", self.tau, 0.0, 1.0, lo_open=True)
+        _in_range("target_entropy_ratio", self.target_entropy_ratio, 0.0, 1.0)
+        _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})")
+        if not isinstance(self.per, bool):
+            raise ValueError(f"per must be True or False, got {self.per!r}")
+        _check_per(self)
+
+
+C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig)
 
 
 def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
@@ -195,6 +261,6 @@ def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
     return dataclasses.replace(config, **values)
 
 
-def config_to_dict(config: RainbowConfig | DDPGConfig) -> dict[str, Any]:
+def config_to_dict(config: RainbowConfig | DDPGConfig | SACConfig) -> dict[str, Any]:
     """Plain dict of the fields (saveable with ``torch.save``, JSON-serialisable)."""
     return dataclasses.asdict(config)

@@ -8,9 +8,10 @@ from typing import Any, NamedTuple
 import torch
 
 from cea_ros.core.agent import Agent
-from cea_ros.core.config import DDPGConfig, RainbowConfig, config_with_overrides
+from cea_ros.core.config import DDPGConfig, RainbowConfig, SACConfig, config_with_overrides
 from cea_ros.core.ddpg import DDPGAgent
 from cea_ros.core.rainbow import RainbowAgent
+from cea_ros.core.sac import SACAgent
 from cea_ros.core.spaces import SpaceSpec
 
 ALGOS: tuple[str, ...] = (
@@ -22,18 +23,22 @@ ALGOS: tuple[str, ...] = (
     "ddpg-per",
     "ddpg-cea",
     "ddpg-cea-per",
+    "sac",
+    "sac-per",
+    "sac-cea",
+    "sac-cea-per",
 )
-"""Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``), then ``-cea`` and/or ``-per``."""
+"""Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or ``-per``."""
 
-DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith("rdqn"))
-BOX_ALGOS = tuple(a for a in ALGOS if a.startswith("ddpg"))
+DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac")))
+BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac")))
 
 
 class AlgoParts(NamedTuple):
     """What an algo name means."""
 
     backbone: str
-    """``rdqn`` or ``ddpg``."""
+    """``rdqn``, ``ddpg`` or ``sac`` (SAC takes either action kind)."""
     cea: bool
     """Counterfactual experience augmentation attached to the replay buffer."""
     per: bool
@@ -71,8 +76,8 @@ def build_agent(
 ) -> Agent:
     """Build the agent for ``algo`` on ``space``.
 
-    ``overrides`` holds fields of the backbone's config (:class:`RainbowConfig` or
-    :class:`DDPGConfig`) and, for the ``-cea`` algos, an optional ``"cea"`` dict handed to
+    ``overrides`` holds fields of the backbone's config (:class:`RainbowConfig`,
+    :class:`DDPGConfig` or :class:`SACConfig`) and, for the ``-cea`` algos, an optional ``"cea"`` dict handed to
     ``build_augmenter``. ``per`` is chosen by the algo name and cannot be overridden.
     """
     parts = parse_algo(algo)
@@ -89,9 +94,11 @@ def build_agent(
     if "per" in opts:
         raise ValueError("per is chosen by the algo name; use the -per variant instead of overriding it")
     opts["per"] = parts.per
-    agent: RainbowAgent | DDPGAgent
+    agent: RainbowAgent | DDPGAgent | SACAgent
     if parts.backbone == "rdqn":
         agent = RainbowAgent(space, config_with_overrides(RainbowConfig(), opts), seed, device)
+    elif parts.backbone == "sac":
+        agent = SACAgent(space, config_with_overrides(SACConfig(), opts), seed, device)
     else:
         agent = DDPGAgent(space, config_with_overrides(DDPGConfig(), opts), seed, device)
     if parts.cea:

@@ -115,7 +115,8 @@ class RainbowNet(nn.Module):
             layer.reset_noise(generator)
 
 
-def _mlp(sizes: Sequence[int], generator: torch.Generator, last_bound: float) -> nn.Sequential:
+def mlp(sizes: Sequence[int], generator: torch.Generator, last_bound: float) -> nn.Sequential:
+    """ReLU MLP through ``sizes``, seeded from ``generator``; the last layer drawn ``U(-last_bound, last_bound)``."""
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
         last = i == len(sizes) - 2
@@ -125,7 +126,7 @@ def _mlp(sizes: Sequence[int], generator: torch.Generator, last_bound: float) ->
     return nn.Sequential(*layers)
 
 
-class _BoxModule(nn.Module):
+class BoxModule(nn.Module):
     """Holds the action box's middle and half-width as buffers ``center``, ``half_width``."""
 
     center: torch.Tensor
@@ -139,7 +140,7 @@ class _BoxModule(nn.Module):
         self.register_buffer("half_width", (high_t - low_t) / 2)
 
 
-class Actor(_BoxModule):
+class Actor(BoxModule):
     """Deterministic policy ``mu(s) = mid + half * tanh(MLP(s))`` inside the action box."""
 
     def __init__(
@@ -147,21 +148,21 @@ class Actor(_BoxModule):
     ) -> None:
         super().__init__(low, high)
         # the DDPG paper's small uniform init of the output layer keeps early actions near the middle
-        self.body = _mlp([obs_size] + [hidden] * layers + [len(low)], generator, last_bound=3e-3)
+        self.body = mlp([obs_size] + [hidden] * layers + [len(low)], generator, last_bound=3e-3)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions within ``[low, high]``."""
         return self.center + self.half_width * torch.tanh(self.body(obs))
 
 
-class Critic(_BoxModule):
+class Critic(BoxModule):
     """``Q(s, a)``; the action enters scaled to ``[-1, 1]`` by the box's middle and half-width."""
 
     def __init__(
         self, obs_size: int, low: np.ndarray, high: np.ndarray, hidden: int, layers: int, generator: torch.Generator
     ) -> None:
         super().__init__(low, high)
-        self.body = _mlp([obs_size + len(low)] + [hidden] * layers + [1], generator, last_bound=3e-3)
+        self.body = mlp([obs_size + len(low)] + [hidden] * layers + [1], generator, last_bound=3e-3)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q-values, shape ``(B,)``."""
