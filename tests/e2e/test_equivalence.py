@@ -18,7 +18,10 @@ def returns(run_dir: Path) -> list[str]:
         return [r["return"] for r in csv.DictReader(f)]
 
 
-@pytest.mark.parametrize("env, algo, steps", [("cartpole", "rdqn-cea", 700), ("pendulum", "ddpg", 800)])
+@pytest.mark.parametrize(
+    "env, algo, steps",
+    [("cartpole", "rdqn-cea", 700), ("pendulum", "ddpg", 800), ("cartpole", "sac", 700), ("pendulum", "sac-per", 800)],
+)
 def test_stack_and_direct_loop_learn_the_same(tmp_path: Path, env: str, algo: str, steps: int) -> None:
     sets = ["--set", "warmup=100"]  # learning starts inside the short run
     stack, direct = tmp_path / "stack", tmp_path / "direct"
