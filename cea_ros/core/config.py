@@ -238,7 +238,57 @@ class SACConfig:
         _check_per(self)
 
 
-C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig)
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO with a clipped surrogate, separate actor and critic, and GAE advantages; a softmax policy
+    for discrete actions, a tanh-squashed Gaussian (state-independent spread) for boxes."""
+
+    actor_lr: float = 3e-4
+    """Actor Adam learning rate (paper: 3e-4)."""
+    critic_lr: float = 3e-4
+    """Critic Adam learning rate (paper: 3e-4)."""
+    gamma: float = 0.99
+    """Discount factor (paper: 0.99). Must be in [0, 1)."""
+    clip: float = 0.2
+    """Clip range of the probability ratio (paper: 0.2)."""
+    epochs: int = 10
+    """Passes over each rollout (paper: 10)."""
+    rollout_steps: int = 2048
+    """Transitions per rollout. The paper prints "100 episodes per iteration", a size that depends on
+    the task's episode length; a fixed number of steps (PPO's usual 2048) bounds each update's work."""
+    minibatch_size: int = 64
+    """Transitions per gradient step within an epoch."""
+    gae_lambda: float = 0.95
+    """GAE's lambda (1 = Monte-Carlo returns, 0 = one-step TD)."""
+    hidden: int = 128
+    """Width of each hidden layer of actor and critic (as the paper's other backbones: 128)."""
+    hidden_layers: int = 2
+    """Hidden layers in actor and critic."""
+    entropy_coef: float = 0.0
+    """Weight of the policy's entropy bonus in the actor loss (0: none)."""
+    init_log_std: float = 0.0
+    """Box: the starting log standard deviation of the Gaussian before the squash."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip for actor and critic (PPO's usual 0.5); 0 disables it."""
+
+    def __post_init__(self) -> None:
+        for name in ("actor_lr", "critic_lr"):
+            _in_range(name, getattr(self, name), 0.0, math.inf, lo_open=True, hi_open=True)
+        for name in ("epochs", "rollout_steps", "minibatch_size", "hidden", "hidden_layers"):
+            _positive_int(name, getattr(self, name))
+        _in_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        _in_range("clip", self.clip, 0.0, 1.0, lo_open=True)
+        _in_range("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        _in_range("entropy_coef", self.entropy_coef, 0.0, math.inf, hi_open=True)
+        _in_range("init_log_std", self.init_log_std, -5.0, 2.0)
+        _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
+        if self.minibatch_size > self.rollout_steps:
+            raise ValueError(
+                f"minibatch_size ({self.minibatch_size}) must not exceed rollout_steps ({self.rollout_steps})"
+            )
+
+
+C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig, PPOConfig)
 
 
 def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
@@ -261,6 +311,6 @@ def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
     return dataclasses.replace(config, **values)
 
 
-def config_to_dict(config: RainbowConfig | DDPGConfig | SACConfig) -> dict[str, Any]:
+def config_to_dict(config: RainbowConfig | DDPGConfig | SACConfig | PPOConfig) -> dict[str, Any]:
     """Plain dict of the fields (saveable with ``torch.save``, JSON-serialisable)."""
     return dataclasses.asdict(config)

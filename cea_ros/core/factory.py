@@ -8,8 +8,9 @@ from typing import Any, NamedTuple
 import torch
 
 from cea_ros.core.agent import Agent
-from cea_ros.core.config import DDPGConfig, RainbowConfig, SACConfig, config_with_overrides
+from cea_ros.core.config import DDPGConfig, PPOConfig, RainbowConfig, SACConfig, config_with_overrides
 from cea_ros.core.ddpg import DDPGAgent
+from cea_ros.core.ppo import PPOAgent
 from cea_ros.core.rainbow import RainbowAgent
 from cea_ros.core.sac import SACAgent
 from cea_ros.core.spaces import SpaceSpec
@@ -27,18 +28,20 @@ ALGOS: tuple[str, ...] = (
     "sac-per",
     "sac-cea",
     "sac-cea-per",
+    "ppo",
 )
-"""Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or ``-per``."""
+"""Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or
+``-per``; and ``ppo`` (on-policy: no replay, so neither)."""
 
-DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac")))
-BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac")))
+DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac", "ppo")))
+BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac", "ppo")))
 
 
 class AlgoParts(NamedTuple):
     """What an algo name means."""
 
     backbone: str
-    """``rdqn``, ``ddpg`` or ``sac`` (SAC takes either action kind)."""
+    """``rdqn``, ``ddpg``, ``sac`` or ``ppo`` (SAC and PPO take either action kind)."""
     cea: bool
     """Counterfactual experience augmentation attached to the replay buffer."""
     per: bool
@@ -77,8 +80,8 @@ def build_agent(
     """Build the agent for ``algo`` on ``space``.
 
     ``overrides`` holds fields of the backbone's config (:class:`RainbowConfig`,
-    :class:`DDPGConfig` or :class:`SACConfig`) and, for the ``-cea`` algos, an optional ``"cea"`` dict handed to
-    ``build_augmenter``. ``per`` is chosen by the algo name and cannot be overridden.
+    :class:`DDPGConfig`, :class:`SACConfig` or :class:`PPOConfig`) and, for the ``-cea`` algos, an
+    optional ``"cea"`` dict handed to ``build_augmenter``. ``per`` is chosen by the algo name and cannot be overridden.
     """
     parts = parse_algo(algo)
     if parts.backbone == "rdqn" and not space.discrete:
@@ -93,6 +96,8 @@ def build_agent(
         raise ValueError(f"'cea' options given but {algo} has no CEA; use {parts.backbone}-cea")
     if "per" in opts:
         raise ValueError("per is chosen by the algo name; use the -per variant instead of overriding it")
+    if parts.backbone == "ppo":
+        return PPOAgent(space, config_with_overrides(PPOConfig(), opts), seed, device)
     opts["per"] = parts.per
     agent: RainbowAgent | DDPGAgent | SACAgent
     if parts.backbone == "rdqn":

@@ -20,10 +20,18 @@ def returns(run_dir: Path) -> list[str]:
 
 @pytest.mark.parametrize(
     "env, algo, steps",
-    [("cartpole", "rdqn-cea", 700), ("pendulum", "ddpg", 800), ("cartpole", "sac", 700), ("pendulum", "sac-per", 800)],
+    [
+        ("cartpole", "rdqn-cea", 700),
+        ("pendulum", "ddpg", 800),
+        ("cartpole", "sac", 700),
+        ("pendulum", "sac-per", 800),
+        ("cartpole", "ppo", 700),
+        ("pendulum", "ppo", 800),
+    ],
 )
 def test_stack_and_direct_loop_learn_the_same(tmp_path: Path, env: str, algo: str, steps: int) -> None:
-    sets = ["--set", "warmup=100"]  # learning starts inside the short run
+    # learning starts inside the short run
+    sets = ["--set", "rollout_steps=256"] if algo == "ppo" else ["--set", "warmup=100"]
     stack, direct = tmp_path / "stack", tmp_path / "direct"
     r = subprocess.run(
         [
