@@ -114,6 +114,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"mean_return_last10={summary['mean_return_last10']:.2f} best_return={summary['best_return']:.2f} "
         f"wall_s={summary['wall_s']:.1f} run_dir={args.run_dir}"
     )
+    if summary["episodes"] == 0:  # nothing reached metrics.csv: a run that recorded nothing fails
+        print(f"train_direct.py: no episode finished in {summary['steps']} steps; raise --steps", file=sys.stderr)
+        return 1
     return 0
 
 

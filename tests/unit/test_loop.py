@@ -157,7 +157,7 @@ def test_train_direct_writes_metrics_and_summary(tmp_path, capsys):
     "args, match",
     [
         (["--env", "mars", "--algo", "rdqn"], "choose from 'cartpole'"),
-        (["--env", "cartpole", "--algo", "ppo"], "choose from 'rdqn'"),
+        (["--env", "cartpole", "--algo", "dqn"], "choose from 'rdqn'"),
         (["--env", "pendulum", "--algo", "rdqn"], "use one of ddpg"),
         (["--env", "cartpole", "--algo", "rdqn", "--set", "nope=1"], "valid: gamma"),
         (["--env", "cartpole", "--algo", "rdqn", "--steps", "0"], "--steps"),
@@ -172,3 +172,10 @@ def test_train_direct_bad_values_exit_2(tmp_path, capsys, args, match):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0]
+
+
+def test_train_direct_that_finished_no_episode_exits_1(tmp_path, capsys):
+    from scripts.train_direct import main
+
+    assert main(["--env", "cartpole", "--algo", "ppo", "--steps", "3", "--run-dir", str(tmp_path)]) == 1
+    assert "no episode finished in 3 steps" in capsys.readouterr().err
