@@ -14,6 +14,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from cea_ros.core.algos import ALGOS
 from node_common.runtime import EXECUTORS
 from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
 from scripts.stack import (
@@ -43,8 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--algo",
         default=d.algo,
-        help="auto (default: rdqn-cea for discrete, ddpg-cea for box actions), rdqn, rdqn-per, "
-        "rdqn-cea, rdqn-cea-per, ddpg, ddpg-per, ddpg-cea, ddpg-cea-per, or random (stand-in)",
+        help=f"auto (default: rdqn-cea for discrete, ddpg-cea for box actions), {', '.join(ALGOS)}, "
+        "or random (stand-in)",
     )
     p.add_argument(
         "--set",

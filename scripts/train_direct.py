@@ -36,7 +36,7 @@ def _finite_or_none(x: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse arguments, train, write metrics.csv and summary.json; returns the exit status."""
-    from cea_ros.core.factory import ALGOS
+    from cea_ros.core.algos import ALGOS
 
     p = OneLineParser(prog="train_direct.py", description=__doc__.splitlines()[0])
     p.add_argument("--env", required=True, choices=ENVS, help="simulator backend")

@@ -1,59 +1,21 @@
-"""One place that turns an algo name into an agent: backbone, PER on/off, CEA on/off."""
+"""One place that turns an algo name into an agent: backbone, PER on/off, CEA on/off (the names:
+:mod:`cea_ros.core.algos`)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 
 from cea_ros.core.agent import Agent
+from cea_ros.core.algos import BOX_ALGOS, DISCRETE_ALGOS, parse_algo
 from cea_ros.core.config import DDPGConfig, PPOConfig, RainbowConfig, SACConfig, config_with_overrides
 from cea_ros.core.ddpg import DDPGAgent
 from cea_ros.core.ppo import PPOAgent
 from cea_ros.core.rainbow import RainbowAgent
 from cea_ros.core.sac import SACAgent
 from cea_ros.core.spaces import SpaceSpec
-
-ALGOS: tuple[str, ...] = (
-    "rdqn",
-    "rdqn-per",
-    "rdqn-cea",
-    "rdqn-cea-per",
-    "ddpg",
-    "ddpg-per",
-    "ddpg-cea",
-    "ddpg-cea-per",
-    "sac",
-    "sac-per",
-    "sac-cea",
-    "sac-cea-per",
-    "ppo",
-)
-"""Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or
-``-per``; and ``ppo`` (on-policy: no replay, so neither)."""
-
-DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac", "ppo")))
-BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac", "ppo")))
-
-
-class AlgoParts(NamedTuple):
-    """What an algo name means."""
-
-    backbone: str
-    """``rdqn``, ``ddpg``, ``sac`` or ``ppo`` (SAC and PPO take either action kind)."""
-    cea: bool
-    """Counterfactual experience augmentation attached to the replay buffer."""
-    per: bool
-    """Prioritised replay."""
-
-
-def parse_algo(algo: str) -> AlgoParts:
-    """Split an algo name; raises ValueError listing :data:`ALGOS` for an unknown one."""
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
-    parts = algo.split("-")
-    return AlgoParts(parts[0], "cea" in parts, "per" in parts)
 
 
 def _augmenter_builder() -> Callable[..., Any]:

@@ -83,7 +83,7 @@ class AgentNodeConfig:
 
 def check_algo(algo: str) -> None:
     """ValueError listing the valid names unless ``algo`` is one."""
-    from cea_ros.core.factory import ALGOS
+    from cea_ros.core.algos import ALGOS
 
     valid = ("auto",) + STAND_IN_ALGOS + tuple(ALGOS)
     if algo not in valid:

@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from cea_ros.core.agent import Agent
+from cea_ros.core.algos import ALGOS, parse_algo
 from cea_ros.core.buffers import PrioritizedReplayBuffer
 from cea_ros.core.ddpg import DDPGAgent
-from cea_ros.core.factory import ALGOS, build_agent, parse_algo
+from cea_ros.core.factory import build_agent
 from cea_ros.core.rainbow import RainbowAgent
 from cea_ros.core.spaces import SpaceSpec
 

@@ -1,0 +1,46 @@
+"""The algo names (backbone, then ``-cea`` and/or ``-per``) and what they mean; no torch, so a
+command line can list them without loading the learners."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+ALGOS: tuple[str, ...] = (
+    "rdqn",
+    "rdqn-per",
+    "rdqn-cea",
+    "rdqn-cea-per",
+    "ddpg",
+    "ddpg-per",
+    "ddpg-cea",
+    "ddpg-cea-per",
+    "sac",
+    "sac-per",
+    "sac-cea",
+    "sac-cea-per",
+    "ppo",
+)
+"""Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or
+``-per``; and ``ppo`` (on-policy: no replay, so neither)."""
+
+DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac", "ppo")))
+BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac", "ppo")))
+
+
+class AlgoParts(NamedTuple):
+    """What an algo name means."""
+
+    backbone: str
+    """``rdqn``, ``ddpg``, ``sac`` or ``ppo`` (SAC and PPO take either action kind)."""
+    cea: bool
+    """Counterfactual experience augmentation attached to the replay buffer."""
+    per: bool
+    """Prioritised replay."""
+
+
+def parse_algo(algo: str) -> AlgoParts:
+    """Split an algo name; raises ValueError listing :data:`ALGOS` for an unknown one."""
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+    parts = algo.split("-")
+    return AlgoParts(parts[0], "cea" in parts, "per" in parts)
