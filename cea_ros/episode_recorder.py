@@ -120,8 +120,10 @@ class EpisodeRecorder:
             "wall_s": round(self._now() - self._episode_started, 4),
             "fallbacks": acc.fallbacks,
             **metrics,
+            "pool_real": _number(agent_stats.get("loss_n_real")),
+            "pool_cf": _number(agent_stats.get("loss_n_cf")),
         }
-        values = {k: v for k, v in row.items() if k not in ("episode", "step")}
+        values = {k: float(v) for k, v in row.items() if k not in ("episode", "step", "pool_real", "pool_cf")}
         if self._acc_eval and self._eval_csv is not None:  # greedy evaluation: logged apart
             self._eval_csv.write(row)
             self.eval_rows.append(row)
@@ -166,6 +168,14 @@ class EpisodeRecorder:
 
 RECORD_TAIL = 1
 """Steps a trainer may miss at the end of a run (the last reward of a bridge that was stopped)."""
+
+
+def _number(text: str | None) -> float | str:
+    """An agent stat as a number ("" when absent or not a number)."""
+    try:
+        return float(text) if text not in (None, "") else ""
+    except ValueError:
+        return ""
 
 
 def record_gap(recorded: int, ran: int) -> str:

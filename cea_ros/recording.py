@@ -23,6 +23,9 @@ T = TypeVar("T")
 """What a resume check turns checkpoint bytes into."""
 
 BASE_COLUMNS = ("episode", "step", "return", "length", "wall_s", "fallbacks")
+POOL_COLUMNS = ("pool_real", "pool_cf")
+"""After the env's metrics: the agent's replay pool at the episode's end, real and counterfactual rows
+(empty for an agent without one)."""
 """The fixed first columns of metrics.csv; per-episode traffic/env metrics follow, by name."""
 
 
@@ -60,7 +63,7 @@ class MetricsCsv:
 
     def __init__(self, run_dir: Path, metric_names: tuple[str, ...] = (), filename: str = "metrics.csv") -> None:
         self.path = Path(run_dir) / filename
-        self.columns = BASE_COLUMNS + tuple(metric_names)
+        self.columns = BASE_COLUMNS + tuple(metric_names) + POOL_COLUMNS
         self.path.parent.mkdir(parents=True, exist_ok=True)
         exists = self.path.exists() and self.path.stat().st_size > 0
         if exists:

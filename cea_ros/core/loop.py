@@ -119,6 +119,9 @@ def train(
                 "fallbacks": 0,
             }
             row.update({k: v / max(ep_len, 1) for k, v in metric_sums.items()})
+            pool = getattr(agent, "buffer", None)  # the replay pool, real and counterfactual rows
+            if pool is not None:
+                row.update(pool_real=pool.n_real, pool_cf=pool.n_cf)
             returns.append(ep_return)
             if on_episode is not None:
                 on_episode(row)

@@ -143,7 +143,7 @@ def test_lockstep_pairs_every_observation_with_its_action(
     assert tr[9].truncated and not tr[8].truncated
     # Every episode is recorded, with the deterministic returns of the fake env.
     lines = (tmp_path / "metrics.csv").read_text().splitlines()
-    assert lines[0] == "episode,step,return,length,wall_s,fallbacks,l1" and len(lines) == 7
+    assert lines[0] == "episode,step,return,length,wall_s,fallbacks,l1,pool_real,pool_cf" and len(lines) == 7
     assert [r["length"] for r in trainer.rows] == [10] * 6
     rewards_ep0 = [r[2] for r in probe.rewards if r[0] == 0]
     assert trainer.rows[0]["return"] == pytest.approx(sum(rewards_ep0))

@@ -38,6 +38,7 @@ def test_episodes_checkpoints_and_the_summary(tmp_path: Path) -> None:
     logs: list[str] = []
     s = session(tmp_path, logs, checkpoint_every=4)
     assert s.on_spec(SPEC) and not s.on_spec(SPEC)
+    s.on_stats({"agent": {"loss_n_real": "6", "loss_n_cf": "2"}})  # the pool columns come from these
     due = [s.on_reward(rew(e, t, done=t == 3)) for e in range(2) for t in range(4)]
     assert due == [False, False, False, True] * 2
     assert s.on_reward(rew(1, 3, done=True)) is False and s.drops["duplicate"] == 1
@@ -52,7 +53,8 @@ def test_episodes_checkpoints_and_the_summary(tmp_path: Path) -> None:
     s.finalize({**s.summary(), "extra": 1})
     out = json.loads((tmp_path / "summary.json").read_text())
     assert out["episodes"] == 2 and out["checkpoints_written"] == 1 and out["extra"] == 1
-    assert len((tmp_path / "metrics.csv").read_text().splitlines()) == 3  # header + 2 episodes
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert len(lines) == 3 and lines[0].endswith(",pool_real,pool_cf") and lines[1].endswith(",6.0,2.0")
 
 
 def test_resume_serves_the_newest_checkpoint_and_keeps_its_counters(tmp_path: Path) -> None:
