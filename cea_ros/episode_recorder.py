@@ -52,6 +52,7 @@ class EpisodeRecorder:
         self.eval_rows: list[dict[str, Any]] = []
         self.last_row: dict[str, Any] = {}
         self.partial_episodes = 0
+        self.write_errors = 0  # rows or scalars a failing disk did not take (the run goes on)
         self.last: StepId | None = None
         self._eval = eval_schedule
         self._warn = warn
@@ -125,12 +126,12 @@ class EpisodeRecorder:
         }
         values = {k: float(v) for k, v in row.items() if k not in ("episode", "step", "pool_real", "pool_cf")}
         if self._acc_eval and self._eval_csv is not None:  # greedy evaluation: logged apart
-            self._eval_csv.write(row)
+            self._write(self._eval_csv.write, row)
             self.eval_rows.append(row)
             if self._tb is not None:
-                self._tb.scalars(self.steps, {f"eval/{k}": v for k, v in values.items()})
+                self._write(self._tb.scalars, self.steps, {f"eval/{k}": v for k, v in values.items()})
             return
-        self._csv.write(row)
+        self._write(self._csv.write, row)
         if self._tb is not None:  # TensorBoard: the episode, then the agent's latest diagnostics
             scalars = {f"episode/{k}": v for k, v in values.items()}
             for k, v in agent_stats.items():
@@ -139,11 +140,20 @@ class EpisodeRecorder:
                         scalars[f"agent/{k[5:]}"] = float(v)
                     except ValueError:
                         continue
-            self._tb.scalars(self.steps, scalars)
+            self._write(self._tb.scalars, self.steps, scalars)
         self.episodes += 1
         self.returns.append(acc.ret)
         self.last_row = row
         self.rows.append(row)
+
+    def _write(self, sink: Callable[..., None], *args: Any) -> None:
+        """One write to a file; an OSError (a full disk) is counted and logged, and the run goes on
+        (the row stays in memory and in summary.json's totals)."""
+        try:
+            sink(*args)
+        except OSError as exc:
+            self.write_errors += 1
+            self._warn(f"a record was not written ({exc}); recording goes on in memory")
 
     def best_value(self, metric: str) -> float | None:
         """Mean of ``metric`` over the last (up to) 10 training episodes."""
@@ -159,6 +169,7 @@ class EpisodeRecorder:
             "episodes": self.episodes,
             "partial_episode_steps": self.partial_steps,
             "partial_episodes_skipped": self.partial_episodes,
+            "write_errors": self.write_errors,
             "mean_return": sum(self.returns) / n if n else None,
             "last_return": self.returns[-1] if n else None,
             "last_episode": self.last_row,

@@ -51,6 +51,7 @@ class TrainerSession:
         self.store = CheckpointStore(self.run_dir, cfg.keep_last)
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.drops_no_spec = 0
+        self.spec_mismatch = 0
         self.node_stats: dict[str, dict[str, str]] = {}
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
@@ -82,8 +83,15 @@ class TrainerSession:
         return int(steps), int(episodes)
 
     def on_spec(self, spec: EnvSpec) -> bool:
-        """Open the run's files for the first spec (True when recording starts now)."""
+        """Open the run's files for the first spec (True when recording starts now); a different
+        later spec is refused, logged naming both, and counted (``spec_mismatch``)."""
         if self.spec is not None:
+            if spec != self.spec:
+                self.spec_mismatch += 1
+                self._error(
+                    f"a different spec arrived ({spec.env}, obs {spec.obs_size}) while recording "
+                    f"({self.spec.env}, obs {self.spec.obs_size}); ignored"
+                )
             return False
         try:
             if self.cfg.resume:
@@ -181,6 +189,7 @@ class TrainerSession:
             "checkpoint_errors": self.checkpoint_errors,
             "resumed_from": self.resumed_from,
             "trainer_drops": {**self.drops, "no_spec": self.drops_no_spec},
+            "spec_mismatch": self.spec_mismatch,
             "node_stats": self.node_stats,
         }
 

@@ -37,7 +37,9 @@ def state(n: int) -> bytes:
 def test_episodes_checkpoints_and_the_summary(tmp_path: Path) -> None:
     logs: list[str] = []
     s = session(tmp_path, logs, checkpoint_every=4)
-    assert s.on_spec(SPEC) and not s.on_spec(SPEC)
+    assert s.on_spec(SPEC) and not s.on_spec(SPEC) and s.spec_mismatch == 0
+    forged = EnvSpec(env="evil", obs_labels=("x", "y", "z"), action_kind="discrete", action_n=2)
+    assert not s.on_spec(forged) and s.spec_mismatch == 1 and "evil, obs 3" in logs[-1]
     s.on_stats({"agent": {"loss_n_real": "6", "loss_n_cf": "2"}})  # the pool columns come from these
     due = [s.on_reward(rew(e, t, done=t == 3)) for e in range(2) for t in range(4)]
     assert due == [False, False, False, True] * 2
@@ -76,3 +78,32 @@ def test_bad_configurations_name_the_fix(tmp_path: Path) -> None:
         session(tmp_path, [], resume=True, checkpoint_file="x.ckpt")
     with pytest.raises(ValueError, match="no usable checkpoint"):
         session(tmp_path / "empty", [], resume=True)
+
+
+def test_a_full_disk_keeps_the_previous_checkpoint_and_the_run_goes_on(tmp_path: Path, monkeypatch) -> None:
+    import errno
+    import os as os_mod
+
+    def full(fd: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    logs: list[str] = []
+    s = session(tmp_path, logs, checkpoint_every=4)
+    s.on_spec(SPEC)
+    for t in range(4):
+        s.on_reward(rew(0, t, done=t == 3))
+    s.asked(final=False)
+    s.save_state(state(1))
+    s.schedule.settled()
+    monkeypatch.setattr(os_mod, "fsync", full)  # from here on every file write fails
+    for t in range(4):
+        s.on_reward(rew(1, t, done=t == 3))  # the metrics row and scalars fail: counted, not fatal
+    s.asked(final=False)
+    s.save_state(state(2))
+    monkeypatch.undo()
+    assert s.checkpoints_written == 1 and s.checkpoint_errors == 1 and "No space left" in logs[-1]
+    assert s.recorder.write_errors >= 1 and s.recorder.episodes == 2 and s.recorder.steps == 8
+    assert not list((tmp_path / "checkpoints").glob(".*.tmp"))  # no torn temporary file left
+    r = session(tmp_path, logs, resume=True)
+    assert r.restore_bytes is not None and Envelope.unpack(r.restore_bytes).agent == {"n": 1}
+    assert s.on_reward(rew(2, 0)) is False and s.recorder.steps == 9  # recording goes on
