@@ -19,19 +19,20 @@ ALGOS: tuple[str, ...] = (
     "sac-cea",
     "sac-cea-per",
     "ppo",
+    "mbpo",
 )
 """Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or
-``-per``; and ``ppo`` (on-policy: no replay, so neither)."""
+``-per``; ``ppo`` (on-policy: no replay, so neither) and ``mbpo`` (SAC on model rollouts)."""
 
-DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac", "ppo")))
-BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac", "ppo")))
+DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac", "ppo", "mbpo")))
+BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac", "ppo", "mbpo")))
 
 
 class AlgoParts(NamedTuple):
     """What an algo name means."""
 
     backbone: str
-    """``rdqn``, ``ddpg``, ``sac`` or ``ppo`` (SAC and PPO take either action kind)."""
+    """``rdqn``, ``ddpg``, ``sac``, ``ppo`` or ``mbpo`` (the last three take either action kind)."""
     cea: bool
     """Counterfactual experience augmentation attached to the replay buffer."""
     per: bool

@@ -288,7 +288,47 @@ class PPOConfig:
             )
 
 
-C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig, PPOConfig)
+@dataclass(frozen=True)
+class MBPOConfig(SACConfig):
+    """MBPO: SAC (the fields above, the paper's SAC-discrete settings) trained on a mix of real rows
+    and one-step rollouts of a learned ensemble model of next state, reward and termination."""
+
+    real_ratio: float = 0.5
+    """Share of real rows in each SAC batch; the rest come from the model's rollouts (paper: 0.5)."""
+    rollout_batch: int = 1000
+    """Real states rolled out through the model per rollout round (paper: 1000)."""
+    rollout_length: int = 1
+    """Model steps per rollout (paper: 1)."""
+    model_alpha: float = 0.01
+    """Weight of the ensemble's log-variance bounds in its loss (paper: 0.01)."""
+    ensemble_size: int = 5
+    """Members of the model ensemble; a rollout row uses one drawn at random."""
+    model_hidden: int = 200
+    """Width of the model's hidden layers (MBPO's usual 200)."""
+    model_lr: float = 1e-3
+    """Adam learning rate of the model."""
+    model_every: int = 250
+    """Env steps between model training and rollout rounds (MBPO's usual 250)."""
+    model_updates: int = 100
+    """Minibatch steps of model training per round."""
+    model_batch: int = 256
+    """Real rows per model minibatch."""
+    model_pool_rounds: int = 10
+    """Rollout rounds the model pool keeps (its capacity: this x rollout_batch x rollout_length)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _in_range("real_ratio", self.real_ratio, 0.0, 1.0)
+        _in_range("model_alpha", self.model_alpha, 0.0, math.inf, hi_open=True)
+        _in_range("model_lr", self.model_lr, 0.0, math.inf, lo_open=True, hi_open=True)
+        for name in (
+            "rollout_batch", "rollout_length", "ensemble_size", "model_hidden", "model_every",
+            "model_updates", "model_batch", "model_pool_rounds",
+        ):  # fmt: skip
+            _positive_int(name, getattr(self, name))
+
+
+C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig, PPOConfig, MBPOConfig)
 
 
 def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:

@@ -10,8 +10,9 @@ import torch
 
 from cea_ros.core.agent import Agent
 from cea_ros.core.algos import BOX_ALGOS, DISCRETE_ALGOS, parse_algo
-from cea_ros.core.config import DDPGConfig, PPOConfig, RainbowConfig, SACConfig, config_with_overrides
+from cea_ros.core.config import DDPGConfig, MBPOConfig, PPOConfig, RainbowConfig, SACConfig, config_with_overrides
 from cea_ros.core.ddpg import DDPGAgent
+from cea_ros.core.mbpo import MBPOAgent
 from cea_ros.core.ppo import PPOAgent
 from cea_ros.core.rainbow import RainbowAgent
 from cea_ros.core.sac import SACAgent
@@ -42,7 +43,7 @@ def build_agent(
     """Build the agent for ``algo`` on ``space``.
 
     ``overrides`` holds fields of the backbone's config (:class:`RainbowConfig`,
-    :class:`DDPGConfig`, :class:`SACConfig` or :class:`PPOConfig`) and, for the ``-cea`` algos, an
+    :class:`DDPGConfig`, :class:`SACConfig`, :class:`PPOConfig` or :class:`MBPOConfig`) and, for the ``-cea`` algos, an
     optional ``"cea"`` dict handed to ``build_augmenter``. ``per`` is chosen by the algo name and cannot be overridden.
     """
     parts = parse_algo(algo)
@@ -66,6 +67,8 @@ def build_agent(
         agent = RainbowAgent(space, config_with_overrides(RainbowConfig(), opts), seed, device)
     elif parts.backbone == "sac":
         agent = SACAgent(space, config_with_overrides(SACConfig(), opts), seed, device)
+    elif parts.backbone == "mbpo":
+        agent = MBPOAgent(space, config_with_overrides(MBPOConfig(), opts), seed, device)
     else:
         agent = DDPGAgent(space, config_with_overrides(DDPGConfig(), opts), seed, device)
     if parts.cea:

@@ -34,7 +34,7 @@ from cea_ros.core.networks import (
 )
 from cea_ros.core.spaces import SpaceSpec
 
-_SHAPE_FIELDS = ("hidden", "hidden_layers", "buffer_size", "per")
+_SHAPE_FIELDS: tuple[str, ...] = ("hidden", "hidden_layers", "buffer_size", "per")
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 """Clamp of the Gaussian policy's log standard deviation (the SAC paper's code)."""
 

@@ -27,6 +27,7 @@ def returns(run_dir: Path) -> list[str]:
         ("pendulum", "sac-per", 800),
         ("cartpole", "ppo", 700),
         ("pendulum", "ppo", 800),
+        ("cartpole", "mbpo", 700),
     ],
 )
 def test_stack_and_direct_loop_learn_the_same(tmp_path: Path, env: str, algo: str, steps: int) -> None:

@@ -22,7 +22,7 @@ HAVE_AUGMENTER = importlib.util.find_spec("cea_ros.core.augmenter") is not None
 
 def test_algo_names():
     assert ALGOS[:8] == ("rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per", "ddpg", "ddpg-per", "ddpg-cea", "ddpg-cea-per")
-    assert ALGOS[8:] == ("sac", "sac-per", "sac-cea", "sac-cea-per", "ppo")
+    assert ALGOS[8:] == ("sac", "sac-per", "sac-cea", "sac-cea-per", "ppo", "mbpo")
     assert parse_algo("ppo") == ("ppo", False, False)
     assert parse_algo("sac-cea") == ("sac", True, False)
     assert parse_algo("rdqn-cea-per") == ("rdqn", True, True)
