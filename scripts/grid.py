@@ -35,14 +35,18 @@ ROOT = Path(__file__).resolve().parents[1]
 TASKS = {"highway": "discrete", "sumo": "discrete", "cartpole": "discrete", "pendulum": "box", "lunar": "box"}
 """Tasks a grid may name, with their action kind."""
 PAPER_GRID: list[dict[str, Any]] = [
-    {"task": t, "algos": ["rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per", "sac", "ppo"], "seeds": [42, 43, 44, 45]}
+    {
+        "task": t,
+        "algos": ["rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per", "sac", "ppo", "mbpo"],
+        "seeds": [42, 43, 44, 45],
+    }
     for t in ("highway", "sumo")
 ] + [
     {"task": t, "algos": ["ddpg", "ddpg-per", "ddpg-cea", "ddpg-cea-per", "sac", "ppo"], "seeds": list(range(1, 8))}
     for t in ("pendulum", "lunar")
 ]
-"""The paper's comparison (its seeds; MBPO is not built yet), 20 000 steps per cell: the paper's
-step counts (SUMO 60 000, Highway 20 000, DDPG 300 episodes) or 20k, whichever is smaller."""
+"""The paper's comparison (its algorithms per task and its seeds), 20 000 steps per cell: the
+paper's step counts (SUMO 60 000, Highway 20 000, DDPG 300 episodes) or 20k, whichever is smaller."""
 PAPER_STEPS = 20_000
 DONE, FAILED, QUEUED, RUNNING = "done", "failed", "queued", "running"
 
