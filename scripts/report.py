@@ -50,7 +50,15 @@ PAPER_TABLE2 = {
               "DDPG": (-143.2, 105.4, -113.0)},
 }  # fmt: skip
 """The paper's Table 2 (Mean, Std, Final of the return), for comparison only."""
-PAPER_NAME = {"rdqn": "RDQN", "ddpg": "DDPG", "sac": "SAC", "ppo": "PPO", "rdqn-cea": "CEA", "ddpg-cea": "CEA"}
+PAPER_NAME = {
+    "rdqn": "RDQN",
+    "ddpg": "DDPG",
+    "sac": "SAC",
+    "ppo": "PPO",
+    "mbpo": "MBPO",
+    "rdqn-cea": "CEA",
+    "ddpg-cea": "CEA",
+}
 """Our algo name -> the paper's row."""
 
 
