@@ -6,9 +6,11 @@
 Starts ``run_stack.py`` (arguments after ``--`` go to it) and samples, once a second, the resident
 memory (RSS, from /proc) of its process tree and the steps recorded so far (metrics.csv). Memory
 after warm-up is read at ``--warmup-share`` of the steps (by then the replay pool, 20 000 rows by
-default, is full); growth = (the largest RSS after warm-up - RSS at warm-up) / RSS at warm-up. One
-JSON line: steps, wall, RSS at warm-up and at the end (MiB), growth; ``--samples`` writes every
-sample as CSV. Exit 1 when the run failed or recorded fewer steps than asked.
+default, is full); growth = (the largest RSS while training after warm-up - RSS at warm-up) / RSS
+at warm-up (what run_stack does after the last step, e.g. SUMO's final evaluation with its own
+simulators, is reported apart). One JSON line; ``--samples`` writes every sample as CSV, and
+``--from-samples CSV`` reads one back instead of running. Exit 1 when the run failed or recorded
+fewer steps than asked.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from scripts.common import OneLineParser
 
@@ -52,6 +55,22 @@ def recorded_steps(run_dir: Path) -> int:
         return 0
 
 
+def summarise(samples: list[tuple[float, int, int]], steps: int, warmup_share: float) -> dict[str, Any] | None:
+    """Memory figures of ``(t, steps, rss_kib)`` samples; None with fewer than two after warm-up."""
+    training = [r for _, s, r in samples if warmup_share * steps <= s < steps and r > 0]
+    after = [r for _, s, r in samples if s >= steps and r > 0]
+    if len(training) < 2:
+        return None
+    return {
+        "samples": len(samples),
+        "rss_warm_mib": round(training[0] / 1024, 1),
+        "rss_max_training_mib": round(max(training) / 1024, 1),
+        "rss_last_training_mib": round(training[-1] / 1024, 1),
+        "growth": round((max(training) - training[0]) / training[0], 4),
+        "rss_max_after_training_mib": round(max(after) / 1024, 1) if after else None,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run and sample; print the result line."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -63,9 +82,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="the run folder")
     p.add_argument("--warmup-share", type=float, default=0.25, help="share of the steps that is warm-up")
     p.add_argument("--samples", default="", help="CSV file for every (time, steps, RSS) sample")
+    p.add_argument("--from-samples", default="", help="summarise this samples CSV instead of running")
     args = p.parse_args(own)
     if not 0 < args.warmup_share < 1 or args.steps < 1:
         p.error("--warmup-share must be in (0, 1) and --steps >= 1")
+    if args.from_samples:
+        rows = [line.split(",") for line in Path(args.from_samples).read_text().splitlines()[1:]]
+        got = summarise([(float(t), int(s), int(r)) for t, s, r in rows], args.steps, args.warmup_share)
+        print(json.dumps({"env": args.env, "steps": args.steps, **(got or {})}))
+        return 0 if got else 1
     out = Path(args.out)
     cmd = [sys.executable, str(ROOT / "scripts" / "run_stack.py"), "--env", args.env, "--steps", str(args.steps)]
     cmd += ["--run-dir", str(out), "--no-progress", *extra]
@@ -80,23 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.samples:
         Path(args.samples).write_text("t_s,steps,rss_kib\n" + "".join(f"{t:.1f},{s},{r}\n" for t, s, r in samples))
     steps = recorded_steps(out)
-    warm = [r for _, s, r in samples if s >= args.warmup_share * args.steps and r > 0]
-    if proc.returncode != 0 or steps < args.steps or len(warm) < 2:
+    result = summarise(samples, args.steps, args.warmup_share)
+    if proc.returncode != 0 or steps < args.steps or result is None:
         tail = err.strip().splitlines()[-1:] or ["(no stderr)"]
-        print(f"bench_soak.py: run_stack exited {proc.returncode} with {steps} of {args.steps} steps "
-              f"and {len(warm)} samples after warm-up: {tail[0]}", file=sys.stderr)  # fmt: skip
+        print(f"bench_soak.py: run_stack exited {proc.returncode} with {steps} of {args.steps} steps: {tail[0]}",
+              file=sys.stderr)  # fmt: skip
         return 1
-    result = {
-        "env": args.env,
-        "steps": steps,
-        "wall_s": round(wall, 1),
-        "samples": len(samples),
-        "rss_warm_mib": round(warm[0] / 1024, 1),
-        "rss_max_after_warm_mib": round(max(warm) / 1024, 1),
-        "rss_end_mib": round(warm[-1] / 1024, 1),
-        "growth": round((max(warm) - warm[0]) / warm[0], 4),
-        "cpu": os.uname().machine,
-    }
+    result = {"env": args.env, "steps": steps, "wall_s": round(wall, 1), **result, "cpu": os.uname().machine}
     print(json.dumps(result), flush=True)
     return 0
 
