@@ -21,6 +21,7 @@ from cea_ros.core.networks import (
     AugmenterLike,
     UpdateSchedule,
     finite_rows,
+    optimizer_step,
     saveable,
     transition_is_finite,
 )
@@ -162,11 +163,7 @@ class OffPolicyAgent:
 
     def _optimize(self, optimizer: torch.optim.Optimizer, loss: torch.Tensor, module: torch.nn.Module) -> None:
         """One optimiser step on ``loss``, gradients clipped to ``max_grad_norm`` when that is > 0."""
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.config.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(module.parameters(), self.config.max_grad_norm)
-        optimizer.step()
+        optimizer_step(optimizer, loss, module, self.config.max_grad_norm)
 
     # ------------------------------------------------------------------------- persistence
     def _space_state(self) -> dict[str, Any]:

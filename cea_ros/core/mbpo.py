@@ -23,7 +23,7 @@ from torch import nn
 
 from cea_ros.core.buffers import Batch, ReplayBuffer
 from cea_ros.core.config import MBPOConfig
-from cea_ros.core.networks import clone_state, derive_seeds, load_optimizer_state, mlp
+from cea_ros.core.networks import clone_state, derive_seeds, load_optimizer_state, mlp, optimizer_step
 from cea_ros.core.sac import SACAgent
 from cea_ros.core.spaces import SpaceSpec
 
@@ -142,9 +142,7 @@ class MBPOAgent(SACAgent):
                 nll = (((mean - target) ** 2) * torch.exp(-logvar) + logvar).mean()
                 total = total + nll + F.binary_cross_entropy_with_logits(logit, d)
             loss = total / cfg.ensemble_size + cfg.model_alpha * (m.max_logvar.sum() - m.min_logvar.sum())
-            self.model_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            self.model_opt.step()
+            optimizer_step(self.model_opt, loss, m, 0.0)
         return float(loss.item())
 
     @torch.no_grad()

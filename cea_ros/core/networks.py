@@ -185,6 +185,17 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
     target.load_state_dict(source.state_dict())
 
 
+def optimizer_step(
+    optimizer: torch.optim.Optimizer, loss: torch.Tensor, module: nn.Module, max_grad_norm: float
+) -> None:
+    """One optimiser step on ``loss``, the gradients of ``module`` clipped to ``max_grad_norm`` when > 0."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if max_grad_norm > 0:
+        torch.nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
+    optimizer.step()
+
+
 def finite_rows(*arrays: np.ndarray) -> np.ndarray:
     """Boolean mask of the rows (first axis) where every value of every array is finite."""
     mask = np.ones(len(arrays[0]), dtype=bool)

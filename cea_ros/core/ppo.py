@@ -24,7 +24,15 @@ from torch import nn
 
 from cea_ros.core.agent import Transition
 from cea_ros.core.config import PPOConfig, config_to_dict
-from cea_ros.core.networks import BoxModule, clone_state, derive_seeds, load_optimizer_state, mlp, transition_is_finite
+from cea_ros.core.networks import (
+    BoxModule,
+    clone_state,
+    derive_seeds,
+    load_optimizer_state,
+    mlp,
+    optimizer_step,
+    transition_is_finite,
+)
 from cea_ros.core.spaces import SpaceSpec
 
 _SHAPE_FIELDS = ("hidden", "hidden_layers", "rollout_steps")
@@ -193,8 +201,8 @@ class PPOAgent:
                 surrogate = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
                 actor_loss = -surrogate.mean() - cfg.entropy_coef * entropy.mean()
                 critic_loss = F.mse_loss(self.critic(obs_t[idx]).squeeze(-1), ret_t[idx])
-                self._step(self.actor_opt, actor_loss, self.actor)
-                self._step(self.critic_opt, critic_loss, self.critic)
+                optimizer_step(self.actor_opt, actor_loss, self.actor, cfg.max_grad_norm)
+                optimizer_step(self.critic_opt, critic_loss, self.critic, cfg.max_grad_norm)
                 self.grad_steps += 1
                 clipped = float(((ratio - 1).abs() > cfg.clip).float().mean().item())
                 info = {
@@ -205,13 +213,6 @@ class PPOAgent:
         self.rollout = []
         self.updates += 1
         return {**info, "clip_fraction": clipped, "updates": float(self.updates), "grad_steps": float(self.grad_steps)}
-
-    def _step(self, optimizer: torch.optim.Optimizer, loss: torch.Tensor, module: nn.Module) -> None:
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.config.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(module.parameters(), self.config.max_grad_norm)
-        optimizer.step()
 
     # ------------------------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
