@@ -86,6 +86,34 @@ def test_failed_write_leaves_the_previous_file(tmp_path: Path, monkeypatch) -> N
     assert target.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["x.ckpt"]
 
 
+def _write_forever(target: str) -> None:
+    """Child process: rewrite ``target`` with whole 8 MiB blocks of one byte value, alternating."""
+    k = 0
+    while True:
+        write_bytes_atomic(Path(target), bytes([65 + k % 2]) * (8 << 20))
+        k += 1
+
+
+def test_kill_9_during_a_write_leaves_a_whole_file(tmp_path: Path) -> None:
+    """SIGKILL a writer at several moments: the file is always one whole version, never torn."""
+    import multiprocessing
+    import signal
+    import time
+
+    target = tmp_path / "x.ckpt"
+    write_bytes_atomic(target, b"B" * (8 << 20))
+    ctx = multiprocessing.get_context("spawn")
+    for delay in (0.3, 0.45, 0.6, 0.75):
+        proc = ctx.Process(target=_write_forever, args=(str(target),))
+        proc.start()
+        time.sleep(delay)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join()
+        data = target.read_bytes()
+        assert len(data) == 8 << 20 and data.count(data[:1]) == len(data), delay
+    assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["x.ckpt"]
+
+
 def test_envelope_round_trip_and_its_errors() -> None:
     from cea_ros.core.checkpoint import Envelope
 
