@@ -6,7 +6,6 @@ this node decodes actions for it, publishes what it asks to, and drives its watc
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -20,6 +19,7 @@ from msgs_py.errors import ContractError
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 from node_common.lifecycle import ManagedNode
+from node_common.logs import KeyedLog
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
@@ -53,7 +53,7 @@ class BridgeNode(ManagedNode):
         self.topics = Topics.of(self.cfg.namespace)
         self._obs_msg: Float64MultiArray | None = None  # the asked observation, for re-sends
         self._rew_msg: Float64MultiArray | None = None
-        self._logged_at: dict[str, float] = {}  # throttle key -> last logged
+        self._log = KeyedLog(self.get_logger())
         if self.cfg.autostart:
             self.start()
 
@@ -138,18 +138,7 @@ class BridgeNode(ManagedNode):
 
     def log(self, level: str, msg: str, throttle: str = "") -> None:
         """Log through the node's logger; a ``throttle`` key logs at most once a second."""
-        if throttle:
-            now = time.monotonic()
-            if now - self._logged_at.get(throttle, -1e9) < 1.0:
-                return
-            self._logged_at[throttle] = now
-        logger = self.get_logger()  # one call site per severity: rclpy requires it
-        if level == "error":
-            logger.error(msg)
-        elif level == "warning":
-            logger.warning(msg)
-        else:
-            logger.info(msg)
+        self._log(level, msg, throttle)
 
     # ------------------------------------------------------------ callbacks
 
