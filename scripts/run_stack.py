@@ -36,7 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
     d = StackConfig()  # the one set of defaults
     p = OneLineParser(prog="run_stack.py", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--env", default=d.env, choices=ENV_NAMES, help=f"simulator (default: {d.env})")
-    p.add_argument("--steps", type=int, default=d.steps, help=f"decisions to run (default {d.steps})")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=d.steps,
+        help=f"decisions to run in this sitting (default {d.steps}; with --resume: on top of the checkpoint's)",
+    )
     p.add_argument("--episodes", type=int, default=d.episodes, help="stop after N episodes (0 = no limit)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--run-dir", default=d.run_dir, help="output folder (default runs/<env>-<time>)")
