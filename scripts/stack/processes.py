@@ -84,6 +84,17 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
                     )
         bar.update(monitor.steps, monitor.episodes, monitor.last_return)
         monitor.close()
+        gone = procs["bridge"].returncode
+        if gone != 0 and not interrupted and procs["trainer"].poll() is None:
+            # The bridge died (it said neither finished nor stopped): the trainer takes its final
+            # checkpoint from the agent now, at the steps it recorded, instead of waiting for it.
+            print(
+                f"run_stack: the bridge process exited with code {gone}; the trainer keeps the state "
+                f"(a final checkpoint): continue with --resume {run_dir}",
+                file=sys.stderr,
+                flush=True,
+            )
+            procs["trainer"].send_signal(signal.SIGINT)
         try:  # the trainer exits by itself once the final checkpoint is written
             procs["trainer"].wait(timeout=60)
         except subprocess.TimeoutExpired:

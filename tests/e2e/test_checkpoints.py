@@ -190,6 +190,42 @@ def test_kill_9_of_the_agent_then_resume(tmp_path: Path) -> None:
     assert after["node_stats"]["agent"]["restored"] == "1" and after["resumed_from"].endswith(".ckpt")
 
 
+def test_kill_9_of_the_bridge_keeps_the_state_and_resume_continues(tmp_path: Path) -> None:
+    d = tmp_path / "run"
+    args = ["--env", "fake", "--algo", "random", "--steps", "1000000", "--run-dir", str(d), "--processes"]
+    proc = subprocess.Popen(
+        SCRIPT + args + ["--checkpoint-every", "200", "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (d / "checkpoints" / "step-000000200.ckpt").exists():
+            time.sleep(0.05)
+        os.kill(_child_pid(proc.pid, "sim_bridge.node"), signal.SIGKILL)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        stopped_in = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1 and stopped_in < 20, err[-3000:]
+    assert "the bridge process exited with code -9; the trainer keeps the state" in err
+    s = summary(d)
+    assert s["exit_codes"]["bridge"] == -signal.SIGKILL
+    kept = s["steps"]
+    assert (d / "checkpoints" / f"step-{kept:09d}.ckpt").exists()  # a final checkpoint at the recorded steps
+    r = run(["--env", "fake", "--algo", "random", "--steps", "100", "--resume", str(d)])
+    assert r.returncode == 0, r.stderr[-3000:]
+    after = summary(d)
+    assert after["steps"] == kept + 100 and after["node_stats"]["agent"]["restored"] == "1"
+    eps = episodes(d)
+    missing = sorted(set(range(eps[-1] + 1)) - set(eps))
+    assert eps == sorted(set(eps)) and len(missing) <= 1  # ids go on; only the episode the kill cut is missing
+
+
 def _child_pid(parent: int, module: str) -> int:
     """The pid of run_stack's child running ``python -m module``."""
     for entry in Path("/proc").iterdir():
