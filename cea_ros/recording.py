@@ -69,7 +69,9 @@ class MetricsCsv:
         if exists:
             with self.path.open(newline="") as f:
                 header = tuple(next(csv.reader(f), ()))
-            if header != self.columns:
+            if header == self.columns[: -len(POOL_COLUMNS)]:
+                self.columns = header  # a run from before the pool columns: it goes on without them
+            elif header != self.columns:
                 raise ValueError(
                     f"{self.path} has columns {header}, this run writes {self.columns}; "
                     "use a new --run-dir or the same env and metrics"

@@ -107,3 +107,17 @@ def test_a_full_disk_keeps_the_previous_checkpoint_and_the_run_goes_on(tmp_path:
     r = session(tmp_path, logs, resume=True)
     assert r.restore_bytes is not None and Envelope.unpack(r.restore_bytes).agent == {"n": 1}
     assert s.on_reward(rew(2, 0)) is False and s.recorder.steps == 9  # recording goes on
+
+
+def test_metrics_csv_resumes_a_file_from_before_the_pool_columns_and_refuses_another(tmp_path: Path) -> None:
+    from cea_ros.recording import MetricsCsv
+
+    old = "episode,step,return,length,wall_s,fallbacks,l1\n0,10,1.0,10,0.1,0,0.5\n"
+    (tmp_path / "metrics.csv").write_text(old)
+    m = MetricsCsv(tmp_path, ("l1",))
+    m.write({"episode": 1, "step": 20, "return": 2.0, "length": 10, "wall_s": 0.1, "fallbacks": 0, "l1": 0.25,
+             "pool_real": 5.0})  # fmt: skip
+    m.close()
+    assert (tmp_path / "metrics.csv").read_text() == old + "1,20,2.0,10,0.1,0,0.25\n"
+    with pytest.raises(ValueError, match="has columns"):
+        MetricsCsv(tmp_path, ("other",))
