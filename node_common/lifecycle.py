@@ -12,9 +12,10 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 
 class ManagedNode(LifecycleNode):
     """A lifecycle node whose subclass makes its resources in :meth:`configure` and frees them in
-    :meth:`release`; ``active`` says whether it is in the active state."""
+    :meth:`release`; ``configured`` and ``active`` say which state it is in."""
 
     active = False
+    configured = False
     configure_error: BaseException | None = None
     _starting = False  # in start(): the caller gets the error, so it is not logged here too
 
@@ -35,7 +36,7 @@ class ManagedNode(LifecycleNode):
             if not self._starting:
                 self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
-        self.configure_error = None
+        self.configure_error, self.configured = None, True
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -51,12 +52,14 @@ class ManagedNode(LifecycleNode):
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Free the resources (:meth:`release`); configure may run again."""
         self.release()
+        self.configured = False
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop and free the resources."""
         self.active = False
         self.release()
+        self.configured = False
         return TransitionCallbackReturn.SUCCESS
 
     def start(self) -> None:

@@ -93,13 +93,13 @@ class BridgeNode(ManagedNode):
 
     @property
     def finished(self) -> bool:
-        """The run reached its limits (or the simulator could not be reset)."""
-        return self.stepper.finished
+        """The run reached its limits (or the simulator could not be reset); False before configure."""
+        return self.configured and self.stepper.finished
 
     @property
     def role_failure(self) -> str:
         """With ``exclusive_roles``: the second publisher that stopped the bridge ("" if none)."""
-        return self.roles.conflict if self.roles.fatal else ""
+        return self.roles.conflict if self.configured and self.roles.fatal else ""
 
     def _agent_present(self) -> bool:
         return (
@@ -204,7 +204,7 @@ def main(args: list[str] | None = None) -> int:
     """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished."""
 
     def on_exit(node: BridgeNode, spin_until: Any) -> None:
-        if not node.finished:  # tell the trainer, which then takes its final checkpoint
+        if node.configured and not node.finished:  # tell the trainer, which then takes its final checkpoint
             node.halt()
             node.finish_pending()
             node.stepper.stopped = True

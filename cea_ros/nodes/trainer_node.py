@@ -79,12 +79,15 @@ class TrainerNode(ManagedNode):
     returns = property(lambda self: self.session.recorder.returns, doc="Returns of the recorded episodes.")
     rows = property(lambda self: self.session.recorder.rows, doc="metrics.csv rows written in this run.")
     last_row = property(lambda self: self.session.recorder.last_row, doc="The last metrics.csv row.")
-    done = property(lambda self: self.session.schedule.done, doc="The final checkpoint is written (or could not be).")
+    done = property(
+        lambda self: self.configured and self.session.schedule.done,
+        doc="The final checkpoint is written (or could not be); False before configure.",
+    )
 
     @property
     def role_failure(self) -> str:
         """With ``exclusive_roles``: the second publisher that stopped the recording ("" if none)."""
-        return self.roles.conflict if self.roles.fatal else ""
+        return self.roles.conflict if self.configured and self.roles.fatal else ""
 
     def _on_spec(self, msg: String) -> None:
         try:
@@ -177,6 +180,8 @@ class TrainerNode(ManagedNode):
 
     def record_problem(self) -> str:
         """Why this run's record is incomplete ("" when complete): see TrainerSession.record_problem."""
+        if not self.configured:
+            return "never configured (autostart is false and no lifecycle manager configured it)"
         return self.session.record_problem(self.topics.reward)
 
     def summary(self) -> dict[str, Any]:
@@ -197,6 +202,8 @@ def main(args: list[str] | None = None) -> int:
     """
 
     def on_exit(node: TrainerNode, spin_until: Any) -> None:
+        if not node.configured:
+            return  # nothing was opened, nothing to write
         if node.cfg.final_checkpoint and not node.done and node.request_checkpoint(final=True):
             spin_until(lambda: node.done, 30.0)
         node.finalize()

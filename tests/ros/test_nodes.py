@@ -541,6 +541,8 @@ def test_managed_bridge_and_trainer_wait_for_their_lifecycle_transitions(ros_con
     try:
         spin_for(ex, 1.0)
         assert agent.session.spec is None and not (tmp_path / "run").exists() and probe.obs == []
+        assert not bridge.finished and bridge.role_failure == "" and not trainer.done
+        assert "never configured" in trainer.record_problem()
         assert change.wait_for_service(timeout_sec=5.0)
         req = ChangeState.Request()
         req.transition.id = LcTransition.TRANSITION_CONFIGURE
