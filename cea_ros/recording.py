@@ -154,6 +154,14 @@ class CheckpointStore:
         self.keep_last = keep_last
         self.manifest_path = self.dir / "manifest.json"
 
+    def sweep(self) -> int:
+        """Remove the temporary files a writer killed mid-write left behind (call it from the
+        folder's one writer, before it writes); returns how many."""
+        stale = list(self.dir.glob(".*.tmp")) if self.dir.is_dir() else []
+        for path in stale:
+            path.unlink(missing_ok=True)
+        return len(stale)
+
     def _manifest(self) -> dict[str, Any]:
         try:
             return json.loads(self.manifest_path.read_text())

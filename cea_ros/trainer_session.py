@@ -49,6 +49,9 @@ class TrainerSession:
         self.eval_csv: MetricsCsv | None = None
         self.tb: ScalarWriter | None = None
         self.store = CheckpointStore(self.run_dir, cfg.keep_last)
+        swept = self.store.sweep()  # the trainer is the folder's one writer
+        if swept:
+            warn(f"removed {swept} temporary file(s) an interrupted checkpoint write left in {self.store.dir}")
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.drops_no_spec = 0
         self.spec_mismatch = 0

@@ -107,6 +107,9 @@ def test_a_full_disk_keeps_the_previous_checkpoint_and_the_run_goes_on(tmp_path:
     r = session(tmp_path, logs, resume=True)
     assert r.restore_bytes is not None and Envelope.unpack(r.restore_bytes).agent == {"n": 1}
     assert s.on_reward(rew(2, 0)) is False and s.recorder.steps == 9  # recording goes on
+    (tmp_path / "checkpoints" / ".step-000000008.ckpt.x.tmp").write_bytes(b"torn")  # as a kill -9 leaves
+    session(tmp_path, logs, resume=True)
+    assert "removed 1 temporary file" in logs[-2] and not list((tmp_path / "checkpoints").glob(".*.tmp"))
 
 
 def test_metrics_csv_resumes_a_file_from_before_the_pool_columns_and_refuses_another(tmp_path: Path) -> None:
