@@ -20,6 +20,7 @@ from cea_ros.nodes.convert import resolve_algo, space_from_spec
 from cea_ros.pairing import ObservationGate, TransitionAssembler
 from msgs_py.codecs import Action, Observation, Reward
 from msgs_py.errors import REJECT_KINDS, ContractError
+from msgs_py.seal import RESTORE, STATE, RunSeal, SealError, is_sealed
 from msgs_py.spec import EnvSpec
 
 Log = Callable[[str], None]
@@ -40,8 +41,10 @@ class AgentSession:
         factory: AgentFactory | None = None,
         spec_topic: str = "spec",
         restore_topic: str = "agent/restore",
+        seal: RunSeal | None = None,
     ) -> None:
         self.cfg = cfg
+        self.seal = seal  # the run token's: the state goes out sealed, only a sealed restore comes in
         self._send, self._warn, self._error, self._info = send, warn, error, info
         self._factory = factory
         self._spec_topic, self._restore_topic = spec_topic, restore_topic
@@ -51,6 +54,8 @@ class AgentSession:
         self._restore_bytes: bytes | None = None  # a checkpoint that came before the spec
         self.restored = False
         self.restore_error = ""
+        self.refused_restore = 0  # restores refused for their seal (run token), or unexpected under one
+        self.save_calls = 0
         self.actions_sent = 0
         self.answers_resent = 0
         self.transitions = 0
@@ -97,23 +102,53 @@ class AgentSession:
             f"spec received: env {spec.env}, obs {spec.obs_size}, action {spec.action_kind}; agent ready{search}"
         )
         if self._restore_bytes is not None:
-            self.restore(self._restore_bytes)
+            self._load(self._restore_bytes)
         return True
 
     def pack(self) -> bytes:
-        """The agent's whole state, serialised (the learning in flight is finished first)."""
+        """The agent's whole state, serialised (the learning in flight is finished first); sealed
+        under the run token when there is one."""
+        self.save_calls += 1
         if self.agent is None or self.spec is None:
             raise RuntimeError(f"no agent yet: waiting for {self._spec_topic}")
         self.wait_for_learning()
         node = {"actions": self.actions_sent, "transitions": self.transitions}
-        return Envelope(self.algo_name, self.spec.to_json(), self.agent.state_dict(), node).pack()
+        data = Envelope(self.algo_name, self.spec.to_json(), self.agent.state_dict(), node).pack()
+        return data if self.seal is None else self.seal.seal(STATE, data)
+
+    def _unseal(self, data: bytes) -> bytes | None:
+        """The checkpoint in a restore message, or None when its seal refuses it (counted, logged)."""
+        why = ""
+        if self.seal is not None:
+            if self.restored or self._restore_bytes is not None or not self.cfg.wait_for_restore:
+                why = "not expected: under a run token the agent takes one checkpoint, with wait_for_restore"
+            else:
+                try:
+                    return self.seal.open(RESTORE, data)
+                except SealError as exc:
+                    why = str(exc)
+        elif is_sealed(data):
+            why = "sealed with a run token: give this agent the trainer's run_token_file"
+        else:
+            return data
+        self.refused_restore += 1
+        self.restore_error = why
+        self._error(f"checkpoint on {self._restore_topic} refused: {why}")
+        return None
 
     def restore(self, data: bytes) -> None:
         """Load a checkpoint (kept until the agent exists); a refused one is logged and remembered."""
-        if self.agent is None or self.spec is None:
-            self._restore_bytes = data
+        opened = self._unseal(data)
+        if opened is None:
             return
+        if self.agent is None or self.spec is None:
+            self._restore_bytes = opened
+            return
+        self._load(opened)
+
+    def _load(self, data: bytes) -> None:
         self._restore_bytes = None
+        assert self.agent is not None and self.spec is not None, "the agent is built first"
         try:
             env = Envelope.unpack(data)
             check_restorable(env, self.spec, self.algo_name)
@@ -251,6 +286,8 @@ class AgentSession:
             "dropped_no_spec": self.drops_no_spec,
             "dropped_waiting_restore": self.drops_waiting_restore,
             "restored": int(self.restored),
+            "refused_restore": self.refused_restore,
+            "save_calls": self.save_calls,
             "spec_mismatch": self.spec_mismatch,
             "act_latency_ms_p50": round(self.latency_ms(0.5), 4),
             "act_latency_ms_p99": round(self.latency_ms(0.99), 4),

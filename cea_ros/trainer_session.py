@@ -29,6 +29,7 @@ from cea_ros.recording import (
 )
 from msgs_py.codecs import Reward
 from msgs_py.errors import REJECT_KINDS
+from msgs_py.seal import RESTORE, STATE, RunSeal, SealError, is_sealed
 from msgs_py.spec import EnvSpec
 
 Log = Callable[[str], None]
@@ -38,10 +39,11 @@ Log = Callable[[str], None]
 class TrainerSession:
     """One run folder being recorded; ``warn``/``error``/``info`` log."""
 
-    def __init__(self, cfg: TrainerConfig, warn: Log, error: Log, info: Log) -> None:
+    def __init__(self, cfg: TrainerConfig, warn: Log, error: Log, info: Log, seal: RunSeal | None = None) -> None:
         if cfg.resume and cfg.checkpoint_file:
             raise ValueError("give resume or checkpoint_file, not both")
         self.cfg = cfg
+        self.seal = seal  # the run token's: the restore goes out sealed, only a sealed state comes in
         self._warn, self._error, self._info = warn, error, info
         self.run_dir = Path(cfg.run_dir)
         self.spec: EnvSpec | None = None
@@ -58,6 +60,7 @@ class TrainerSession:
         self.node_stats: dict[str, dict[str, str]] = {}
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
+        self.refused_state = 0  # agent states refused for their seal (run token)
         self.resumed_from = ""
         self.next_episode = 0  # episode id the bridge starts at (after a resume: the checkpoint's + 1)
         self.restore_bytes: bytes | None = None  # what the node serves on agent/restore
@@ -71,6 +74,8 @@ class TrainerSession:
             path = Path(cfg.checkpoint_file)
             self.restore_bytes = read_checkpoint_file(path)
             self.resumed_from = str(path)
+        if seal is not None and self.restore_bytes is not None:
+            self.restore_bytes = seal.seal(RESTORE, self.restore_bytes)
         self.recorder = EpisodeRecorder(EvalSchedule(cfg.eval_every), warn, steps=steps, episodes=episodes)
         self.schedule = CheckpointScheduler(cfg.checkpoint_every, cfg.checkpoint_timeout_s, FINAL_WAIT_S, steps)
 
@@ -150,8 +155,15 @@ class TrainerSession:
         self.checkpoint_errors += 1
         self._error(why)
 
-    def save_state(self, data: bytes) -> None:
-        """Write the agent's state that was asked for, with the trainer's counters in it."""
+    def save_state(self, data: bytes) -> bool:
+        """Write the agent's state that was asked for, with the trainer's counters in it. False
+        (counted, logged) when its seal refuses it: that was not the agent's answer, keep waiting."""
+        try:
+            data = self._unseal(data)
+        except SealError as exc:
+            self.refused_state += 1
+            self._error(f"agent state refused: {exc}")
+            return False
         try:
             meta = dict(self._asked_meta)
             env = Envelope.unpack(data).with_trainer(meta)
@@ -171,6 +183,14 @@ class TrainerSession:
             self.checkpoints_written += 1
         except (CheckpointError, OSError) as exc:
             self.failed(f"checkpoint not written: {exc}")
+        return True
+
+    def _unseal(self, data: bytes) -> bytes:
+        if self.seal is not None:
+            return self.seal.open(STATE, data)
+        if is_sealed(data):
+            raise SealError("sealed with a run token: give this trainer the agent's run_token_file")
+        return data
 
     # ------------------------------------------------------------ the end
 
@@ -193,6 +213,8 @@ class TrainerSession:
             "resumed_from": self.resumed_from,
             "trainer_drops": {**self.drops, "no_spec": self.drops_no_spec},
             "spec_mismatch": self.spec_mismatch,
+            "refused_state": self.refused_state,
+            "sealed": self.seal is not None,
             "node_stats": self.node_stats,
         }
 

@@ -58,6 +58,10 @@ class AgentNodeConfig:
     from (deployments); False: log it once, naming both, and show it on the stats."""
     wait_for_restore: bool = False
     """Do not act until a checkpoint arrived on agent/restore (resume, deployment)."""
+    run_token_file: str = ""
+    """A file (mode 600) holding the run token shared with the trainer: the state on agent/state is
+    then sealed, and only a checkpoint sealed with the same token, and only one (with
+    wait_for_restore), is restored; others are refused and counted. Empty: nothing sealed."""
 
     def __post_init__(self) -> None:
         if not self.ns:

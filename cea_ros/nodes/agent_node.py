@@ -22,6 +22,7 @@ from cea_ros.nodes.agent_config import AgentFactory, AgentNodeConfig, check_algo
 from msgs_py import codecs
 from msgs_py.codecs import Action
 from msgs_py.errors import ContractError
+from msgs_py.seal import RunSeal
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
@@ -56,6 +57,7 @@ class AgentNode(Node):
             factory=agent_factory,
             spec_topic=self.topics.spec,
             restore_topic=self.topics.agent_restore,
+            seal=RunSeal.from_file(self.cfg.run_token_file, self.topics.ns),
         )
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.observation, self._on_observation, HOT_QOS)

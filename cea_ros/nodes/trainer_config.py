@@ -42,6 +42,10 @@ class TrainerConfig:
     exclusive_roles: bool = False
     """Stop, and exit 1, when a second publisher appears on a topic this node takes a role's messages
     from (deployments); False: log it once, naming both, and show it on the stats."""
+    run_token_file: str = ""
+    """A file (mode 600) holding the run token shared with the agent: the checkpoint served on
+    agent/restore is then sealed, and only agent states sealed with the same token are written
+    (others are refused, counted, and do not end the wait for the real one). Empty: nothing sealed."""
     resume: bool = False
     """Continue the run in run_dir: serve its newest valid checkpoint on agent/restore, keep the
     counters, and append to metrics.csv (rows after that checkpoint are dropped: that work is lost)."""

@@ -21,6 +21,7 @@ from cea_ros.nodes.trainer_config import EARLY_LIMIT, TrainerConfig
 from cea_ros.trainer_session import TrainerSession
 from msgs_py import codecs
 from msgs_py.errors import ContractError
+from msgs_py.seal import RunSeal
 from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 from node_common.lifecycle import ManagedNode
 from node_common.params import declare_config
@@ -46,7 +47,8 @@ class TrainerNode(ManagedNode):
     def configure(self) -> None:
         """Open the run folder (read the resume point) and make the topics, service client and timer."""
         log = self.get_logger()
-        self.session = TrainerSession(self.cfg, warn=log.warning, error=log.error, info=log.info)
+        seal = RunSeal.from_file(self.cfg.run_token_file, self.topics.ns)
+        self.session = TrainerSession(self.cfg, warn=log.warning, error=log.error, info=log.info, seal=seal)
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
         self.create_subscription(DiagnosticArray, self.topics.stats, self._on_stats, STATS_QOS)
@@ -171,10 +173,12 @@ class TrainerNode(ManagedNode):
     def _on_state(self, msg: UInt8MultiArray) -> None:
         if not self.session.schedule.in_flight:
             return  # a latched state from before: not asked for
+        answered = True
         try:
-            self.session.save_state(bytes(msg.data))
+            answered = self.session.save_state(bytes(msg.data))
         finally:
-            self._settled()
+            if answered:
+                self._settled()
 
     # ------------------------------------------------------------ the end
 

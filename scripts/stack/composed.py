@@ -13,7 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from node_common.runtime import freeze_startup_objects, make_executor
-from scripts.stack.config import SWITCH_INTERVAL_S, StackConfig, agent_params, bridge_params, trainer_params
+from scripts.stack.config import (
+    SWITCH_INTERVAL_S,
+    StackConfig,
+    agent_params,
+    bridge_params,
+    issue_run_token,
+    trainer_params,
+)
 from scripts.stack.progress import Progress
 
 
@@ -50,8 +57,9 @@ def run_in_process(
         signal_handler_options=SignalHandlerOptions.NO,
     )  # Jazzy: init() is no context manager
     try:
-        trainer = TrainerNode(trainer_params(cfg, run_dir), parameter_overrides=sim_time)
-        agent = AgentNode(agent_factory, agent_params(cfg), parameter_overrides=sim_time)
+        token = issue_run_token(run_dir)
+        trainer = TrainerNode(trainer_params(cfg, run_dir, token), parameter_overrides=sim_time)
+        agent = AgentNode(agent_factory, agent_params(cfg, token), parameter_overrides=sim_time)
         if cfg.live_checkpoint:
             return run_live(cfg, trainer, agent, bar, stop, run_dir)
         bridge = BridgeNode(config=bridge_params(cfg, trainer.session.next_episode), backend_options=cfg.backend)

@@ -107,11 +107,27 @@ def bridge_params(cfg: StackConfig, start_episode: int = 0) -> dict[str, Any]:
     }
 
 
-def trainer_params(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
+RUN_TOKEN_FILE = "run_token"
+"""The run token of a sitting's agent and trainer, in the run folder (mode 600)."""
+
+
+def issue_run_token(run_dir: Path) -> str:
+    """Write a new run token for this sitting's agent and trainer to ``run_dir/run_token`` and
+    return the path: the state and checkpoint they pass each other are sealed with it, so no other
+    node on the domain can read the one or forge the other (``msgs_py.seal``)."""
+    from msgs_py.seal import write_token_file
+
+    path = run_dir / RUN_TOKEN_FILE
+    write_token_file(path)
+    return str(path)
+
+
+def trainer_params(cfg: StackConfig, run_dir: Path, token_file: str = "") -> dict[str, Any]:
     if cfg.live_checkpoint:
         return {
             "ns": cfg.namespace,
             "run_dir": str(run_dir),
+            "run_token_file": token_file,
             "checkpoint_file": cfg.live_checkpoint,
             "final_checkpoint": False,
             "exclusive_roles": cfg.exclusive_roles,
@@ -124,10 +140,11 @@ def trainer_params(cfg: StackConfig, run_dir: Path) -> dict[str, Any]:
         "eval_every": cfg.eval_every,
         "keep_last": cfg.keep_last,
         "exclusive_roles": cfg.exclusive_roles,
+        "run_token_file": token_file,
     }
 
 
-def agent_params(cfg: StackConfig) -> dict[str, Any]:
+def agent_params(cfg: StackConfig, token_file: str = "") -> dict[str, Any]:
     live = bool(cfg.live_checkpoint)
     return {
         "ns": cfg.namespace,
@@ -139,6 +156,7 @@ def agent_params(cfg: StackConfig) -> dict[str, Any]:
         "learn": not live,
         "eval_every": 0 if live else cfg.eval_every,
         "exclusive_roles": cfg.exclusive_roles,
+        "run_token_file": token_file,
     }
 
 

@@ -13,7 +13,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from scripts.stack.config import StackConfig, agent_params, bridge_params, start_episode, trainer_params
+from scripts.stack.config import (
+    StackConfig,
+    agent_params,
+    bridge_params,
+    issue_run_token,
+    start_episode,
+    trainer_params,
+)
 from scripts.stack.progress import Progress
 
 
@@ -32,11 +39,12 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
     """Run each node in its own OS process (DDS between them); returns the summary."""
     run_dir = cfg.resolved_run_dir()
     sim_time = {"use_sim_time": cfg.sim_time}
+    token = issue_run_token(run_dir)
     params = write_params_file(
         run_dir / "params.yaml",
         {
-            "trainer": {**sim_time, **trainer_params(cfg, run_dir)},
-            "agent": {**sim_time, **agent_params(cfg)},
+            "trainer": {**sim_time, **trainer_params(cfg, run_dir, token)},
+            "agent": {**sim_time, **agent_params(cfg, token)},
             "bridge": {**bridge_params(cfg, start_episode(cfg, run_dir)), **cfg.backend},
         },
     )

@@ -574,3 +574,62 @@ def test_a_failed_configure_is_refused_and_kept(ros_context, tmp_path) -> None:
         trainer.destroy_node()
     with pytest.raises(ValueError, match="no usable checkpoint"):  # autostart raises it
         TrainerNode({"ns": NS, "run_dir": str(tmp_path), "resume": True}, context=ros_context)
+
+
+def test_under_a_run_token_a_stranger_cannot_read_the_state_or_restore_its_own(ros_context, tmp_path) -> None:
+    # issue 13 C: the agent and the trainer share a run token; a third node on the domain calls
+    # agent/save, reads agent/state and publishes a well-formed checkpoint on agent/restore.
+    import rclpy
+    from std_msgs.msg import UInt8MultiArray
+    from std_srvs.srv import Trigger
+
+    from cea_ros.core.checkpoint import CheckpointError, Envelope
+    from msgs_py.seal import is_sealed, write_token_file
+    from msgs_py.topics import STATE_QOS
+
+    token = tmp_path / "run_token"
+    write_token_file(token)
+    sealed = {"ns": NS, "run_token_file": str(token)}
+    bridge = BridgeNode(
+        FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 40, "min_reward_readers": 2}, context=ros_context
+    )
+    agent = AgentNode(None, {**sealed, "algo": "random"}, context=ros_context)
+    trainer = TrainerNode({**sealed, "run_dir": str(tmp_path / "run")}, context=ros_context)
+    stranger = rclpy.create_node("stranger", context=ros_context)
+    heard: list[bytes] = []
+    stranger.create_subscription(UInt8MultiArray, T.agent_state, lambda m: heard.append(bytes(m.data)), STATE_QOS)
+    save = stranger.create_client(Trigger, T.agent_save)
+    ex = make_executor(ros_context, bridge, agent, trainer, stranger)
+    try:
+        assert spin_until(ex, lambda: agent.session.agent is not None and save.service_is_ready(), 10)
+        save.call_async(Trigger.Request())  # the agent answers anyone, but what it publishes is sealed
+        assert spin_until(ex, lambda: bridge.finished and trainer.done, 30)
+    finally:
+        teardown(ex, bridge, agent, trainer, stranger)
+    assert heard and all(is_sealed(h) for h in heard)
+    with pytest.raises(CheckpointError):
+        Envelope.unpack(heard[0])
+    assert trainer.session.checkpoints_written == 1 and trainer.session.refused_state == 0
+    (ckpt,) = (tmp_path / "run" / "checkpoints").glob("step-*.ckpt")
+    forged = Envelope.unpack(ckpt.read_bytes())  # a well-formed checkpoint, published in plain
+    forged = dataclasses.replace(forged, node={"actions": 999, "transitions": 999})
+
+    # A deployment: the stranger's checkpoint is there first (latched); the trainer's sealed one wins.
+    stranger = rclpy.create_node("stranger", context=ros_context)
+    pub = stranger.create_publisher(UInt8MultiArray, T.agent_restore, STATE_QOS)
+    pub.publish(UInt8MultiArray(data=array.array("B", forged.pack())))
+    agent = AgentNode(None, {**sealed, "algo": "random", "wait_for_restore": True}, context=ros_context)
+    ex = make_executor(ros_context, agent, stranger)
+    try:
+        assert spin_until(ex, lambda: agent.session.refused_restore == 1, 10)
+        trainer = TrainerNode(
+            {**sealed, "run_dir": str(tmp_path / "live"), "checkpoint_file": str(ckpt), "final_checkpoint": False},
+            context=ros_context,
+        )
+        ex.add_node(trainer)
+        bridge = BridgeNode(FakeBackend(episode_steps=10), {"ns": NS, "max_steps": 10}, context=ros_context)
+        ex.add_node(bridge)
+        assert spin_until(ex, lambda: agent.session.restored, 10)
+    finally:
+        teardown(ex, agent, stranger, trainer, bridge)
+    assert agent.session.transitions != 999 and agent.stats()["refused_restore"] == 1

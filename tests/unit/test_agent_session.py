@@ -12,6 +12,7 @@ from cea_ros.core.agent import Transition
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.agent_config import AgentNodeConfig
 from msgs_py.codecs import Action, Observation, Reward
+from msgs_py.seal import RESTORE, STATE, RunSeal
 from msgs_py.spec import EnvSpec
 
 SPEC = EnvSpec(env="fake", obs_labels=("a", "b"), action_kind="discrete", action_n=3)
@@ -41,7 +42,7 @@ class CountingAgent:
         self.weights = float(state["weights"])
 
 
-def make(**cfg: Any) -> tuple[AgentSession, list[Action], list[str]]:
+def make(seal: RunSeal | None = None, **cfg: Any) -> tuple[AgentSession, list[Action], list[str]]:
     sent: list[Action] = []
     logs: list[str] = []
     s = AgentSession(
@@ -51,6 +52,7 @@ def make(**cfg: Any) -> tuple[AgentSession, list[Action], list[str]]:
         error=logs.append,
         info=lambda m: None,
         factory=CountingAgent,
+        seal=seal,
     )
     return s, sent, logs
 
@@ -113,3 +115,34 @@ def test_a_second_spec_is_counted_and_a_checkpoint_round_trips() -> None:
     t.restore(data)
     assert t.ready() and t.restored and t.transitions == 1 and t.actions_sent == 2
     assert isinstance(t.agent, CountingAgent) and t.agent.weights == 1.0
+
+
+def test_under_a_run_token_the_state_is_sealed_and_only_one_sealed_restore_loads() -> None:
+    mine, theirs = RunSeal("the run's own token", "fake"), RunSeal("another run's token", "fake")
+    s, _, _ = make(seal=mine)
+    s.on_spec(SPEC)
+    s.on_observation(obs(0, 0))
+    s.on_reward(rew(0, 0, 0.0))
+    s.on_observation(obs(0, 1))
+    sealed = s.pack()
+    assert s.save_calls == 1 and b"weights" not in sealed
+    plain = mine.open(STATE, sealed)  # what the trainer writes to disk
+    forged = theirs.seal(RESTORE, plain)  # a well-formed checkpoint, sealed by someone else
+
+    t, _, logs = make(seal=mine, wait_for_restore=True)
+    for bad, why in ((plain, "not sealed"), (forged, "does not open"), (sealed, "does not open")):
+        t.restore(bad)  # before the spec: refused at once, nothing kept
+        assert "refused" in logs[-1] and why in logs[-1]
+    assert t.refused_restore == 3 and t.stats()["refused_restore"] == 3
+    t.restore(mine.seal(RESTORE, plain))
+    t.on_spec(SPEC)
+    assert t.restored and t.ready() and t.transitions == 1
+    t.restore(mine.seal(RESTORE, plain))  # a replay, even a genuine one: one checkpoint per agent
+    assert t.refused_restore == 4 and "not expected" in logs[-1]
+
+    u, _, logs = make(wait_for_restore=True)  # no token here: a sealed checkpoint says what to give
+    u.on_spec(SPEC)
+    u.restore(mine.seal(RESTORE, plain))
+    assert not u.restored and u.refused_restore == 1 and "run_token_file" in logs[-1]
+    u.restore(plain)
+    assert u.restored

@@ -12,17 +12,19 @@ from cea_ros.core.checkpoint import Envelope
 from cea_ros.nodes.trainer_config import TrainerConfig
 from cea_ros.trainer_session import TrainerSession
 from msgs_py.codecs import Reward
+from msgs_py.seal import RESTORE, STATE, RunSeal
 from msgs_py.spec import EnvSpec
 
 SPEC = EnvSpec(env="fake", obs_labels=("a",), action_kind="discrete", action_n=2)
 
 
-def session(tmp_path: Path, logs: list[str], **cfg: object) -> TrainerSession:
+def session(tmp_path: Path, logs: list[str], seal: RunSeal | None = None, **cfg: object) -> TrainerSession:
     return TrainerSession(
         TrainerConfig(ns="fake", run_dir=str(tmp_path), **cfg),  # type: ignore[arg-type]
         warn=logs.append,
         error=logs.append,
         info=logs.append,
+        seal=seal,
     )
 
 
@@ -124,3 +126,29 @@ def test_metrics_csv_resumes_a_file_from_before_the_pool_columns_and_refuses_ano
     assert (tmp_path / "metrics.csv").read_text() == old + "1,20,2.0,10,0.1,0,0.25\n"
     with pytest.raises(ValueError, match="has columns"):
         MetricsCsv(tmp_path, ("other",))
+
+
+def test_under_a_run_token_only_the_agents_sealed_state_is_written_and_the_restore_goes_out_sealed(
+    tmp_path: Path,
+) -> None:
+    logs: list[str] = []
+    seal = RunSeal("the run's own token", "fake")
+    s = session(tmp_path, logs, seal=seal, checkpoint_every=4)
+    s.on_spec(SPEC)
+    for t in range(4):
+        s.on_reward(rew(0, t, done=t == 3))
+    s.asked(final=True)
+    for forged in (state(99), RunSeal("another run's token", "fake").seal(STATE, state(99))):
+        assert s.save_state(forged) is False  # not the answer: the wait for the real one goes on
+    assert s.refused_state == 2 and s.checkpoints_written == 0 and "agent state refused" in logs[-1]
+    assert s.schedule.in_flight
+    assert s.save_state(seal.seal(STATE, state(7))) is True and s.checkpoints_written == 1
+    assert s.summary()["refused_state"] == 2 and s.summary()["sealed"] is True
+
+    r = session(tmp_path, logs, seal=seal, resume=True)
+    assert r.restore_bytes is not None and b'"n"' not in r.restore_bytes
+    assert Envelope.unpack(seal.open(RESTORE, r.restore_bytes)).agent == {"n": 7}  # the file on disk is plain
+    plain = session(tmp_path / "other", logs)
+    plain.on_spec(SPEC)
+    plain.asked(final=True)
+    assert plain.save_state(seal.seal(STATE, state(1))) is False and "run_token_file" in logs[-1]
