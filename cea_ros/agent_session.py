@@ -7,7 +7,6 @@ Tested without ROS in tests/unit/test_agent_session.py.
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
@@ -22,6 +21,7 @@ from msgs_py.codecs import Action, Observation, Reward
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.seal import RESTORE, STATE, RunSeal, SealError, is_sealed
 from msgs_py.spec import EnvSpec
+from node_common.window import RecentWindow
 
 Log = Callable[[str], None]
 """A logger method (the node passes its throttled rclpy logger's)."""
@@ -69,7 +69,7 @@ class AgentSession:
         self.gate = ObservationGate(cfg.eval_every)
         self.pairing = TransitionAssembler(cfg.learn_from_fallback)
         self._answer: Action | None = None  # the last action sent (for a re-sent observation)
-        self._latency_ms: deque[float] = deque(maxlen=1000)
+        self._latency_ms = RecentWindow(1000)
         self._created_at = time.monotonic()
         self._learner = ThreadPoolExecutor(1, thread_name_prefix="learner") if cfg.learn_in_background else None
         self._learning: Future[None] | None = None
@@ -201,7 +201,7 @@ class AgentSession:
             self._send(self._answer)
             self.gate.answered = obs.id
             self.actions_sent += 1
-            self._latency_ms.append((time.perf_counter() - t0) * 1e3)
+            self._latency_ms.add((time.perf_counter() - t0) * 1e3)
         if self.cfg.learn and not evaluating:
             for tr in self.pairing.observation(obs):
                 self._learn_from(tr)
@@ -261,7 +261,7 @@ class AgentSession:
 
     def latency_ms(self, q: float) -> float:
         """Quantile ``q`` of the recent observation -> action latencies (ms); NaN if none."""
-        return float(np.quantile(np.asarray(self._latency_ms), q)) if self._latency_ms else float("nan")
+        return self._latency_ms.quantile(q)
 
     def state(self) -> str:
         """What the agent is doing, in words (the stats' ``state``)."""

@@ -1,8 +1,9 @@
 """When the trainer asks the agent for a checkpoint: one state machine, clock-injected, no ROS.
 
 Periodic checkpoints every ``every`` recorded steps; one at most in flight; a final one once the
-bridge says it finished and every step it reported has been recorded (or ``final_wait_s`` later:
-the stats and the last rewards travel on different topics). A final checkpoint asked for while
+bridge says it finished and every step it reported has been recorded (or once no new step has been
+recorded for ``final_wait_s``: the stats and the last rewards travel on different topics, and a
+trainer that lags behind a flood is still catching up while its count moves). A final checkpoint asked for while
 another is in flight is queued behind it. A checkpoint not delivered within ``timeout_s`` is given
 up. Tested with a fake clock in tests/unit/test_checkpoint_schedule.py.
 """
@@ -48,7 +49,8 @@ class CheckpointScheduler:
         self._next = start_steps - start_steps % every + every if every else 0
         self._asked_at = 0.0
         self._final_due: int | None = None  # the bridge's step count when it said it is done
-        self._final_due_at = 0.0
+        self._final_due_at = 0.0  # when the bridge said so, or the recorded count last moved since
+        self._final_seen = 0  # the recorded count at that moment
         self._bridge_done = False
 
     @property
@@ -106,10 +108,12 @@ class CheckpointScheduler:
             self._final_due, self._final_due_at = reported_steps, self._now()
 
     def final_ready(self, recorded_steps: int) -> bool:
-        """True once (after :meth:`bridge_finished`): every reported step is recorded, or
-        ``final_wait_s`` has passed. The final checkpoint is then to be asked for."""
+        """True once (after :meth:`bridge_finished`): every reported step is recorded, or no new
+        step was recorded for ``final_wait_s``. The final checkpoint is then to be asked for."""
         if self._final_due is None:
             return False
+        if recorded_steps > self._final_seen:
+            self._final_seen, self._final_due_at = recorded_steps, self._now()
         if recorded_steps < self._final_due and self._now() - self._final_due_at < self.final_wait_s:
             return False
         self._final_due = None

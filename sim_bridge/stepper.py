@@ -23,6 +23,7 @@ import numpy as np
 
 from msgs_py.codecs import Action, Observation, Reward, StepId
 from msgs_py.errors import REJECT_KINDS
+from node_common.window import RecentWindow
 from sim_bridge.backends.base import BackendError, SimBackend, SplitStepBackend, StepResult
 from sim_bridge.config import BridgeConfig
 
@@ -103,8 +104,10 @@ class Stepper:
         self._last_obs = np.zeros(self.spec.obs_size)
         self._asked_at = 0.0
         self._sent_at = 0.0
+        self._action_wait_ms = RecentWindow(1000)  # lockstep: observation asked -> its action taken
         self._pending_live: Action | None = None
         self._created_at = now()
+        self._ticked_at = self._created_at  # the watchdog's last run
         self._t_first = 0.0  # first episode started
         self._t_last = 0.0  # last step applied
 
@@ -143,15 +146,21 @@ class Stepper:
         if self.cfg.mode == "live" and self.cfg.realtime:
             self._pending_live = act  # applied at the decision tick; the newest wins
             return
+        self._action_wait_ms.add((self._now() - self._asked_at) * 1e3)
         self._apply(act.values, fallback=False)
 
     def drop(self, kind: str, reason: str) -> None:
-        """Count and log an action message that was not taken (``kind``: one of REJECT_KINDS)."""
+        """Count and log an action message that was not taken (``kind``: one of REJECT_KINDS); run
+        the watchdog if its timer is late (a flood can hold an executor's timer events back for
+        good: measured with rclpy's EventsExecutor, whose queue is first in, first out)."""
         self.drops[kind] += 1
         self._port.log("warning", f"dropped action ({kind}): {reason}", throttle="drop")
+        if not (self.cfg.mode == "live" and self.cfg.realtime) and self._now() - self._ticked_at >= 2 * self.tick_s:
+            self.tick()
 
     def tick(self) -> None:
         """The watchdog: start when the agent is there, re-send, fall back, decide on deadlines."""
+        self._ticked_at = self._now()
         if self.finished or self.halted:
             return
         if self._unfinished is not None and self._now() - self._unfinished_at >= self.tick_s:
@@ -204,6 +213,8 @@ class Stepper:
             "infeasible": self.infeasible,
             "sim_faults": self.sim_faults,
             "run_s": round(max(self._t_last - self._t_first, 0.0), 6),
+            "action_wait_ms_p50": round(self._action_wait_ms.quantile(0.5), 4),
+            "action_wait_ms_p99": round(self._action_wait_ms.quantile(0.99), 4),
         }
         d.update({f"dropped_{k}": v for k, v in self.drops.items()})
         overrides: dict[str, int] = getattr(self.backend, "safety_overrides", {})

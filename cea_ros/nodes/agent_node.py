@@ -24,6 +24,7 @@ from msgs_py.codecs import Action
 from msgs_py.errors import ContractError
 from msgs_py.seal import RunSeal
 from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
+from node_common.logs import KeyedLog
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
@@ -48,11 +49,14 @@ class AgentNode(Node):
             torch.set_num_threads(self.cfg.torch_threads)  # process-wide: this is the process's edge
         self.topics = Topics.of(self.cfg.ns)
         log = self.get_logger()
+        # Throttled here, before rclpy's logger: its own throttle finds the caller's source line
+        # first (~1 ms a call), which under a flood of bad messages is most of the node's time.
+        keyed = KeyedLog(log)
         self.session = AgentSession(
             self.cfg,
             send=self._send,
-            warn=lambda m: log.warning(m, throttle_duration_sec=1.0),
-            error=lambda m: log.error(m, throttle_duration_sec=1.0),
+            warn=lambda m: keyed("warning", m, throttle="warning"),
+            error=lambda m: keyed("error", m, throttle="error"),
             info=log.info,
             factory=agent_factory,
             spec_topic=self.topics.spec,

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 EARLY_LIMIT = 10_000
 """Rewards kept while the spec has not arrived or the trainer is inactive (beyond that dropped and counted)."""
 FINAL_WAIT_S = 2.0
-"""Longest wait, once the bridge says it is done, for the rewards of the steps it reported."""
+"""Once the bridge says it is done: how long the trainer waits for the rewards of the steps it
+reported after the last one it recorded (the wait starts again while the count moves)."""
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from msgs_py.errors import ContractError
 from msgs_py.seal import RunSeal
 from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
 from node_common.lifecycle import ManagedNode
+from node_common.logs import KeyedLog
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
@@ -40,6 +41,7 @@ class TrainerNode(ManagedNode):
         super().__init__("trainer", **node_kwargs)
         self.cfg = declare_config(self, TrainerConfig, config)
         self.topics = Topics.of(self.cfg.ns)
+        self._drop_log = KeyedLog(self.get_logger())  # throttled before rclpy's (slow) throttle
         self._early: list[Float64MultiArray] = []  # rewards before the spec or the activation
         if self.cfg.autostart:
             self.start()
@@ -115,7 +117,7 @@ class TrainerNode(ManagedNode):
             rew = codecs.decode_reward(msg, spec)
         except ContractError as exc:
             self.session.drops[exc.kind] += 1
-            self.get_logger().warning(f"dropped reward ({exc.kind}): {exc.reason}", throttle_duration_sec=1.0)
+            self._drop_log("warning", f"dropped reward ({exc.kind}): {exc.reason}", throttle="drop")
             return
         if self.session.on_reward(rew):
             self.request_checkpoint()

@@ -51,8 +51,12 @@ def test_final_waits_for_the_reported_steps_or_the_wait() -> None:
     s2.bridge_finished(40)
     clock.t += 1.99
     assert not s2.final_ready(10)
+    clock.t += 1.0
+    assert not s2.final_ready(12)  # still catching up: the wait starts again from the last progress
+    clock.t += 1.99
+    assert not s2.final_ready(12)
     clock.t += 0.01
-    assert s2.final_ready(10)
+    assert s2.final_ready(12)
 
 
 def test_timeout_and_unavailable_agent() -> None:

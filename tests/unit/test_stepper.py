@@ -257,3 +257,27 @@ def test_halt_ignores_actions_and_ticks_and_drops_are_counted() -> None:
     clock.t += 5.0
     stepper.tick()
     assert stepper.total_steps == 0 and stepper.fallbacks == 0 and port.kinds() == ["ask", "warning", "warning"]
+
+
+def test_the_wait_for_each_action_is_measured_from_its_ask() -> None:
+    stepper, _, clock = make(max_steps=10)
+    stepper.tick()
+    assert np.isnan(float(stepper.stats()["action_wait_ms_p99"]))
+    for wait_s in (0.001, 0.002, 0.003, 0.004, 0.100):
+        clock.t += wait_s
+        answer(stepper, 1)
+    stats = stepper.stats()
+    assert stats["action_wait_ms_p50"] == pytest.approx(3.0) and stats["action_wait_ms_p99"] == pytest.approx(96.16)
+
+
+def test_a_flood_of_bad_actions_runs_a_starved_watchdog() -> None:
+    # The timer's ticks never come (a flooded executor); the dropped actions run the watchdog.
+    stepper, port, clock = make(max_steps=10, resend_after_s=0.5, fallback_after_s=2.0)
+    stepper.tick()
+    asked = stepper.expected
+    for _ in range(290):  # 2.9 s of bad actions, one every 10 ms
+        clock.t += 0.01
+        stepper.drop("ahead", "a flood")
+    # re-sent at 0.5, 1.0, 1.5 s, the fallback at 2 s, the next step re-sent at 2.5 s
+    assert stepper.resends == 4 and stepper.fallbacks == 1 and stepper.expected != asked
+    assert stepper.drops["ahead"] == 290
