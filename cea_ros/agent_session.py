@@ -20,7 +20,7 @@ from cea_ros.pairing import ObservationGate, TransitionAssembler
 from msgs_py.codecs import Action, Observation, Reward
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.seal import RESTORE, STATE, RunSeal, SealError, is_sealed
-from msgs_py.spec import EnvSpec
+from msgs_py.spec import EnvSpec, foreign_spec
 from node_common.window import RecentWindow
 
 Log = Callable[[str], None]
@@ -78,7 +78,12 @@ class AgentSession:
 
     def on_spec(self, spec: EnvSpec) -> bool:
         """Build the agent for the first spec (True when it was built now); a different later spec
-        is counted and ignored, a repeat of the first ignored."""
+        is counted and ignored, a repeat of the first ignored; a spec of another stream than the
+        configured (or the bound) one is dropped as ``foreign``."""
+        foreign = foreign_spec(spec, self.cfg.stream or (self.spec.stream if self.spec else None), self._spec_topic)
+        if foreign:
+            self.drop("foreign", foreign)
+            return False
         if self.spec is not None:
             if spec != self.spec:
                 self.spec_mismatch += 1
@@ -276,6 +281,7 @@ class AgentSession:
         """Current counters (the agent's part of the stats topic)."""
         d: dict[str, float | int | str] = {
             "state": self.state(),
+            "stream": self.spec.stream if self.spec else "",
             "algo": self.algo_name,
             "actions": self.actions_sent,
             "answers_resent": self.answers_resent,

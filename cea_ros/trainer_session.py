@@ -30,7 +30,7 @@ from cea_ros.recording import (
 from msgs_py.codecs import Reward
 from msgs_py.errors import REJECT_KINDS
 from msgs_py.seal import RESTORE, STATE, RunSeal, SealError, is_sealed
-from msgs_py.spec import EnvSpec
+from msgs_py.spec import EnvSpec, foreign_spec
 
 Log = Callable[[str], None]
 """A logger method (the node passes its rclpy logger's)."""
@@ -92,7 +92,13 @@ class TrainerSession:
 
     def on_spec(self, spec: EnvSpec) -> bool:
         """Open the run's files for the first spec (True when recording starts now); a different
-        later spec is refused, logged naming both, and counted (``spec_mismatch``)."""
+        later spec is refused, logged naming both, and counted (``spec_mismatch``); a spec of another
+        stream than the configured (or the bound) one is dropped as ``foreign``."""
+        foreign = foreign_spec(spec, self.cfg.stream or (self.spec.stream if self.spec else None), "the spec topic")
+        if foreign:
+            self.drops["foreign"] += 1
+            self._warn(f"dropped ({foreign})")
+            return False
         if self.spec is not None:
             if spec != self.spec:
                 self.spec_mismatch += 1
@@ -132,8 +138,10 @@ class TrainerSession:
             return 0
 
     def on_stats(self, stats: dict[str, dict[str, str]]) -> None:
-        """Keep every node's latest stats; tell the schedule when the bridge has finished."""
-        self.node_stats.update(stats)
+        """Keep every node's latest stats (of this run's stream: another stack's bridge must not end
+        this run); tell the schedule when the bridge has finished."""
+        stream = self.cfg.stream or (self.spec.stream if self.spec else None)
+        self.node_stats.update({k: v for k, v in stats.items() if stream is None or v.get("stream", "") == stream})
         if self.node_stats.get("bridge", {}).get("state", "") in ("finished", "stopped"):
             self.schedule.bridge_finished(self.bridge_steps())
 

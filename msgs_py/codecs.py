@@ -10,6 +10,11 @@ is filled with the labels below for readers, and ignored on decode — only ``da
 
 ``n`` = observation size, ``k`` = action size (1 for discrete: the index), ``m`` = number of
 ``metric_names`` in the spec. Flags are 0.0 or 1.0; ids are non-negative integers.
+
+Stream tag (optional): a last, empty ``layout.dim`` labelled ``stream:<id>`` names the run a
+message belongs to (the spec's ``stream``). A node bound to a stream drops messages tagged with
+another one as ``foreign``: a second stack on the same namespace is not heard. It is not
+authentication: anyone who reads a topic can copy the tag (see the README on SROS2).
 """
 
 from __future__ import annotations
@@ -99,13 +104,40 @@ class Action:
 # ---------------------------------------------------------------- helpers
 
 
-def _pack(sections: list[tuple[str, list[float] | np.ndarray]]) -> Float64MultiArray:
+STREAM_LABEL = "stream:"
+
+
+def stream_of(msg: Float64MultiArray) -> str:
+    """The stream a hot message is tagged with ("" when untagged)."""
+    dims = msg.layout.dim
+    last = dims[-1].label if dims else ""
+    return last[len(STREAM_LABEL) :] if last.startswith(STREAM_LABEL) else ""
+
+
+def tag_stream(msg: Float64MultiArray, stream: str) -> Float64MultiArray:
+    """Tag ``msg`` with ``stream`` (an empty last ``layout.dim``; nothing for an empty stream)."""
+    if stream:
+        msg.layout.dim = [*msg.layout.dim, MultiArrayDimension(label=STREAM_LABEL + stream, size=0, stride=0)]
+    return msg
+
+
+def check_stream_tag(msg: Float64MultiArray, expected: str, what: str, untagged_ok: bool = False) -> None:
+    """ContractError ``foreign`` unless ``msg`` is tagged with ``expected`` (or untagged, when that
+    is expected or ``untagged_ok``)."""
+    got = stream_of(msg)
+    if got != expected and not (untagged_ok and not got):
+        theirs, ours = got or "(untagged)", expected or "(untagged)"
+        raise ContractError("foreign", f"{what} of stream {theirs!r}; this run's is {ours!r}")
+
+
+def _pack(sections: list[tuple[str, list[float] | np.ndarray]], stream: str = "") -> Float64MultiArray:
     msg = Float64MultiArray()
     parts = [np.asarray(v, dtype=np.float64).ravel() for _, v in sections]
     flat = np.concatenate(parts) if parts else np.zeros(0)
     msg.layout.dim = [
         MultiArrayDimension(label=label, size=len(p), stride=len(p)) for (label, _), p in zip(sections, parts)
     ]
+    tag_stream(msg, stream)
     msg.layout.data_offset = 0
     msg.data = array.array("d", flat.tobytes())  # bulk copy; per-element assignment is slow
     return msg
@@ -191,10 +223,10 @@ def decode_spec(msg: String) -> EnvSpec:
 # ---------------------------------------------------------------- observation
 
 
-def encode_observation(obs: Observation) -> Float64MultiArray:
-    """``/<ns>/observation``."""
+def encode_observation(obs: Observation, stream: str = "") -> Float64MultiArray:
+    """``/<ns>/observation`` (tagged with ``stream`` if given)."""
     header = [obs.episode, obs.step, obs.sim_time, float(obs.final)]
-    return _pack([("header:" + ",".join(OBS_HEADER), header), ("observation", obs.values)])
+    return _pack([("header:" + ",".join(OBS_HEADER), header), ("observation", obs.values)], stream)
 
 
 def decode_observation(msg: Float64MultiArray, spec: EnvSpec) -> Observation:
@@ -214,7 +246,8 @@ def decode_observation(msg: Float64MultiArray, spec: EnvSpec) -> Observation:
 
 
 def encode_reward(r: Reward, spec: EnvSpec) -> Float64MultiArray:
-    """``/<ns>/reward``; metrics are written in the spec's ``metric_names`` order (missing -> 0)."""
+    """``/<ns>/reward``; metrics are written in the spec's ``metric_names`` order (missing -> 0);
+    tagged with the spec's stream."""
     header = [r.episode, r.step, r.reward, float(r.terminated), float(r.truncated), float(r.fallback), r.sim_time]
     metrics = [float(r.metrics.get(name, 0.0)) for name in spec.metric_names]
     return _pack(
@@ -222,7 +255,8 @@ def encode_reward(r: Reward, spec: EnvSpec) -> Float64MultiArray:
             ("header:" + ",".join(REWARD_HEADER), header),
             ("action", r.action),
             ("metrics:" + ",".join(spec.metric_names), metrics),
-        ]
+        ],
+        spec.stream,
     )
 
 
@@ -248,9 +282,9 @@ def decode_reward(msg: Float64MultiArray, spec: EnvSpec) -> Reward:
 # ---------------------------------------------------------------- action
 
 
-def encode_action(a: Action) -> Float64MultiArray:
-    """``/<ns>/action``."""
-    return _pack([("header:" + ",".join(ACTION_HEADER), [a.episode, a.step]), ("action", a.values)])
+def encode_action(a: Action, stream: str = "") -> Float64MultiArray:
+    """``/<ns>/action`` (tagged with ``stream`` if given: the spec's)."""
+    return _pack([("header:" + ",".join(ACTION_HEADER), [a.episode, a.step]), ("action", a.values)], stream)
 
 
 def decode_action(

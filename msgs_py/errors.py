@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-REJECT_KINDS = ("malformed", "version", "stale", "duplicate", "ahead", "out_of_bounds")
-"""Why a message can be rejected; each kind has its own drop counter on the stats topic."""
+REJECT_KINDS = ("malformed", "version", "stale", "duplicate", "ahead", "out_of_bounds", "foreign")
+"""Why a message can be rejected; each kind has its own drop counter on the stats topic
+(``foreign``: tagged with another run's stream, see msgs_py.codecs.stream_of)."""
 
 
 class ContractError(ValueError):

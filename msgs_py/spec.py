@@ -19,6 +19,15 @@ CONTRACT_VERSION = 1
 ACTION_KINDS = ("discrete", "box")
 
 
+STREAM_CHARS = frozenset("0123456789abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ-_")
+
+
+def check_stream(stream: str) -> None:
+    """ContractError unless ``stream`` is empty or 1-64 letters, digits, '-' or '_'."""
+    if len(stream) > 64 or not set(stream) <= STREAM_CHARS:
+        raise ContractError("malformed", f"stream {stream!r} must be up to 64 letters, digits, '-' or '_'")
+
+
 @dataclass(frozen=True)
 class EnvSpec:
     """Observation and action spaces of one controlled entity, as published on ``/<ns>/spec``."""
@@ -55,6 +64,10 @@ class EnvSpec:
     """Version of the topic contract this spec speaks."""
     extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
     """Free-form, informational facts (scenario files, seeds); never needed to speak the contract."""
+    stream: str = field(default="", compare=False, hash=False)
+    """Optional: the run's stream id; this bridge then tags its observations and rewards with it,
+    and its peers tag their actions (see msgs_py.codecs.stream_of). Empty: untagged (a peer that
+    does not know streams)."""
 
     def __post_init__(self) -> None:
         if self.contract_version != CONTRACT_VERSION:
@@ -107,6 +120,7 @@ class EnvSpec:
             raise ContractError("malformed", f"metric_names has duplicates: {self.metric_names}")
         if not (math.isfinite(self.decision_period_s) and self.decision_period_s > 0):
             raise ContractError("malformed", f"decision_period_s must be > 0, got {self.decision_period_s}")
+        check_stream(self.stream)
 
     @property
     def obs_size(self) -> int:
@@ -120,8 +134,10 @@ class EnvSpec:
 
     def to_json(self) -> str:
         """Serialise to the JSON carried by ``/<ns>/spec``."""
+        stream = {"stream": self.stream} if self.stream else {}
         return json.dumps(
             {
+                **stream,
                 "contract_version": self.contract_version,
                 "env": self.env,
                 "observation": {
@@ -181,8 +197,19 @@ class EnvSpec:
                 decision_period_s=float(d.get("decision_period_s", 1.0)),
                 contract_version=version,
                 extra=dict(d.get("extra", {})),
+                stream=str(d.get("stream", "")),
             )
         except ContractError:
             raise
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ContractError("malformed", f"spec is missing or mistypes a field: {exc!r}") from None
+
+
+def foreign_spec(spec: EnvSpec, stream: str | None, topic: str) -> str:
+    """Why ``spec`` is not of ``stream`` (None: any stream is taken), or "" when it is."""
+    if stream is None or spec.stream == stream:
+        return ""
+    return (
+        f"a spec of stream {spec.stream or '(untagged)'!r} ({spec.env}, obs {spec.obs_size}) on {topic}; "
+        f"this run's stream is {stream or '(untagged)'!r}: another stack on this namespace and domain?"
+    )

@@ -6,7 +6,8 @@
 For every mode (``composed``: the one-process stack; ``processes``: a process per node) and every
 rate, it starts ``run_stack.py --env fake`` (arguments after ``--`` go to it; the random stand-in
 agent unless they say otherwise) in its own ROS domain, waits until the bridge runs, and then, from
-this process, publishes malformed messages at the rate until the run ends: in turn an observation
+this process, publishes malformed messages at the rate until the run ends, tagged with the run's
+stream (read off the bridge's stats, as anyone on the domain can): in turn an observation
 holding NaN (the agent's ``dropped_malformed``), an action for an episode that does not exist (the
 bridge's ``dropped_ahead``) and a reward too short to decode (the agent's and the trainer's
 ``dropped_malformed``). Each line reports the rate reached, the messages the stack counted as
@@ -85,8 +86,19 @@ class Flooder:
             self.node.create_publisher(Float64MultiArray, t.action, HOT_QOS),
             self.node.create_publisher(Float64MultiArray, t.reward, REWARD_QOS),
         ]
-        self._out = list(zip(pubs, [msg([0, 0, 0, 0, float("nan"), 0, 0, 0]), msg([999_999, 0, 1]), msg([0, 0])]))
+        self._pubs = pubs
+        self._msgs = [msg([0, 0, 0, 0, float("nan"), 0, 0, 0]), msg([999_999, 0, 1]), msg([0, 0])]
+        self._out = list(zip(pubs, self._msgs))
         self.sent = 0
+
+    def copy_stream(self) -> str:
+        """Tag the flood with the run's stream, read off the bridge's stats (as anyone on the
+        domain can), so that it reaches the decoders instead of the stream check."""
+        from msgs_py.codecs import tag_stream
+
+        stream = self.stats.get("bridge", {}).get("stream", "")
+        self._out = list(zip(self._pubs, [tag_stream(m, stream) for m in self._msgs]))
+        return stream
 
     def bridge_state(self) -> str:
         """The bridge's state on the stats topic ("" before its first stats)."""
@@ -139,6 +151,7 @@ def one_run(mode: str, rate: int, steps: int, out: Path, domain: int, extra: lis
         deadline = time.monotonic() + 120
         while proc.poll() is None and flooder.bridge_state() != "running" and time.monotonic() < deadline:
             flooder.spin(0.05)
+        flooder.copy_stream()
         flooded = flooder.flood(rate, lambda: proc.poll() is not None) if rate else 0.0
         proc.wait(timeout=300)
     finally:
@@ -162,7 +175,7 @@ def one_run(mode: str, rate: int, steps: int, out: Path, domain: int, extra: lis
             return float("nan")
 
     run_s = num(bridge, "run_s")
-    dropped = num(bridge, "dropped_ahead") + num(agent, "dropped_malformed")
+    dropped = sum(num(d, k) for d in (bridge, agent) for k in d if k.startswith("dropped_"))
     dropped += sum(summary.get("trainer_drops", {}).values())
     return {
         "mode": mode,

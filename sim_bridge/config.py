@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from msgs_py.spec import check_stream
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES
 
 MODES = ("lockstep", "live")
@@ -38,6 +39,9 @@ class BridgeConfig:
     """Live without realtime: wall seconds to wait for the action of a decision."""
     realtime: bool = False
     """Live: one decision per decision period of wall-clock time."""
+    stream: str = ""
+    """The run's stream id (spec, observations, rewards are tagged with it; actions tagged with
+    another are dropped as foreign, untagged ones taken); empty = a random one at each start."""
     wait_for_agent_s: float = 10.0
     """Wait this long for an agent (and the reward readers) before the first episode starts."""
     min_reward_readers: int = 1
@@ -57,6 +61,7 @@ class BridgeConfig:
     waited for."""
 
     def __post_init__(self) -> None:
+        check_stream(self.stream)
         if self.env not in ENV_NAMES:
             raise ValueError(f"env {self.env!r} is not valid; choose one of: {', '.join(ENV_NAMES)}")
         if self.mode not in MODES:

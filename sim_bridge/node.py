@@ -6,6 +6,8 @@ this node decodes actions for it, publishes what it asks to, and drives its watc
 
 from __future__ import annotations
 
+import dataclasses
+import secrets
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -61,7 +63,7 @@ class BridgeNode(ManagedNode):
         """Start the simulator, publish the spec and make the topics and timers."""
         given, self._given_backend = self._given_backend, None
         self.backend = given if given is not None else make_backend(self.cfg.env, self._options)
-        self.spec = self.backend.spec
+        self.spec = dataclasses.replace(self.backend.spec, stream=self.cfg.stream or secrets.token_hex(4))
         self._spec_pub = self.create_publisher(String, self.topics.spec, SPEC_QOS)
         self._obs_pub = self.create_publisher(Float64MultiArray, self.topics.observation, HOT_QOS)
         self._rew_pub = self.create_publisher(Float64MultiArray, self.topics.reward, REWARD_QOS)
@@ -112,12 +114,12 @@ class BridgeNode(ManagedNode):
 
     def ask(self, obs: Observation) -> None:
         """Publish the observation whose action is awaited."""
-        self._obs_msg = codecs.encode_observation(obs)
+        self._obs_msg = codecs.encode_observation(obs, self.spec.stream)
         self._obs_pub.publish(self._obs_msg)
 
     def closing(self, obs: Observation) -> None:
         """Publish an episode's closing observation."""
-        self._obs_pub.publish(codecs.encode_observation(obs))
+        self._obs_pub.publish(codecs.encode_observation(obs, self.spec.stream))
 
     def reward(self, rew: Reward) -> None:
         """Publish a step's reward and the clock."""
@@ -156,6 +158,7 @@ class BridgeNode(ManagedNode):
             s.drop("stale" if s.previous is not None else "ahead", "no action is awaited now")
             return
         try:
+            codecs.check_stream_tag(msg, self.spec.stream, "action", untagged_ok=True)
             act = codecs.decode_action(msg, self.spec, s.expected, s.previous, clip=self.cfg.clip_actions)
         except ContractError as exc:
             s.drop(exc.kind, exc.reason)
@@ -168,7 +171,7 @@ class BridgeNode(ManagedNode):
 
     def stats(self) -> dict[str, float | int | str]:
         """Current counters (the content of the stats topic)."""
-        out = {**self.stepper.stats(), **self.roles.stats()}
+        out = {**self.stepper.stats(), **self.roles.stats(), "stream": self.spec.stream}
         if not self.active and not self.stepper.finished:
             out["state"] = "inactive (lifecycle: activate to step)"
         return out

@@ -11,7 +11,7 @@ from cea_ros.core.agent import Agent
 from cea_ros.core.checkpoint import CheckpointError, Envelope
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
-from msgs_py.spec import EnvSpec
+from msgs_py.spec import EnvSpec, check_stream
 
 AgentFactory = Callable[[SpaceSpec, int], Agent]
 """(space, seed) -> agent. The node calls it once, when the spec arrives."""
@@ -58,12 +58,16 @@ class AgentNodeConfig:
     from (deployments); False: log it once, naming both, and show it on the stats."""
     wait_for_restore: bool = False
     """Do not act until a checkpoint arrived on agent/restore (resume, deployment)."""
+    stream: str = ""
+    """The run's stream id: take only the spec of this stream (and then only its tagged messages);
+    empty = the stream of the first spec that arrives."""
     run_token_file: str = ""
     """A file (mode 600) holding the run token shared with the trainer: the state on agent/state is
     then sealed, and only a checkpoint sealed with the same token, and only one (with
     wait_for_restore), is restored; others are refused and counted. Empty: nothing sealed."""
 
     def __post_init__(self) -> None:
+        check_stream(self.stream)
         if not self.ns:
             raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
         if not self.stats_period_s > 0:

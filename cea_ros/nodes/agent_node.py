@@ -80,8 +80,8 @@ class AgentNode(Node):
         log.info(f"agent ({self.cfg.algo}) waiting for {self.topics.spec}")
 
     def _send(self, action: Action) -> None:
-        assert self._act_pub is not None  # made with the agent
-        self._act_pub.publish(codecs.encode_action(action))
+        assert self._act_pub is not None and self.session.spec is not None  # made with the agent
+        self._act_pub.publish(codecs.encode_action(action, self.session.spec.stream))
 
     def _on_spec(self, msg: String) -> None:
         try:
@@ -113,6 +113,7 @@ class AgentNode(Node):
             return
         assert self.session.spec is not None
         try:
+            codecs.check_stream_tag(msg, self.session.spec.stream, "observation")
             obs = codecs.decode_observation(msg, self.session.spec)
         except ContractError as exc:
             self.session.drop(exc.kind, f"observation: {exc.reason}")
@@ -124,6 +125,7 @@ class AgentNode(Node):
             self.session.drops_no_spec += 1
             return
         try:
+            codecs.check_stream_tag(msg, self.session.spec.stream, "reward")
             rew = codecs.decode_reward(msg, self.session.spec)
         except ContractError as exc:
             self.session.drop(exc.kind, f"reward: {exc.reason}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from msgs_py.spec import check_stream
+
 EARLY_LIMIT = 10_000
 """Rewards kept while the spec has not arrived or the trainer is inactive (beyond that dropped and counted)."""
 FINAL_WAIT_S = 2.0
@@ -43,6 +45,9 @@ class TrainerConfig:
     exclusive_roles: bool = False
     """Stop, and exit 1, when a second publisher appears on a topic this node takes a role's messages
     from (deployments); False: log it once, naming both, and show it on the stats."""
+    stream: str = ""
+    """The run's stream id: take only the spec of this stream (and then only its tagged messages);
+    empty = the stream of the first spec that arrives."""
     run_token_file: str = ""
     """A file (mode 600) holding the run token shared with the agent: the checkpoint served on
     agent/restore is then sealed, and only agent states sealed with the same token are written
@@ -52,6 +57,7 @@ class TrainerConfig:
     counters, and append to metrics.csv (rows after that checkpoint are dropped: that work is lost)."""
 
     def __post_init__(self) -> None:
+        check_stream(self.stream)
         if not self.ns:
             raise ValueError("ns is empty: set -p ns:=<namespace of the bridge> (e.g. fake, ego, a signal id)")
         if not self.run_dir:

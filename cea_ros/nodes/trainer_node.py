@@ -114,6 +114,7 @@ class TrainerNode(ManagedNode):
                 self.session.drops_no_spec += 1
             return
         try:
+            codecs.check_stream_tag(msg, spec.stream, "reward")
             rew = codecs.decode_reward(msg, spec)
         except ContractError as exc:
             self.session.drops[exc.kind] += 1

@@ -19,6 +19,7 @@ from scripts.stack.config import (
     agent_params,
     bridge_params,
     issue_run_token,
+    new_stream,
     trainer_params,
 )
 from scripts.stack.progress import Progress
@@ -57,12 +58,14 @@ def run_in_process(
         signal_handler_options=SignalHandlerOptions.NO,
     )  # Jazzy: init() is no context manager
     try:
-        token = issue_run_token(run_dir)
-        trainer = TrainerNode(trainer_params(cfg, run_dir, token), parameter_overrides=sim_time)
-        agent = AgentNode(agent_factory, agent_params(cfg, token), parameter_overrides=sim_time)
+        token, stream = issue_run_token(run_dir), new_stream()
+        trainer = TrainerNode(trainer_params(cfg, run_dir, token, stream), parameter_overrides=sim_time)
+        agent = AgentNode(agent_factory, agent_params(cfg, token, stream), parameter_overrides=sim_time)
         if cfg.live_checkpoint:
             return run_live(cfg, trainer, agent, bar, stop, run_dir)
-        bridge = BridgeNode(config=bridge_params(cfg, trainer.session.next_episode), backend_options=cfg.backend)
+        bridge = BridgeNode(
+            config=bridge_params(cfg, trainer.session.next_episode, stream), backend_options=cfg.backend
+        )
         ex = make_executor(cfg.executor)
         for n in (trainer, agent):
             ex.add_node(n)

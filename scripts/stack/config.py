@@ -93,8 +93,17 @@ class StackConfig:
         return Path(self.run_dir) if self.run_dir else Path("runs") / f"{self.env}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def bridge_params(cfg: StackConfig, start_episode: int = 0) -> dict[str, Any]:
+def new_stream() -> str:
+    """A stream id for one sitting's three nodes: each takes only the others' messages (a second
+    stack on the same namespace and domain is dropped as foreign, not paired)."""
+    import secrets
+
+    return secrets.token_hex(4)
+
+
+def bridge_params(cfg: StackConfig, start_episode: int = 0, stream: str = "") -> dict[str, Any]:
     return {
+        "stream": stream,
         "env": cfg.env,
         "ns": cfg.namespace,
         "seed": cfg.seed,
@@ -122,8 +131,8 @@ def issue_run_token(run_dir: Path) -> str:
     return str(path)
 
 
-def trainer_params(cfg: StackConfig, run_dir: Path, token_file: str = "") -> dict[str, Any]:
-    if cfg.live_checkpoint:
+def trainer_params(cfg: StackConfig, run_dir: Path, token_file: str = "", stream: str = "") -> dict[str, Any]:
+    if cfg.live_checkpoint:  # the controller is someone else's: take its spec's stream
         return {
             "ns": cfg.namespace,
             "run_dir": str(run_dir),
@@ -133,6 +142,7 @@ def trainer_params(cfg: StackConfig, run_dir: Path, token_file: str = "") -> dic
             "exclusive_roles": cfg.exclusive_roles,
         }
     return {
+        "stream": stream,
         "ns": cfg.namespace,
         "run_dir": str(run_dir),
         "resume": cfg.resume,
@@ -144,9 +154,10 @@ def trainer_params(cfg: StackConfig, run_dir: Path, token_file: str = "") -> dic
     }
 
 
-def agent_params(cfg: StackConfig, token_file: str = "") -> dict[str, Any]:
+def agent_params(cfg: StackConfig, token_file: str = "", stream: str = "") -> dict[str, Any]:
     live = bool(cfg.live_checkpoint)
     return {
+        "stream": "" if live else stream,  # live: the controller is someone else's
         "ns": cfg.namespace,
         "algo": cfg.algo,
         "seed": cfg.seed,

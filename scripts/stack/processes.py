@@ -18,6 +18,7 @@ from scripts.stack.config import (
     agent_params,
     bridge_params,
     issue_run_token,
+    new_stream,
     start_episode,
     trainer_params,
 )
@@ -39,13 +40,13 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
     """Run each node in its own OS process (DDS between them); returns the summary."""
     run_dir = cfg.resolved_run_dir()
     sim_time = {"use_sim_time": cfg.sim_time}
-    token = issue_run_token(run_dir)
+    token, stream = issue_run_token(run_dir), new_stream()
     params = write_params_file(
         run_dir / "params.yaml",
         {
-            "trainer": {**sim_time, **trainer_params(cfg, run_dir, token)},
-            "agent": {**sim_time, **agent_params(cfg, token)},
-            "bridge": {**bridge_params(cfg, start_episode(cfg, run_dir)), **cfg.backend},
+            "trainer": {**sim_time, **trainer_params(cfg, run_dir, token, stream)},
+            "agent": {**sim_time, **agent_params(cfg, token, stream)},
+            "bridge": {**bridge_params(cfg, start_episode(cfg, run_dir), stream), **cfg.backend},
         },
     )
     modules = {

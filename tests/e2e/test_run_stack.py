@@ -66,7 +66,7 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64MultiArray
 
-    from msgs_py.codecs import decode_stats
+    from msgs_py.codecs import decode_stats, tag_stream
     from msgs_py.topics import HOT_QOS, STATS_QOS, Topics
 
     t = Topics.of(ns)
@@ -84,6 +84,7 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
         return (
             int(stats.get("bridge", {}).get("dropped_ahead", 0)) > 0
             and int(stats.get("agent", {}).get("dropped_malformed", 0)) > 0
+            and int(stats.get("agent", {}).get("dropped_foreign", 0)) > 0
         )
 
     try:
@@ -93,7 +94,8 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
             nan.data = array.array("d", [0, 0, 0, 0, float("nan"), 0, 0, 0])
             wrong = Float64MultiArray()
             wrong.data = array.array("d", [999, 0, 1])
-            obs_pub.publish(nan)
+            obs_pub.publish(nan)  # untagged: foreign to the run's stream
+            obs_pub.publish(tag_stream(nan, stats.get("bridge", {}).get("stream", "")))  # the tag copied: malformed
             act_pub.publish(wrong)
             ex.spin_once(timeout_sec=0.05)
     finally:
@@ -316,3 +318,46 @@ def test_a_flood_of_malformed_messages_costs_no_fallback(tmp_path: Path) -> None
     assert res["recorded_all"] and res["steps"] == 1500 and res["exit"] == 0, res
     assert res["rate_reached"] >= 1500 and res["dropped_counted"] >= res["sent"] // 2, res
     assert res["fallbacks"] == 0, res
+
+
+def test_a_second_bridge_and_a_forged_spec_are_not_heard(tmp_path: Path) -> None:
+    # issue 13, cases 1 and 2: a forged spec latched on the run's spec topic and a second bridge
+    # stepping live on its namespace. The run's nodes share a stream id: what is not of it is dropped
+    # as foreign, so the returns equal a clean run's with the same seed.
+    import rclpy
+    from std_msgs.msg import String
+
+    from msgs_py.topics import SPEC_QOS
+
+    base = SCRIPT + ["--env", "fake", "--algo", "random", "--seed", "3", "--steps", "3000", "--processes"]
+    base += ["--no-progress", "--final-eval", "0"]
+    clean = subprocess.run(base + ["--run-dir", str(tmp_path / "clean")], capture_output=True, text=True, timeout=120)
+    assert clean.returncode == 0, clean.stderr[-2000:]
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    forger = rclpy.create_node("forger", context=ctx)
+    forged = '{"contract_version": 1, "env": "evil", "observation": {"size": 3, "labels": ["x", "y", "z"]}, '
+    forged += '"action": {"kind": "discrete", "n": 2}}'
+    forger.create_publisher(String, "/fake/spec", SPEC_QOS).publish(String(data=forged))
+    other = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge.node", "--ros-args", "-p", "env:=fake", "-p", "mode:=live"]
+        + ["-p", "wait_for_agent_s:=0.0", "-p", "min_reward_readers:=0", "-p", "seed:=99"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        time.sleep(3.0)
+        out = subprocess.run(base + ["--run-dir", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    finally:
+        other.terminate()
+        other.wait(timeout=15)
+        forger.destroy_node()
+        rclpy.shutdown(context=ctx)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert [r["return"] for r in read_rows(tmp_path / "x")] == [r["return"] for r in read_rows(tmp_path / "clean")]
+    summary = json.loads((tmp_path / "x" / "summary.json").read_text())
+    assert summary["steps"] == 3000 and summary["trainer_drops"]["foreign"] >= 2  # the forged and the other spec
+    assert int(summary["node_stats"]["agent"]["dropped_foreign"]) >= 2  # and the other bridge's observations
+    assert summary["node_stats"]["bridge"]["stream"] == summary["node_stats"]["agent"]["stream"] != ""
+    assert "another publisher on this run's topics" in out.stderr and "publishers on /fake/spec" in out.stderr

@@ -249,13 +249,16 @@ def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(r
     probe.node.create_subscription(Float64MultiArray, T.action, lambda m: actions.append(list(m.data)), HOT_QOS)
     ex = make_executor(ros_context, bridge, agent, probe.node)
 
-    def obs(values: list[float]) -> Float64MultiArray:
+    def obs(values: list[float], stream: str | None = None) -> Float64MultiArray:
         m = Float64MultiArray()
         m.data = array.array("d", values)
-        return m
+        return codecs.tag_stream(m, bridge.spec.stream if stream is None else stream)  # as the bridge sends it
 
     try:
         assert spin_until(ex, lambda: agent.session.spec is not None and probe.obs_pub.get_subscription_count() > 0, 10)
+        probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4], stream="another-run"))  # a second stack's
+        probe.obs_pub.publish(obs([5, 3, 0, 0, 1, 2, 3, 4], stream=""))  # untagged, while the spec is tagged
+        assert spin_until(ex, lambda: agent.session.drops["foreign"] == 2, 5) and not actions
         probe.obs_pub.publish(obs([0, 0, 0, 0, float("nan"), 0, 0, 0]))  # NaN
         probe.obs_pub.publish(obs([0, 0, 0, 0, 1, 2]))  # wrong size
         assert spin_until(ex, lambda: agent.session.drops["malformed"] == 2, 5)

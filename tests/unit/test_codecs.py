@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import array
+import dataclasses
 import json
 
 import numpy as np
@@ -237,3 +238,23 @@ def test_topics_and_namespaces() -> None:
     for bad in ("", "/", "1abc", "a-b", "a//b"):
         with pytest.raises(ValueError, match="not a valid ROS name"):
             normalize_ns(bad)
+
+
+def test_stream_tags_ride_in_the_layout_and_a_foreign_one_is_named() -> None:
+    spec = dataclasses.replace(BOX, stream="run-a1")
+    assert EnvSpec.from_json(spec.to_json()).stream == "run-a1" and "stream" not in json.loads(BOX.to_json())
+    assert spec == BOX  # the stream is not part of the spaces (a resumed run gets a new one)
+    obs = codecs.encode_observation(Observation(0, 1, 5.0, False, np.zeros(spec.obs_size)), spec.stream)
+    assert codecs.stream_of(obs) == "run-a1" and codecs.decode_observation(obs, spec).step == 1
+    rew = Reward(0, 1, -1.0, False, False, False, 5.0, np.zeros(spec.action_size), {})
+    assert codecs.stream_of(codecs.encode_reward(rew, spec)) == "run-a1"
+    untagged = codecs.encode_action(Action(0, 1, np.zeros(spec.action_size)))
+    assert codecs.stream_of(untagged) == "" and untagged.layout.dim[-1].label == "action"
+    codecs.check_stream_tag(obs, "run-a1", "observation")
+    codecs.check_stream_tag(untagged, "run-a1", "action", untagged_ok=True)
+    for msg, expected in ((obs, "run-b2"), (untagged, "run-a1"), (obs, "")):
+        with pytest.raises(ContractError) as err:
+            codecs.check_stream_tag(msg, expected, "observation")
+        assert err.value.kind == "foreign" and "this run's is" in err.value.reason
+    with pytest.raises(ContractError, match="letters, digits"):
+        dataclasses.replace(spec, stream="a b")
