@@ -135,7 +135,9 @@ class Flooder:
         self.ctx.try_shutdown()
 
 
-def one_run(mode: str, rate: int, steps: int, out: Path, domain: int, extra: list[str]) -> dict[str, Any]:
+def one_run(
+    mode: str, rate: int, steps: int, out: Path, domain: int, extra: list[str], max_s: float = 300.0
+) -> dict[str, Any]:
     """Run the stack once under a flood of ``rate``; the figures of the run."""
     run_dir = out / mode / f"rate-{rate}"
     cmd = [sys.executable, str(ROOT / "scripts" / "run_stack.py"), "--env", "fake", "--steps", str(steps)]
@@ -152,8 +154,13 @@ def one_run(mode: str, rate: int, steps: int, out: Path, domain: int, extra: lis
         while proc.poll() is None and flooder.bridge_state() != "running" and time.monotonic() < deadline:
             flooder.spin(0.05)
         flooder.copy_stream()
-        flooded = flooder.flood(rate, lambda: proc.poll() is not None) if rate else 0.0
-        proc.wait(timeout=300)
+        end = time.monotonic() + max_s
+        flooded = flooder.flood(rate, lambda: proc.poll() is not None or time.monotonic() > end) if rate else 0.0
+        try:
+            proc.wait(timeout=max(end - time.monotonic(), 0) + 60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return {"mode": mode, "rate": rate, "error": f"the run did not end within {max_s:.0f} s (hung?)"}
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -209,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=3000, help="decisions per run")
     p.add_argument("--out", required=True, help="folder for the runs")
     p.add_argument("--domain", type=int, default=70, help="ROS_DOMAIN_ID of the first run (one per run)")
+    p.add_argument("--max-s", type=float, default=300.0, help="longest flood of one run; then it is stopped")
     p.add_argument("--json", action="store_true", help="JSON lines instead of a table")
     args = p.parse_args(own)
     try:
@@ -224,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# {cpu_model()}; fake env, {args.steps} decisions per run", flush=True)
     failed = 0
     for i, (mode, rate) in enumerate((m, r) for m in modes for r in rates):
-        res = one_run(mode, rate, args.steps, Path(args.out), args.domain + i, extra)
+        res = one_run(mode, rate, args.steps, Path(args.out), args.domain + i, extra, args.max_s)
         failed += int("error" in res or not res["steps"])
         if args.json or "error" in res:
             print(json.dumps(res), flush=True)
