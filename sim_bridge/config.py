@@ -40,8 +40,9 @@ class BridgeConfig:
     realtime: bool = False
     """Live: one decision per decision period of wall-clock time."""
     stream: str = ""
-    """The run's stream id (spec, observations, rewards are tagged with it; actions tagged with
-    another are dropped as foreign, untagged ones taken); empty = a random one at each start."""
+    """The run's stream id: spec, observations and rewards are tagged with it, and only actions
+    tagged with it are taken (others are dropped as foreign). Empty = a random one at each start,
+    and untagged actions (from an agent that does not know streams) are taken too."""
     wait_for_agent_s: float = 10.0
     """Wait this long for an agent (and the reward readers) before the first episode starts."""
     min_reward_readers: int = 1

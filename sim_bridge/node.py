@@ -158,7 +158,8 @@ class BridgeNode(ManagedNode):
             s.drop("stale" if s.previous is not None else "ahead", "no action is awaited now")
             return
         try:
-            codecs.check_stream_tag(msg, self.spec.stream, "action", untagged_ok=True)
+            # a configured stream (run_stack's) takes only its own actions; otherwise untagged ones too
+            codecs.check_stream_tag(msg, self.spec.stream, "action", untagged_ok=not self.cfg.stream)
             act = codecs.decode_action(msg, self.spec, s.expected, s.previous, clip=self.cfg.clip_actions)
         except ContractError as exc:
             s.drop(exc.kind, exc.reason)

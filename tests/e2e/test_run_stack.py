@@ -83,6 +83,7 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
     def moved() -> bool:
         return (
             int(stats.get("bridge", {}).get("dropped_ahead", 0)) > 0
+            and int(stats.get("bridge", {}).get("dropped_foreign", 0)) > 0
             and int(stats.get("agent", {}).get("dropped_malformed", 0)) > 0
             and int(stats.get("agent", {}).get("dropped_foreign", 0)) > 0
         )
@@ -94,9 +95,11 @@ def _publish_garbage_until_dropped(ns: str, timeout: float) -> dict[str, dict[st
             nan.data = array.array("d", [0, 0, 0, 0, float("nan"), 0, 0, 0])
             wrong = Float64MultiArray()
             wrong.data = array.array("d", [999, 0, 1])
+            stream = stats.get("bridge", {}).get("stream", "")
             obs_pub.publish(nan)  # untagged: foreign to the run's stream
-            obs_pub.publish(tag_stream(nan, stats.get("bridge", {}).get("stream", "")))  # the tag copied: malformed
             act_pub.publish(wrong)
+            obs_pub.publish(tag_stream(nan, stream))  # the tag copied off the stats: malformed
+            act_pub.publish(tag_stream(wrong, stream))  # for a wrong step: ahead
             ex.spin_once(timeout_sec=0.05)
     finally:
         ex.shutdown()
