@@ -315,9 +315,14 @@ class MBPOConfig(SACConfig):
     """Real rows per model minibatch."""
     model_pool_rounds: int = 10
     """Rollout rounds the model pool keeps (its capacity: this x rollout_batch x rollout_length)."""
+    model_updates_per_step: int = 10
+    """Model minibatch steps per env step while a round trains; its rollout follows the last one.
+    0 = the whole round in one step, as MBPO's code does: on the SUMO task a round then held one
+    decision past the lockstep bridge's 2 s fallback (84-88 fallbacks in a 20k run)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _nonneg_int("model_updates_per_step", self.model_updates_per_step)
         _in_range("real_ratio", self.real_ratio, 0.0, 1.0)
         _in_range("model_alpha", self.model_alpha, 0.0, math.inf, hi_open=True)
         _in_range("model_lr", self.model_lr, 0.0, math.inf, lo_open=True, hi_open=True)

@@ -3,7 +3,8 @@
 * The model: ``ensemble_size`` MLPs, each mapping a standardised ``(s, a)`` to a Gaussian over the
   state change and the reward (a mean and a log-variance, soft-bounded by learned limits whose
   spread is penalised with ``model_alpha``) and a termination logit. Trained every ``model_every``
-  env steps on the real pool (Gaussian negative log-likelihood plus the termination's cross-entropy).
+  env steps on the real pool (Gaussian negative log-likelihood plus the termination's cross-entropy),
+  ``model_updates_per_step`` minibatch steps per env step, so that no decision waits for a round.
 * A rollout round then starts ``rollout_batch`` real states, acts with the current policy and takes
   ``rollout_length`` steps through a randomly drawn member, sampling its Gaussian; the rows go to a
   model pool that keeps the last ``model_pool_rounds`` rounds (flagged ``is_cf``: they are not real).
@@ -87,6 +88,7 @@ class MBPOAgent(SACAgent):
         self.model_rounds = 0
         self.model_loss = float("nan")
         self._since_model = 0
+        self._model_left = 0  # minibatch steps left in the round that is training
 
     def observe(self, transition: Any) -> None:
         """Store the real transition (as SAC) and count towards the next model round."""
@@ -97,11 +99,17 @@ class MBPOAgent(SACAgent):
     def update(self) -> dict[str, float]:
         """A model round when one is due (training, then rollouts), then SAC's gradient steps."""
         cfg = self.config
-        if self.schedule.env_steps >= max(cfg.warmup, cfg.batch_size) and self._since_model >= cfg.model_every:
+        due = self.schedule.env_steps >= max(cfg.warmup, cfg.batch_size) and self._since_model >= cfg.model_every
+        if due and not self._model_left:
             self._since_model = 0
-            self.model_loss = self._train_model()
-            self._rollout()
-            self.model_rounds += 1
+            self._model_left = cfg.model_updates
+        if self._model_left:
+            n = min(self._model_left, cfg.model_updates_per_step or cfg.model_updates)
+            self.model_loss = self._train_model(n, first=self._model_left == cfg.model_updates)
+            self._model_left -= n
+            if not self._model_left:
+                self._rollout()
+                self.model_rounds += 1
         info = super().update()
         if info:
             info.update(
@@ -117,22 +125,24 @@ class MBPOAgent(SACAgent):
                 torch.as_tensor(b.reward, device=dev), torch.as_tensor(b.next_obs, device=dev),
                 torch.as_tensor(b.done, device=dev))  # fmt: skip
 
-    def _train_model(self) -> float:
-        """Fit the ensemble on the real pool; returns the last minibatch's loss."""
+    def _train_model(self, updates: int, first: bool = True) -> float:
+        """``updates`` minibatch steps of the ensemble on the real pool (the round's ``first`` slice
+        sets the standardisation from the data seen so far); returns the last minibatch's loss."""
         cfg, m = self.config, self.model
         real = np.flatnonzero(~self.buffer.is_cf[: self.buffer.size])
         if len(real) < 2:
             return float("nan")
-        obs, act, rew, nxt, _ = self._real(real)
-        with torch.no_grad():  # standardisation from the data seen so far
-            x, y = m.inputs(obs, act), torch.cat([nxt - obs, rew.unsqueeze(1)], dim=1)
-            m.in_mean.copy_(x.mean(0))
-            m.in_std.copy_(x.std(0).clamp_min(1e-6))
-            m.out_mean.copy_(y.mean(0))
-            m.out_std.copy_(y.std(0).clamp_min(1e-6))
+        if first:
+            obs, act, rew, nxt, _ = self._real(real)
+            with torch.no_grad():
+                x, y = m.inputs(obs, act), torch.cat([nxt - obs, rew.unsqueeze(1)], dim=1)
+                m.in_mean.copy_(x.mean(0))
+                m.in_std.copy_(x.std(0).clamp_min(1e-6))
+                m.out_mean.copy_(y.mean(0))
+                m.out_std.copy_(y.std(0).clamp_min(1e-6))
         loss = torch.zeros(())
         rng = self.buffer.rng
-        for _ in range(cfg.model_updates):
+        for _ in range(updates):
             total = torch.zeros(())
             for k in range(cfg.ensemble_size):  # each member its own bootstrap minibatch
                 idx = real[rng.integers(0, len(real), size=min(cfg.model_batch, len(real)))]
@@ -195,7 +205,7 @@ class MBPOAgent(SACAgent):
             "model_opt": clone_state(self.model_opt.state_dict()),
             "model_pool": self.model_pool.state_dict(),
             "roll_gen": self._roll_gen.get_state(),
-            "model_counters": [self.model_rounds, self._since_model, self.model_loss],
+            "model_counters": [self.model_rounds, self._since_model, self.model_loss, self._model_left],
         }
 
     def _load_learner_state(self, state: dict[str, Any]) -> None:
@@ -204,5 +214,6 @@ class MBPOAgent(SACAgent):
         load_optimizer_state(self.model_opt, state["model_opt"])
         self.model_pool.load_state_dict(state["model_pool"])
         self._roll_gen.set_state(state["roll_gen"])
-        rounds, since, loss = state["model_counters"]
+        rounds, since, loss, *left = state["model_counters"]  # states saved before slicing have no left
         self.model_rounds, self._since_model, self.model_loss = int(rounds), int(since), float(loss)
+        self._model_left = int(left[0]) if left else 0

@@ -1,5 +1,7 @@
 """MBPO: the ensemble learns a known system, rollouts fill the model pool, batches mix, state."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -43,8 +45,8 @@ def run(agent: MBPOAgent, space: SpaceSpec, steps: int, start: int = 0) -> list[
 def test_the_model_learns_the_system_and_rollouts_fill_the_pool(space: SpaceSpec) -> None:
     agent = MBPOAgent(space, SMALL, seed=0)
     assert isinstance(agent, Agent)
-    run(agent, space, 200)
-    assert agent.model_rounds == 4 and len(agent.model_pool) == 3 * 40  # at 50, 100, 150, 200; keeps 3
+    run(agent, space, 203)  # rounds due at 50, 100, 150, 200, each trained over 4 steps (40 updates, 10 a step)
+    assert agent.model_rounds == 4 and len(agent.model_pool) == 3 * 40  # keeps 3
     assert agent.model_pool.is_cf[: len(agent.model_pool)].all() and agent.buffer.n_cf == 0
     rng = np.random.default_rng(123)
     obs = torch.as_tensor(rng.uniform(-1, 1, size=(64, 2)), dtype=torch.float32)
@@ -83,3 +85,16 @@ def test_the_factory_and_bad_options() -> None:
         build_agent("mbpo", BOX, 0, {"real_ratio": 1.5})
     with pytest.raises(ValueError, match="ensemble_size"):
         build_agent("mbpo", BOX, 0, {"ensemble_size": 0})
+
+
+def test_a_model_round_is_spread_over_steps_unless_asked_whole() -> None:
+    sliced = MBPOAgent(DISCRETE, SMALL, seed=0)
+    run(sliced, DISCRETE, 50)  # the round is due at the 50th step: its first 10 updates only
+    assert sliced.model_rounds == 0 and sliced._model_left == 30 and len(sliced.model_pool) == 0
+    run(sliced, DISCRETE, 3, start=50)
+    assert sliced.model_rounds == 1 and sliced._model_left == 0 and len(sliced.model_pool) == 40
+    whole = MBPOAgent(DISCRETE, dataclasses.replace(SMALL, model_updates_per_step=0), seed=0)
+    run(whole, DISCRETE, 50)
+    assert whole.model_rounds == 1 and len(whole.model_pool) == 40
+    with pytest.raises(ValueError, match="model_updates_per_step"):
+        MBPOConfig(model_updates_per_step=-1)
