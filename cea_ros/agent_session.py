@@ -125,8 +125,10 @@ class AgentSession:
         """The checkpoint in a restore message, or None when its seal refuses it (counted, logged)."""
         why = ""
         if self.seal is not None:
-            if self.restored or self._restore_bytes is not None or not self.cfg.wait_for_restore:
-                why = "not expected: under a run token the agent takes one checkpoint, with wait_for_restore"
+            if not self.cfg.wait_for_restore:
+                why = "not expected: under a run token the agent restores only with -p wait_for_restore:=true"
+            elif self.restored or self._restore_bytes is not None:
+                why = "the agent already took one (under a run token it takes one per start): a replay?"
             else:
                 try:
                     return self.seal.open(RESTORE, data)

@@ -31,6 +31,7 @@ from msgs_py.codecs import Reward
 from msgs_py.errors import REJECT_KINDS
 from msgs_py.seal import RESTORE, STATE, RunSeal, SealError, is_sealed
 from msgs_py.spec import EnvSpec, foreign_spec
+from node_common.logs import Throttle
 
 Log = Callable[[str], None]
 """A logger method (the node passes its rclpy logger's)."""
@@ -60,7 +61,9 @@ class TrainerSession:
         self.node_stats: dict[str, dict[str, str]] = {}
         self.checkpoints_written = 0
         self.checkpoint_errors = 0
-        self.refused_state = 0  # agent states refused for their seal (run token)
+        self.refused_state = 0  # agent states refused for their seal (run token) or as replays
+        self._state_actions = 0  # the agent's action count in the last state written
+        self._throttle = Throttle()  # the refusals a flood can repeat are logged once a second
         self.resumed_from = ""
         self.next_episode = 0  # episode id the bridge starts at (after a resume: the checkpoint's + 1)
         self.restore_bytes: bytes | None = None  # what the node serves on agent/restore
@@ -84,6 +87,7 @@ class TrainerSession:
         for why in skipped:
             self._error(f"checkpoint skipped: {why}")
         meta = env.trainer
+        self._state_actions = int(env.node.get("actions", 0))
         self.next_episode = meta.get("next_episode", 0)
         self.resumed_from, self.restore_bytes = str(info.path), data
         steps, episodes = meta.get("steps", 0), meta.get("episodes", 0)
@@ -97,7 +101,8 @@ class TrainerSession:
         foreign = foreign_spec(spec, self.cfg.stream or (self.spec.stream if self.spec else None), "the spec topic")
         if foreign:
             self.drops["foreign"] += 1
-            self._warn(f"dropped ({foreign})")
+            if self._throttle.ready("foreign_spec"):
+                self._warn(f"dropped ({foreign})")
             return False
         if self.spec is not None:
             if spec != self.spec:
@@ -141,7 +146,9 @@ class TrainerSession:
         """Keep every node's latest stats (of this run's stream: another stack's bridge must not end
         this run); tell the schedule when the bridge has finished."""
         stream = self.cfg.stream or (self.spec.stream if self.spec else None)
-        self.node_stats.update({k: v for k, v in stats.items() if stream is None or v.get("stream", "") == stream})
+        mine = {k: v for k, v in stats.items() if stream is None or v.get("stream", "") == stream}
+        self.drops["foreign"] += len(stats) - len(mine)
+        self.node_stats.update(mine)
         if self.node_stats.get("bridge", {}).get("state", "") in ("finished", "stopped"):
             self.schedule.bridge_finished(self.bridge_steps())
 
@@ -165,16 +172,21 @@ class TrainerSession:
 
     def save_state(self, data: bytes) -> bool:
         """Write the agent's state that was asked for, with the trainer's counters in it. False
-        (counted, logged) when its seal refuses it: that was not the agent's answer, keep waiting."""
+        (counted, logged) when its seal refuses it or it is older than the last one written (a
+        replay): that was not the agent's answer, keep waiting."""
         try:
             data = self._unseal(data)
         except SealError as exc:
-            self.refused_state += 1
-            self._error(f"agent state refused: {exc}")
-            return False
+            return self._refuse_state(str(exc))
         try:
             meta = dict(self._asked_meta)
             env = Envelope.unpack(data).with_trainer(meta)
+            actions = int(env.node.get("actions", 0))
+            if actions < self._state_actions:
+                return self._refuse_state(
+                    f"it is older than the last one written ({actions} actions < {self._state_actions}): a replay?"
+                )
+            self._state_actions = actions
             self.store.save(
                 meta["steps"],
                 env.pack(),
@@ -192,6 +204,12 @@ class TrainerSession:
         except (CheckpointError, OSError) as exc:
             self.failed(f"checkpoint not written: {exc}")
         return True
+
+    def _refuse_state(self, why: str) -> bool:
+        self.refused_state += 1
+        if self._throttle.ready("refused_state"):
+            self._error(f"agent state refused: {why}")
+        return False
 
     def _unseal(self, data: bytes) -> bytes:
         if self.seal is not None:

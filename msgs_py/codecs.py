@@ -121,11 +121,10 @@ def tag_stream(msg: Float64MultiArray, stream: str) -> Float64MultiArray:
     return msg
 
 
-def check_stream_tag(msg: Float64MultiArray, expected: str, what: str, untagged_ok: bool = False) -> None:
-    """ContractError ``foreign`` unless ``msg`` is tagged with ``expected`` (or untagged, when that
-    is expected or ``untagged_ok``)."""
+def check_stream_tag(msg: Float64MultiArray, expected: str, what: str) -> None:
+    """ContractError ``foreign`` unless ``msg`` is tagged with ``expected`` ("" = untagged)."""
     got = stream_of(msg)
-    if got != expected and not (untagged_ok and not got):
+    if got != expected:
         theirs, ours = got or "(untagged)", expected or "(untagged)"
         raise ContractError("foreign", f"{what} of stream {theirs!r}; this run's is {ours!r}")
 

@@ -5,8 +5,9 @@ Anyone on a ROS domain can call ``agent/save`` and read ``agent/state``, and pub
 ``agent/restore``. With a run token shared by the two nodes (a file both read, never a ROS
 parameter: parameters can be read by anyone on the domain), the state the agent publishes and the
 checkpoint the trainer serves are AES-256-GCM sealed under a key derived from the token (scrypt,
-salted with the namespace). A node without the token can neither read a sealed state nor forge a
-restore; the receiving node refuses what does not open and counts it. The files on disk stay plain.
+salted with the namespace), bound to the sitting's stream id. A node without the token can neither
+read a sealed state nor forge a restore; the receiving node refuses what does not open and counts
+it. The files on disk stay plain.
 """
 
 from __future__ import annotations
@@ -41,23 +42,23 @@ def is_sealed(data: bytes) -> bool:
 class RunSeal:
     """Seals and opens messages under one run token for one namespace."""
 
-    def __init__(self, token: str, ns: str) -> None:
+    def __init__(self, token: str, ns: str, stream: str = "") -> None:
         if len(token) < 16:
             raise ValueError(f"a run token needs at least 16 characters, got {len(token)}: use write_token_file")
-        self.ns = ns
+        self.ns, self.stream = ns, stream  # the stream binds a message to its sitting (no replay across)
         salt = b"cea-ros run token/" + ns.encode()
         key = hashlib.scrypt(token.encode(), salt=salt, n=2**14, r=8, p=1, dklen=32)
         self._aead = AESGCM(key)
 
     @classmethod
-    def from_file(cls, path: str, ns: str) -> RunSeal | None:
+    def from_file(cls, path: str, ns: str, stream: str = "") -> RunSeal | None:
         """The seal of the token in ``path`` (None when ``path`` is empty: no token, nothing sealed)."""
-        return cls(read_token_file(path), ns) if path else None
+        return cls(read_token_file(path), ns, stream) if path else None
 
     def _aad(self, purpose: str) -> bytes:
         if purpose not in (STATE, RESTORE):
             raise ValueError(f"purpose must be {STATE!r} or {RESTORE!r}, got {purpose!r}")
-        return MAGIC + purpose.encode() + b"/" + self.ns.encode()
+        return MAGIC + purpose.encode() + b"/" + self.ns.encode() + b"/" + self.stream.encode()
 
     def seal(self, purpose: str, payload: bytes) -> bytes:
         """``payload`` encrypted and authenticated for ``purpose`` (a fresh nonce each time)."""
@@ -74,8 +75,8 @@ class RunSeal:
             return self._aead.decrypt(body[:_NONCE], body[_NONCE:], aad)
         except (InvalidTag, ValueError):
             raise SealError(
-                f"does not open under this run's token (another token, another namespace than {self.ns!r}, "
-                f"not a {purpose} message, or altered)"
+                f"does not open under this run's token (another token, another namespace than {self.ns!r} "
+                f"or sitting than stream {self.stream!r}, not a {purpose} message, or altered)"
             ) from None
 
 

@@ -28,3 +28,19 @@ class KeyedLog:
             self._logger.warning(msg)
         else:
             self._logger.info(msg)
+
+
+class Throttle:
+    """``ready(key)``: True at most once per ``period_s`` for each key (for logs a flood repeats)."""
+
+    def __init__(self, period_s: float = 1.0, now: Callable[[], float] = time.monotonic) -> None:
+        self._period, self._now = period_s, now
+        self._at: dict[str, float] = {}
+
+    def ready(self, key: str) -> bool:
+        """Whether ``key`` may log now (and, if so, that it did)."""
+        now = self._now()
+        if now - self._at.get(key, -1e9) < self._period:
+            return False
+        self._at[key] = now
+        return True

@@ -41,8 +41,8 @@ class BridgeConfig:
     """Live: one decision per decision period of wall-clock time."""
     stream: str = ""
     """The run's stream id: spec, observations and rewards are tagged with it, and only actions
-    tagged with it are taken (others are dropped as foreign). Empty = a random one at each start,
-    and untagged actions (from an agent that does not know streams) are taken too."""
+    tagged with it are taken (others are dropped as foreign). Empty = untagged, as a bridge that
+    does not know streams: only untagged actions are taken."""
     wait_for_agent_s: float = 10.0
     """Wait this long for an agent (and the reward readers) before the first episode starts."""
     min_reward_readers: int = 1

@@ -7,7 +7,6 @@ this node decodes actions for it, publishes what it asks to, and drives its watc
 from __future__ import annotations
 
 import dataclasses
-import secrets
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -63,7 +62,7 @@ class BridgeNode(ManagedNode):
         """Start the simulator, publish the spec and make the topics and timers."""
         given, self._given_backend = self._given_backend, None
         self.backend = given if given is not None else make_backend(self.cfg.env, self._options)
-        self.spec = dataclasses.replace(self.backend.spec, stream=self.cfg.stream or secrets.token_hex(4))
+        self.spec = dataclasses.replace(self.backend.spec, stream=self.cfg.stream)
         self._spec_pub = self.create_publisher(String, self.topics.spec, SPEC_QOS)
         self._obs_pub = self.create_publisher(Float64MultiArray, self.topics.observation, HOT_QOS)
         self._rew_pub = self.create_publisher(Float64MultiArray, self.topics.reward, REWARD_QOS)
@@ -158,11 +157,11 @@ class BridgeNode(ManagedNode):
             s.drop("stale" if s.previous is not None else "ahead", "no action is awaited now")
             return
         try:
-            # a configured stream (run_stack's) takes only its own actions; otherwise untagged ones too
-            codecs.check_stream_tag(msg, self.spec.stream, "action", untagged_ok=not self.cfg.stream)
+            codecs.check_stream_tag(msg, self.spec.stream, "action")
             act = codecs.decode_action(msg, self.spec, s.expected, s.previous, clip=self.cfg.clip_actions)
         except ContractError as exc:
             s.drop(exc.kind, exc.reason)
+            s.tick_if_late()
             return
         s.on_action(act)
 

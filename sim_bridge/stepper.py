@@ -150,11 +150,15 @@ class Stepper:
         self._apply(act.values, fallback=False)
 
     def drop(self, kind: str, reason: str) -> None:
-        """Count and log an action message that was not taken (``kind``: one of REJECT_KINDS); run
-        the watchdog if its timer is late (a flood can hold an executor's timer events back for
-        good: measured with rclpy's EventsExecutor, whose queue is first in, first out)."""
+        """Count and log an action message that was not taken (``kind``: one of REJECT_KINDS)."""
         self.drops[kind] += 1
         self._port.log("warning", f"dropped action ({kind}): {reason}", throttle="drop")
+
+    def tick_if_late(self) -> None:
+        """Run the watchdog if its timer is late (the node calls this after a dropped action of a
+        flood, which can hold an executor's timer events back for good: measured with rclpy's
+        EventsExecutor, whose queue is first in, first out). Not in live realtime mode, where a
+        tick is a decision."""
         if not (self.cfg.mode == "live" and self.cfg.realtime) and self._now() - self._ticked_at >= 2 * self.tick_s:
             self.tick()
 

@@ -61,7 +61,7 @@ class AgentNode(Node):
             factory=agent_factory,
             spec_topic=self.topics.spec,
             restore_topic=self.topics.agent_restore,
-            seal=RunSeal.from_file(self.cfg.run_token_file, self.topics.ns),
+            seal=RunSeal.from_file(self.cfg.run_token_file, self.topics.ns, self.cfg.stream),
         )
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.observation, self._on_observation, HOT_QOS)

@@ -49,7 +49,7 @@ class TrainerNode(ManagedNode):
     def configure(self) -> None:
         """Open the run folder (read the resume point) and make the topics, service client and timer."""
         log = self.get_logger()
-        seal = RunSeal.from_file(self.cfg.run_token_file, self.topics.ns)
+        seal = RunSeal.from_file(self.cfg.run_token_file, self.topics.ns, self.cfg.stream)
         self.session = TrainerSession(self.cfg, warn=log.warning, error=log.error, info=log.info, seal=seal)
         self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
         self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
@@ -108,6 +108,9 @@ class TrainerNode(ManagedNode):
             return  # exclusive_roles: another publisher on the spec or reward topic; recording stopped
         spec = self.session.spec
         if spec is None or not self.active:
+            if self.cfg.stream and codecs.stream_of(msg) != self.cfg.stream:
+                self.session.drops["foreign"] += 1  # another stack's: not held for later
+                return
             if len(self._early) < EARLY_LIMIT:
                 self._early.append(msg)  # decoded once the (latched) spec arrives and the node is active
             else:

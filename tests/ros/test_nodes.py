@@ -241,7 +241,9 @@ def test_an_infeasible_action_from_a_peer_is_counted_and_taken(ros_context) -> N
 def test_agent_drops_bad_observations_and_answers_resends_with_the_same_action(ros_context) -> None:
     # A bridge that never starts (it waits for 99 reward readers): it only publishes the spec.
     bridge = BridgeNode(
-        FakeBackend(), {"ns": NS, "wait_for_agent_s": 600.0, "min_reward_readers": 99}, context=ros_context
+        FakeBackend(),
+        {"ns": NS, "wait_for_agent_s": 600.0, "min_reward_readers": 99, "stream": "run-1"},
+        context=ros_context,
     )
     agent = AgentNode(None, {"ns": NS, "algo": "random"}, context=ros_context)
     probe = Probe(ros_context)
@@ -554,7 +556,11 @@ def test_managed_bridge_and_trainer_wait_for_their_lifecycle_transitions(ros_con
         assert spin_until(ex, lambda: agent.session.spec is not None, 5)  # the spec is out
         assert trainer.trigger_configure() == TransitionCallbackReturn.SUCCESS
         spin_for(ex, 1.0)
+        for _ in range(5):  # actions while inactive are dropped and start nothing
+            probe.send_action([0, 0, 1])
+        spin_for(ex, 0.5)
         assert probe.obs == [] and bridge.stepper.total_steps == 0 and "inactive" in str(bridge.stats()["state"])
+        assert not bridge.stepper.started and bridge.stepper.drops["ahead"] >= 1
         assert bridge.trigger_activate() == TransitionCallbackReturn.SUCCESS
         assert spin_until(ex, lambda: bridge.finished, 10)
         spin_for(ex, 0.5)

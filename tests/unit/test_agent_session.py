@@ -138,7 +138,10 @@ def test_under_a_run_token_the_state_is_sealed_and_only_one_sealed_restore_loads
     t.on_spec(SPEC)
     assert t.restored and t.ready() and t.transitions == 1
     t.restore(mine.seal(RESTORE, plain))  # a replay, even a genuine one: one checkpoint per agent
-    assert t.refused_restore == 4 and "not expected" in logs[-1]
+    assert t.refused_restore == 4 and "already took one" in logs[-1]
+    v, _, logs = make(seal=mine)  # not waiting for a checkpoint: none is taken
+    v.restore(mine.seal(RESTORE, plain))
+    assert v.refused_restore == 1 and "wait_for_restore:=true" in logs[-1]
 
     u, _, logs = make(wait_for_restore=True)  # no token here: a sealed checkpoint says what to give
     u.on_spec(SPEC)

@@ -251,7 +251,7 @@ def test_stream_tags_ride_in_the_layout_and_a_foreign_one_is_named() -> None:
     untagged = codecs.encode_action(Action(0, 1, np.zeros(spec.action_size)))
     assert codecs.stream_of(untagged) == "" and untagged.layout.dim[-1].label == "action"
     codecs.check_stream_tag(obs, "run-a1", "observation")
-    codecs.check_stream_tag(untagged, "run-a1", "action", untagged_ok=True)
+    codecs.check_stream_tag(untagged, "", "action")
     for msg, expected in ((obs, "run-b2"), (untagged, "run-a1"), (obs, "")):
         with pytest.raises(ContractError) as err:
             codecs.check_stream_tag(msg, expected, "observation")

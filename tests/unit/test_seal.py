@@ -18,7 +18,8 @@ def test_a_sealed_message_opens_only_under_its_token_namespace_and_purpose() -> 
     assert is_sealed(data) and b"the agent's state" not in data
     assert seal.seal(STATE, b"x") != seal.seal(STATE, b"x")  # a fresh nonce each time
     assert RunSeal(TOKEN, "fake").open(STATE, data) == b"the agent's state"
-    for other, purpose in ((RunSeal(TOKEN + "!", "fake"), STATE), (RunSeal(TOKEN, "ego"), STATE), (seal, RESTORE)):
+    others = (RunSeal(TOKEN + "!", "fake"), RunSeal(TOKEN, "ego"), RunSeal(TOKEN, "fake", stream="sitting-2"))
+    for other, purpose in [(o, STATE) for o in others] + [(seal, RESTORE)]:
         with pytest.raises(SealError, match="does not open under this run's token"):
             other.open(purpose, data)
     altered = data[:-1] + bytes([data[-1] ^ 1])

@@ -278,6 +278,7 @@ def test_a_flood_of_bad_actions_runs_a_starved_watchdog() -> None:
     for _ in range(290):  # 2.9 s of bad actions, one every 10 ms
         clock.t += 0.01
         stepper.drop("ahead", "a flood")
+        stepper.tick_if_late()
     # re-sent at 0.5, 1.0, 1.5 s, the fallback at 2 s, the next step re-sent at 2.5 s
     assert stepper.resends == 4 and stepper.fallbacks == 1 and stepper.expected != asked
     assert stepper.drops["ahead"] == 290

@@ -152,3 +152,23 @@ def test_under_a_run_token_only_the_agents_sealed_state_is_written_and_the_resto
     plain.on_spec(SPEC)
     plain.asked(final=True)
     assert plain.save_state(seal.seal(STATE, state(1))) is False and "run_token_file" in logs[-1]
+
+
+def test_a_state_older_than_the_last_written_is_refused_as_a_replay(tmp_path: Path) -> None:
+    logs: list[str] = []
+    s = session(tmp_path, logs, checkpoint_every=4)
+    s.on_spec(SPEC)
+
+    def at(actions: int) -> bytes:
+        return Envelope("random", SPEC.to_json(), {"n": actions}, {"actions": actions}).pack()
+
+    s.asked(final=False)
+    assert s.save_state(at(10)) and s.checkpoints_written == 1
+    s.schedule.settled()
+    s.asked(final=True)
+    assert s.save_state(at(5)) is False and s.refused_state == 1 and "a replay?" in logs[-1]
+    assert s.schedule.in_flight and s.save_state(at(10)) and s.checkpoints_written == 2  # no progress: taken
+    r = session(tmp_path, logs, resume=True)  # a resumed trainer knows the last one's count
+    r.on_spec(SPEC)
+    r.asked(final=True)
+    assert r.save_state(at(9)) is False and r.save_state(at(11))
