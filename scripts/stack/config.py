@@ -98,7 +98,9 @@ def new_stream() -> str:
     stack on the same namespace and domain is dropped as foreign, not paired)."""
     import secrets
 
-    return secrets.token_hex(4)
+    # a letter first: a bare hex id such as 12e45678 or 00123456 reads as a number in the
+    # parameters file, and the node then refuses its type (seen once in CI: the bridge exited 2)
+    return "s" + secrets.token_hex(4)
 
 
 def bridge_params(cfg: StackConfig, start_episode: int = 0, stream: str = "") -> dict[str, Any]:

@@ -52,3 +52,14 @@ def test_the_token_file_is_private_and_not_empty(tmp_path: Path) -> None:
         read_token_file(str(empty))
     with pytest.raises(ValueError, match="cannot read the run token file"):
         read_token_file(str(tmp_path / "missing"))
+
+
+def test_a_sitting_stream_never_reads_as_a_number_in_a_parameters_file() -> None:
+    # rcl's YAML parser read an unquoted 1e5-like id as a double and the node refused its type
+    from msgs_py.spec import check_stream
+    from scripts.stack.config import new_stream
+
+    for _ in range(200):
+        s = new_stream()
+        check_stream(s)
+        assert s[0].isalpha() and len(s) == 9
