@@ -5,9 +5,9 @@
 
 For every mode (``composed``: the one-process stack; ``processes``: a process per node) and every
 rate, it starts ``run_stack.py --env fake`` (arguments after ``--`` go to it; the random stand-in
-agent unless they say otherwise) in its own ROS domain, waits until the bridge runs, and then, from
+agent unless they say otherwise) in its own ROS domain, waits until it hears the bridge's spec, and then, from
 this process, publishes malformed messages at the rate until the run ends, tagged with the run's
-stream (read off the bridge's stats, as anyone on the domain can): in turn an observation
+stream (read off its spec, as anyone on the domain can): in turn an observation
 holding NaN (the agent's ``dropped_malformed``), an action for an episode that does not exist (the
 bridge's ``dropped_ahead``) and a reward too short to decode (the agent's and the trainer's
 ``dropped_malformed``). Each line reports the rate reached, the messages the stack counted as
@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from msgs_py.spec import EnvSpec
 from scripts.common import OneLineParser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,10 +63,10 @@ class Flooder:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
-        from std_msgs.msg import Float64MultiArray
+        from std_msgs.msg import Float64MultiArray, String
 
         from msgs_py.codecs import decode_stats
-        from msgs_py.topics import HOT_QOS, REWARD_QOS, STATS_QOS, Topics
+        from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
 
         t = Topics.of("fake")
         self.ctx = Context()
@@ -73,6 +74,8 @@ class Flooder:
         self.node = rclpy.create_node("flooder", context=self.ctx)
         self.stats: dict[str, dict[str, str]] = {}
         self.node.create_subscription(DiagnosticArray, t.stats, lambda m: self.stats.update(decode_stats(m)), STATS_QOS)
+        self.spec: EnvSpec | None = None  # latched: heard as soon as the bridge is discovered
+        self.node.create_subscription(String, t.spec, self._on_spec, SPEC_QOS)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
 
@@ -91,18 +94,23 @@ class Flooder:
         self._out = list(zip(pubs, self._msgs))
         self.sent = 0
 
+    def _on_spec(self, msg: Any) -> None:
+        from msgs_py.codecs import decode_spec
+        from msgs_py.errors import ContractError
+
+        try:
+            self.spec = decode_spec(msg)
+        except ContractError:
+            pass
+
     def copy_stream(self) -> str:
-        """Tag the flood with the run's stream, read off the bridge's stats (as anyone on the
-        domain can), so that it reaches the decoders instead of the stream check."""
+        """Tag the flood with the run's stream, read off its spec (as anyone on the domain can),
+        so that it reaches the decoders instead of the stream check."""
         from msgs_py.codecs import tag_stream
 
-        stream = self.stats.get("bridge", {}).get("stream", "")
+        stream = self.spec.stream if self.spec else ""
         self._out = list(zip(self._pubs, [tag_stream(m, stream) for m in self._msgs]))
         return stream
-
-    def bridge_state(self) -> str:
-        """The bridge's state on the stats topic ("" before its first stats)."""
-        return self.stats.get("bridge", {}).get("state", "")
 
     def spin(self, seconds: float) -> None:
         """Hear the stats for about ``seconds``."""
@@ -151,7 +159,7 @@ def one_run(
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
     try:
         deadline = time.monotonic() + 120
-        while proc.poll() is None and flooder.bridge_state() != "running" and time.monotonic() < deadline:
+        while proc.poll() is None and flooder.spec is None and time.monotonic() < deadline:
             flooder.spin(0.05)
         flooder.copy_stream()
         end = time.monotonic() + max_s

@@ -314,11 +314,11 @@ def test_a_flood_of_malformed_messages_costs_no_fallback(tmp_path: Path) -> None
     # EventsExecutor's timers and the run hung.
     domain = os.environ.get("ROS_DOMAIN_ID", "0")
     cmd = [sys.executable, str(ROOT / "scripts" / "bench_flood.py"), "--rates", "2000", "--modes", "composed"]
-    cmd += ["--steps", "1500", "--out", str(tmp_path), "--domain", domain, "--json"]
+    cmd += ["--steps", "3000", "--out", str(tmp_path), "--domain", domain, "--json"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=os.environ.copy(), cwd=ROOT)
     assert r.returncode == 0, (r.stdout + r.stderr)[-2000:]
     res = json.loads(r.stdout.strip().splitlines()[-1])
-    assert res["recorded_all"] and res["steps"] == 1500 and res["exit"] == 0, res
+    assert res["recorded_all"] and res["steps"] == 3000 and res["exit"] == 0, res
     assert res["rate_reached"] >= 1500 and res["dropped_counted"] >= res["sent"] // 2, res
     assert res["fallbacks"] == 0, res
 
