@@ -2,45 +2,36 @@
 
 Each field of the dataclass becomes a parameter of the same name, typed by its default and
 described by the field's docstring (``ros2 param describe``); the node reads them back into an
-instance, whose ``__post_init__`` validates the values.
+instance, whose ``__post_init__`` validates the values. A field ``x: int | None = None`` becomes a
+parameter typed by its annotation and left unset unless given (``ros2 param get``: not set).
 """
 
 from __future__ import annotations
 
-import ast
 import dataclasses
-import functools
-import inspect
-import textwrap
+import types
+import typing
 from typing import Any, TypeVar, cast
 
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.parameter import Parameter
+
+from node_common.docs import field_docs
 
 T = TypeVar("T")
 
 _ALLOWED = (bool, int, float, str)
+_UNSET_TYPES = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE}
+_UNSET_TYPES[str] = Parameter.Type.STRING
 
 
-@functools.cache
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstrings written under the fields of a dataclass (``x: int = 0`` then ``\"\"\"...\"\"\"``),
-    by field name, read from its source; empty when the source is not available."""
-    try:
-        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    except (OSError, TypeError, SyntaxError):
-        return {}
-    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-    docs: dict[str, str] = {}
-    for node, nxt in zip(body, body[1:]):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and isinstance(nxt, ast.Expr)
-            and isinstance(nxt.value, ast.Constant)
-            and isinstance(nxt.value.value, str)
-        ):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
+def _optional_type(cls: type, name: str) -> Parameter.Type:
+    """The ROS type of a field annotated ``X | None`` (TypeError for anything else)."""
+    hint = typing.get_type_hints(cls)[name]
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if typing.get_origin(hint) not in (typing.Union, types.UnionType) or len(args) != 1 or args[0] not in _UNSET_TYPES:
+        raise TypeError(f"{cls.__name__}.{name}: a None default needs an annotation like int | None, got {hint}")
+    return _UNSET_TYPES[args[0]]
 
 
 def declare_config(node: Any, cls: type[T], overrides: dict[str, Any] | None = None) -> T:
@@ -57,14 +48,20 @@ def declare_config(node: Any, cls: type[T], overrides: dict[str, Any] | None = N
     values: dict[str, Any] = {}
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         default = overrides.get(f.name, f.default)
+        doc = f.metadata.get("doc", "") if f.metadata else ""
+        doc = doc or field_docs(cast(type, cls)).get(f.name, "")
+        if default is None:  # "the scenario's own": typed, unset unless given
+            unset = node.declare_parameter(
+                f.name, _optional_type(cast(type, cls), f.name), ParameterDescriptor(description=doc)
+            )
+            values[f.name] = unset.value
+            continue
         if isinstance(default, tuple):
             default = list(default)
         if not isinstance(default, _ALLOWED + (list,)):
             raise TypeError(f"{cls.__name__}.{f.name}: default {default!r} is not a ROS parameter type")
         if isinstance(f.default, float) and isinstance(default, int) and not isinstance(default, bool):
             default = float(default)
-        doc = f.metadata.get("doc", "") if f.metadata else ""
-        doc = doc or field_docs(cast(type, cls)).get(f.name, "")
         param = node.declare_parameter(f.name, default, ParameterDescriptor(description=doc))
         v = param.value
         if isinstance(f.default, tuple):

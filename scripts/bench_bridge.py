@@ -26,12 +26,12 @@ import time
 from cea_ros.core.random_agent import RandomAgent
 from cea_ros.nodes.convert import space_from_spec
 from scripts.stack import StackConfig, run_in_process
-from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend
+from sim_bridge.backends import ENV_NAMES, make_backend
 
 
 def direct_steps_per_s(env: str, steps: int, seed: int, backend: dict[str, object]) -> float:
     """Decisions per second of the backend in a loop (random actions), resets included."""
-    b = make_backend(env, BackendOptions(**backend))  # type: ignore[arg-type]
+    b = make_backend(env, backend)
     agent = RandomAgent(space_from_spec(b.spec), seed)
     try:
         obs = b.reset(seed)

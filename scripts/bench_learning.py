@@ -45,11 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     from cea_ros.core.factory import build_agent
     from cea_ros.core.loop import train
     from cea_ros.nodes.convert import space_from_spec
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import make_backend
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
-    env = make_backend(args.env, BackendOptions())
+    env = make_backend(args.env)
     try:
         agent = build_agent(args.algo, space_from_spec(env.spec), args.seed, overrides)
     except ValueError as exc:

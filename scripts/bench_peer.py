@@ -44,8 +44,8 @@ def build_parser() -> OneLineParser:
     )
     p.add_argument("--net", default="", help="SUMO .net.xml (default: the project's intersection)")
     p.add_argument("--route", default="", help="SUMO .rou.xml (required with --net)")
-    p.add_argument("--begin", type=int, default=-1, help="episode start, s (default 1000; 0 with --net)")
-    p.add_argument("--seconds", type=int, default=0, help="episode length, s (default 2000)")
+    p.add_argument("--begin", type=int, default=None, help="episode start, s (default 1000; 0 with --net)")
+    p.add_argument("--seconds", type=int, default=None, help="episode length, s (default 2000)")
     p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--seeds", default="", help="evaluation seeds (default: evaluate.py's 10000-10004)")
     p.add_argument(
@@ -202,7 +202,7 @@ def _train(args: Any, out: Path) -> None:
 
 
 def _scenario(args: Any) -> dict[str, Any]:
-    """The scenario flags, as scenario_config and BackendOptions take them."""
+    """The scenario flags, as scenario_config and SumoOptions take them (None: the scenario's own)."""
     return {"net": args.net, "route": args.route, "begin": args.begin, "seconds": args.seconds}
 
 
@@ -210,12 +210,12 @@ def _evaluate(out: Path, seeds: list[int], scenario: dict[str, Any]) -> list[dic
     import torch
 
     from scripts.evaluate import run_episode, summarise
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import SumoOptions, make_backend
 
     torch.set_num_threads(1)
     with open(out / "checkpoints.csv") as f:
         ckpts = list(csv.DictReader(f))
-    backend = make_backend("sumo", BackendOptions(demand_per_episode=not scenario["net"], **scenario))
+    backend = make_backend("sumo", SumoOptions(demand_per_episode=not scenario["net"], **scenario))
     results = []
     try:
         for row in ckpts:

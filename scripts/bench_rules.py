@@ -68,12 +68,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError
     except ValueError:
         p.error("--grid wants a JSON list of 4-number lists, e.g. '[[20, 20, 0, 0]]'")
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import SumoOptions, make_backend
 
     for params in grid:
         backend = make_backend(
             "sumo",
-            BackendOptions(
+            SumoOptions(
                 controller_obs=True,
                 observation="traffic",
                 action_mask=True,

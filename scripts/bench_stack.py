@@ -22,7 +22,7 @@ from typing import Any
 
 from scripts.common import OneLineParser, parse_set
 from scripts.stack import StackConfig, run_in_process, run_processes
-from sim_bridge.backends import ENV_NAMES, BackendOptions, make_backend
+from sim_bridge.backends import ENV_NAMES, make_backend
 
 DEFAULT_SETS = ("warmup=500",)
 
@@ -33,7 +33,7 @@ def direct_seconds(env: str, algo: str, steps: int, seed: int, overrides: dict[s
     from cea_ros.core.loop import train
     from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
 
-    backend = make_backend(env, BackendOptions())
+    backend = make_backend(env)
     try:
         name = resolve_algo(algo, backend.spec)
         agent = build_agent(

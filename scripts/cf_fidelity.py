@@ -82,13 +82,13 @@ def main(argv: list[str] | None = None) -> int:
     from cea_ros.core.augmenter import self_matches, trivial_targets
     from cea_ros.core.nn_search import nearest_real
     from scripts.evaluate import load_checkpoint_agent
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import make_backend
     from sim_bridge.backends.sumo import SumoBackend
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        backend = make_backend("sumo", BackendOptions(**sumo_backend_options(args)))
+        backend = make_backend("sumo", sumo_backend_options(args))
         assert isinstance(backend, SumoBackend)
     except ValueError as exc:
         print(f"cf_fidelity.py: error: {exc}", file=sys.stderr)

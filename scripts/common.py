@@ -15,98 +15,91 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def add_sumo_args(p: argparse.ArgumentParser) -> None:
-    """The SUMO scenario and task flags (used by the sumo env only); defaults are BackendOptions'."""
-    from sim_bridge.backends import OBSERVATIONS, REWARDS, BackendOptions
+SUMO_FLAGS: dict[str, str] = {
+    "net": "--net",
+    "route": "--route",
+    "begin": "--begin",
+    "seconds": "--seconds",
+    "reward": "--reward",
+    "observation": "--observation",
+    "detection_m": "--detection-m",
+    "action_mask": "--action-mask",
+    "min_phase": "--min-phase-s",
+    "max_green_s": "--max-green-s",
+    "max_red_s": "--max-red-s",
+    "demand_scale": "--demand-scale",
+    "demand_per_episode": "--demand-per-episode",
+    "use_libsumo": "--traci",
+    "scenario_dir": "--scenario-dir",
+}
+"""SumoOptions field -> its command-line flag (``--traci`` sets ``use_libsumo`` False). The flags'
+types, defaults and help come from the dataclass; the fields not listed here are not flags."""
 
-    d = BackendOptions()
+
+def _help(doc: str) -> str:
+    """A field's docstring as command-line help: its first sentence, ``None:`` read as the default."""
+    return doc.split(". ")[0].rstrip(".").replace("``", "").replace("None:", "default:")
+
+
+def add_sumo_args(p: argparse.ArgumentParser) -> None:
+    """The SUMO scenario and task flags (used by the sumo env only), derived from SumoOptions:
+    each flag's type, default and help are its field's."""
+    import dataclasses
+    import typing
+
+    from node_common.docs import field_docs
+    from sim_bridge.backends import OBSERVATIONS, REWARDS, SumoOptions
+
+    docs = field_docs(SumoOptions)
+    hints = typing.get_type_hints(SumoOptions)
+    fields = {f.name: f for f in dataclasses.fields(SumoOptions)}
+    choices: dict[str, Sequence[str]] = {"reward": REWARDS, "observation": OBSERVATIONS}
     g = p.add_argument_group("sumo scenario")
-    g.add_argument("--net", default="", help="SUMO .net.xml (default: the project's 4-arm intersection)")
-    g.add_argument("--route", default="", help="SUMO .rou.xml (required with --net)")
-    g.add_argument("--begin", type=int, default=-1, help="episode start, s (default 1000; 0 with --net)")
-    g.add_argument("--seconds", type=int, default=0, help="episode length, s (default 2000)")
-    g.add_argument(
-        "--reward",
-        default=d.reward,
-        choices=REWARDS,
-        help=f"reward (default {d.reward}); halting, wait and delay are level rewards",
-    )
-    g.add_argument(
-        "--observation",
-        default=d.observation,
-        choices=OBSERVATIONS,
-        help=f"observation (default {d.observation}): sumo-rl's, or traffic (time in phase; "
-        "queue, approaching vehicles and wait per lane within --detection-m)",
-    )
-    g.add_argument(
-        "--detection-m",
-        type=float,
-        default=d.detection_m,
-        help=f"metres before the stop line the traffic observation sees (default {d.detection_m:g})",
-    )
-    g.add_argument(
-        "--action-mask",
-        action="store_true",
-        help="declare the feasible phases (the spec's action_mask): agents never ask for a refused change",
-    )
-    g.add_argument(
-        "--min-phase-s",
-        type=int,
-        default=d.min_phase,
-        help="seconds a phase is shown, yellow included, before SUMO accepts a change "
-        "(default 0 = yellow 2 + min green 5)",
-    )
-    g.add_argument(
-        "--max-green-s",
-        type=int,
-        default=d.max_green_s,
-        help="safety layer: longest green, yellow included; then the longest-waiting phase (default 0 = none)",
-    )
-    g.add_argument(
-        "--max-red-s",
-        type=int,
-        default=d.max_red_s,
-        help="safety layer: longest a phase may wait for its green (default 0 = none)",
-    )
-    g.add_argument(
-        "--demand-scale",
-        type=float,
-        default=d.demand_scale,
-        help="the project's intersection: multiply its 4000 vehicles (congested: e.g. 1.5)",
-    )
-    g.add_argument(
-        "--demand-per-episode",
-        action="store_true",
-        help="the project's intersection: draw each episode's demand from its seed",
-    )
-    g.add_argument("--traci", action="store_true", help="TraCI with a sumo subprocess instead of libsumo")
-    g.add_argument("--scenario-dir", default="", help="cache folder of generated scenarios")
+    for name, flag in SUMO_FLAGS.items():
+        default = fields[name].default
+        help_ = _help(docs.get(name, ""))
+        if name == "use_libsumo":
+            g.add_argument(
+                flag, dest=name, action="store_false", help="TraCI with a sumo subprocess instead of libsumo"
+            )
+        elif hints[name] is bool:
+            g.add_argument(flag, dest=name, action="store_true", help=help_)
+        else:
+            kind = next(t for t in (int, float, str) if t in (hints[name], *typing.get_args(hints[name])))
+            shown = "" if default in (None, "") else f" (default {default})"
+            metavar = None if name in choices else name.upper()
+            g.add_argument(
+                flag,
+                dest=name,
+                type=kind,
+                default=default,
+                choices=choices.get(name),
+                metavar=metavar,
+                help=help_ + shown,
+            )
 
 
 def sumo_backend_options(args: argparse.Namespace, controller_obs: bool = False) -> dict[str, Any]:
-    """BackendOptions overrides for the flags of :func:`add_sumo_args` (only non-defaults)."""
-    opts: dict[str, Any] = {
-        "net": args.net,
-        "route": args.route,
-        "begin": args.begin,
-        "seconds": args.seconds,
-        "reward": args.reward,
-        "use_libsumo": not args.traci,
-        "scenario_dir": args.scenario_dir,
-        "controller_obs": controller_obs,
-        "observation": args.observation,
-        "detection_m": args.detection_m,
-        "action_mask": args.action_mask,
-        "min_phase": args.min_phase_s,
-        "max_green_s": args.max_green_s,
-        "max_red_s": args.max_red_s,
-        "demand_scale": args.demand_scale,
-        "demand_per_episode": args.demand_per_episode,
-    }
-    from sim_bridge.backends import BackendOptions
+    """SumoOptions overrides for the flags of :func:`add_sumo_args` (only the non-defaults)."""
+    from sim_bridge.backends import SumoOptions
 
-    defaults = BackendOptions()
+    defaults = SumoOptions()
+    opts = {name: getattr(args, name) for name in SUMO_FLAGS}
+    opts["controller_obs"] = controller_obs
     return {k: v for k, v in opts.items() if v != getattr(defaults, k)}
+
+
+def backend_overrides(args: argparse.Namespace, controller_obs: bool = False) -> dict[str, Any]:
+    """The options ``--env`` gets from the command line: ``--episode-steps`` when given, and the
+    SUMO flags for sumo. ValueError when a SUMO flag is given for another env."""
+    opts: dict[str, Any] = {} if args.episode_steps is None else {"episode_steps": args.episode_steps}
+    sumo = sumo_backend_options(args, controller_obs)
+    if args.env == "sumo":
+        return opts | sumo
+    given = [SUMO_FLAGS[k] for k in sumo if k in SUMO_FLAGS]
+    if given:
+        raise ValueError(f"{given[0]} is a SUMO flag; --env {args.env} takes --episode-steps only")
+    return opts
 
 
 def parse_set(items: Sequence[str]) -> dict[str, Any]:

@@ -143,13 +143,13 @@ def summarise(name: str, rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: Sequence[int]) -> list[dict[str, Any]]:
     """Greedy evaluation of a run's newest step checkpoint and of the signal's own program on the
     same ``seeds``: their summaries (see :func:`summarise`), the checkpoint's first.
-    ``options``: the run's BackendOptions overrides (the program runs as timed: without
+    ``options``: the run's SumoOptions overrides (the program runs as timed: without
     ``min_phase`` or the safety layer)."""
     import torch
 
     from cea_ros.core.controllers import build_controller
     from cea_ros.nodes.convert import space_from_spec
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import make_backend
 
     torch.set_num_threads(1)
     newest = checkpoints_of(run_dir)[-1]
@@ -157,7 +157,7 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
     def run(
         name: str, opts: dict[str, Any], policy: Callable[[Any], Callable[[np.ndarray], np.ndarray]]
     ) -> dict[str, Any]:
-        backend = make_backend("sumo", BackendOptions(**opts))
+        backend = make_backend("sumo", opts)
         try:
             act = policy(backend.spec)
             return summarise(name, [run_episode(backend, act, seed) for seed in seeds])
@@ -218,12 +218,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from cea_ros.core.controllers import build_controller
     from cea_ros.nodes.convert import space_from_spec
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import make_backend
 
     torch.set_num_threads(1)  # one decision at a time: more threads only spin beside the SUMO worker
     try:
         options = sumo_backend_options(args, controller_obs=args.controller is not None)
-        backend = make_backend("sumo", BackendOptions(**options))
+        backend = make_backend("sumo", options)
     except ValueError as exc:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
         return 2

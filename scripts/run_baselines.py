@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def backend_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The BackendOptions overrides for these arguments (the controllers read the ctl:* features)."""
+    """The env's option overrides for these arguments (the controllers read the ctl:* features)."""
     return sumo_backend_options(args, controller_obs=True)
 
 
@@ -84,9 +84,9 @@ def run_direct(
     """The controller against the backend in a plain loop (no ROS); one row per episode."""
     from cea_ros.core.controllers import build_controller
     from cea_ros.nodes.convert import space_from_spec
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import make_backend
 
-    backend = make_backend(env, BackendOptions(**options))
+    backend = make_backend(env, options)
     try:
         s = backend.spec
         agent = build_controller(controller, space_from_spec(s), seed, min_phase_s=min_phase_s)
@@ -148,9 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     options = backend_options(args)
     try:
-        from sim_bridge.backends import BackendOptions, check_backend
+        from sim_bridge.backends import check_backend
 
-        check_backend(args.env, BackendOptions(**options))
+        check_backend(args.env, options)
         if args.direct:
             rows = run_direct(args.env, args.controller, args.episodes, args.seed, options, args.controller_min_phase_s)
         else:

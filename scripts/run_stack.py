@@ -16,7 +16,7 @@ from pathlib import Path
 
 from cea_ros.core.algos import ALGOS
 from node_common.runtime import EXECUTORS
-from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
+from scripts.common import OneLineParser, add_sumo_args, backend_overrides, parse_set
 from scripts.stack import (
     StackConfig,
     check_checkpoint_file,
@@ -28,7 +28,7 @@ from scripts.stack import (
     run_processes,
     start_episode,
 )
-from sim_bridge.backends import ENV_NAMES, BackendOptions, check_backend
+from sim_bridge.backends import ENV_NAMES, check_backend
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="algorithm config override, repeatable (cea.KEY for the augmenter)",
     )
     p.add_argument("--mode", default=d.mode, choices=("lockstep", "live"))
-    p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
+    p.add_argument("--episode-steps", type=int, default=None, help="decisions per episode (default: the env's own)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
     p.add_argument(
         "--checkpoint-every", type=int, default=d.checkpoint_every, help="checkpoint every N steps (0: final only)"
@@ -156,10 +156,7 @@ def main(argv: list[str] | None = None) -> int:
             sim_time=args.sim_time,
             eval_every=args.eval_every,
             exclusive_roles=args.exclusive_roles,
-            backend={
-                **({"episode_steps": args.episode_steps} if args.episode_steps else {}),
-                **(sumo_backend_options(args) if args.env == "sumo" else {}),
-            },
+            backend=backend_overrides(args),
         )
         from cea_ros.nodes.agent_config import check_algo
 
@@ -167,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         if cfg.live_checkpoint:
             check_checkpoint_file(Path(cfg.live_checkpoint))
         else:
-            check_backend(cfg.env, BackendOptions(**cfg.backend))  # and missing scenario files
+            check_backend(cfg.env, cfg.backend)  # and missing scenario files
         if cfg.resume:
             start_episode(cfg, Path(cfg.run_dir))  # no usable checkpoint: say so now
     except ValueError as exc:

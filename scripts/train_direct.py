@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from cea_ros.nodes.convert import space_from_spec, spec_overrides
-from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
+from scripts.common import OneLineParser, add_sumo_args, backend_overrides, parse_set
 
 ENVS = ("cartpole", "highway", "pendulum", "lunar", "sumo")
 """Valid values of ``--env``."""
@@ -44,7 +44,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--steps", required=True, type=int, help="env steps to train for (>= 1)")
     p.add_argument("--seed", type=int, default=0, help="seeds torch, the agent and the env (episode k: seed + k)")
     p.add_argument("--run-dir", required=True, type=Path, help="where metrics.csv and summary.json go")
-    p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0: the env's own limit)")
+    p.add_argument("--episode-steps", type=int, default=None, help="decisions per episode (default: the env's own)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--device", default="cpu", help="torch device for the networks (default cpu)")
@@ -52,8 +52,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")
-    if args.episode_steps < 0:
-        p.error(f"--episode-steps must be >= 0, got {args.episode_steps}")
     if args.threads < 1:
         p.error(f"--threads must be >= 1, got {args.threads}")
     try:
@@ -66,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cea_ros.core.factory import build_agent
     from cea_ros.core.loop import train
     from cea_ros.recording import MetricsCsv, write_json_atomic
-    from sim_bridge.backends import ENV_NAMES, BackendError, BackendOptions, check_backend, make_backend
+    from sim_bridge.backends import ENV_NAMES, BackendError, check_backend, make_backend
 
     # Seeding, in one place: the global torch RNG (for any library code that uses it), the agent's
     # own generators (from the same seed), and the env (episode k is reset with seed + k).
@@ -76,9 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.env not in ENV_NAMES:
         p.error(f"env {args.env!r} has no backend in sim_bridge.backends yet; available: {', '.join(ENV_NAMES)}")
     try:
-        options = BackendOptions(
-            episode_steps=args.episode_steps, **(sumo_backend_options(args) if args.env == "sumo" else {})
-        )
+        options = backend_overrides(args)
         check_backend(args.env, options)
     except ValueError as exc:
         p.error(str(exc))

@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options
+from scripts.common import OneLineParser, add_sumo_args, backend_overrides
 
 
 def _fail(message: str) -> int:
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output file (torch.save of a plain dict)")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy, the env resets and the STA")
     p.add_argument("--updates", type=int, default=2000, help="STA minibatch updates (default 2000)")
-    p.add_argument("--episode-steps", type=int, default=0, help="decisions per episode (0 = env default)")
+    p.add_argument("--episode-steps", type=int, default=None, help="decisions per episode (default: the env's own)")
     p.add_argument("--hidden", type=int, default=128, help="STA hidden width (paper: 128)")
     p.add_argument("--latent", type=int, default=0, help="STA latent size (0 = observation size)")
     p.add_argument("--condition-on-state", action="store_true", help="condition the STA on the state too")
@@ -53,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
     if args.steps < 20:
         return _fail(f"--steps must be >= 20 (10% are held out), got {args.steps}")
-    if args.updates < 0 or args.episode_steps < 0:
-        return _fail("--updates and --episode-steps must be >= 0")
+    if args.updates < 0:
+        return _fail("--updates must be >= 0")
     out = Path(args.out)
     if not out.parent.exists():
         return _fail(f"output directory {out.parent} does not exist")
@@ -76,15 +76,12 @@ def main(argv: list[str] | None = None) -> int:
     from cea_ros.core.random_agent import RandomAgent
     from cea_ros.core.sta import StateTransitionAutoencoder, sta_quality
     from cea_ros.nodes.convert import space_from_spec
-    from sim_bridge.backends import BackendError, BackendOptions, make_backend
+    from sim_bridge.backends import BackendError, make_backend
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        options = BackendOptions(
-            episode_steps=args.episode_steps, **(sumo_backend_options(args) if args.env == "sumo" else {})
-        )
-        backend = make_backend(args.env, options)
+        backend = make_backend(args.env, backend_overrides(args))
     except (ValueError, BackendError) as exc:
         return _fail(str(exc))
     space = space_from_spec(backend.spec)

@@ -24,7 +24,7 @@ from node_common.logs import KeyedLog
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
-from sim_bridge.backends import BackendOptions, SimBackend, make_backend
+from sim_bridge.backends import SimBackend, make_backend, options_class
 from sim_bridge.config import MODES, BridgeConfig
 from sim_bridge.stepper import Stepper
 
@@ -49,7 +49,7 @@ class BridgeNode(ManagedNode):
     ) -> None:
         super().__init__("bridge", **node_kwargs)
         self.cfg = declare_config(self, BridgeConfig, config)
-        self._options = declare_config(self, BackendOptions, backend_options)
+        self._options = declare_config(self, options_class(self.cfg.env), backend_options)
         self._given_backend = backend
         self.topics = Topics.of(self.cfg.namespace)
         self._obs_msg: Float64MultiArray | None = None  # the asked observation, for re-sends

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from node_common.runtime import EXECUTORS
-from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, BackendOptions
+from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, options_for
 
 SWITCH_INTERVAL_S = 0.0005
 """GIL switch interval while the stack runs in one process: the bridge thread, woken by an action,
@@ -58,7 +58,7 @@ class StackConfig:
     """rclpy executor: ``events`` (rclpy's EventsExecutor, C++: ~4x less overhead per message
     than ``single``, measured) or ``single`` (SingleThreadedExecutor)."""
     backend: dict[str, Any] = field(default_factory=dict)
-    """BackendOptions overrides (episode_steps, ...)."""
+    """Overrides of the env's options (:mod:`sim_bridge.backends.options`: episode_steps, ...)."""
     exclusive_roles: bool = False
     """Every node stops, and the run exits 1, when a second publisher appears on a topic of its role."""
 
@@ -69,7 +69,7 @@ class StackConfig:
             raise ValueError("steps and episodes must be >= 0 (0 = no limit)")
         if self.steps == 0 and self.episodes == 0:
             raise ValueError("give --steps N or --episodes N (both 0 would never stop)")
-        BackendOptions(**self.backend)  # validates the names and values
+        options_for(self.env, self.backend)  # validates the names and values
         if self.live_checkpoint and (self.resume or self.processes):
             raise ValueError("--live runs in one process and starts from --checkpoint, not --resume")
         if self.resume and not self.run_dir:

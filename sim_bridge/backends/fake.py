@@ -19,7 +19,9 @@ FAKE_ACTIONS = 3
 class FakeBackend:
     """Deterministic toy env: obs size 4, Discrete(3), fixed-length episodes."""
 
-    def __init__(self, episode_steps: int = 20, decision_period_s: float = 1.0, fail_at_step: int = 0) -> None:
+    def __init__(
+        self, episode_steps: int = 20, decision_period_s: float = 1.0, fail_at_step: int | None = None
+    ) -> None:
         if episode_steps < 1:
             raise ValueError(f"episode_steps must be >= 1, got {episode_steps}")
         self.episode_steps = episode_steps
@@ -56,7 +58,7 @@ class FakeBackend:
         """Advance one decision."""
         a = int(action[0])
         self._t += 1
-        if self.fail_at_step and self._t == self.fail_at_step and not self._failed:
+        if self.fail_at_step is not None and self._t == self.fail_at_step and not self._failed:
             self._failed = True
             raise BackendError(f"fake simulator fault injected at step {self._t}")
         s = 0.5 * self._state

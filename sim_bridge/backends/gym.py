@@ -24,13 +24,13 @@ GYM_TASKS: dict[str, tuple[str, dict[str, Any], tuple[str, ...]]] = {
 class GymBackend:
     """A gymnasium env behind the SimBackend protocol; Discrete or Box actions."""
 
-    def __init__(self, name: str, max_episode_steps: int = 0) -> None:
+    def __init__(self, name: str, max_episode_steps: int | None = None) -> None:
         import gymnasium as gym  # heavy; imported when the backend is created
 
         if name not in GYM_TASKS:
             raise ValueError(f"unknown gym task {name!r}; valid: {sorted(GYM_TASKS)}")
         env_id, kwargs, labels = GYM_TASKS[name]
-        if max_episode_steps > 0:
+        if max_episode_steps is not None:
             kwargs = {**kwargs, "max_episode_steps": max_episode_steps}
         self._env = gym.make(env_id, **kwargs)
         space = self._env.action_space

@@ -1,7 +1,7 @@
 """highway-env ``highway-fast-v0`` with the paper's configuration, behind the SimBackend protocol.
 
 Configuration: 4 lanes, vehicles_density 2, duration 100 decisions (policy frequency 1 Hz, so
-the decision period is 1 s); ``episode_steps`` > 0 replaces the duration. Observation:
+the decision period is 1 s); ``episode_steps`` replaces the duration. Observation:
 Kinematics, 5 vehicles (the ego first) x 5 features (presence, x, y, vx, vy; highway-env's
 normalised, ego-relative values) flattened row by row to 25 components labelled
 ``v<i>:<feature>``. Actions: Discrete(5), highway-env's meta-actions LANE_LEFT, IDLE,
@@ -22,11 +22,12 @@ import numpy as np
 
 from msgs_py.spec import EnvSpec
 from sim_bridge.backends.base import BackendError, StepResult
+from sim_bridge.backends.options import HIGHWAY_DURATION
 
 HIGHWAY_ID = "highway-fast-v0"
 """The gymnasium id."""
 
-HIGHWAY_CONFIG: dict[str, Any] = {"lanes_count": 4, "vehicles_density": 2, "duration": 100}
+HIGHWAY_CONFIG: dict[str, Any] = {"lanes_count": 4, "vehicles_density": 2, "duration": HIGHWAY_DURATION}
 """The paper's configuration (other keys keep highway-fast-v0's defaults)."""
 
 ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
@@ -45,15 +46,13 @@ EPISODE_METRICS = ("mean_speed", "collision", "episode_length")
 class HighwayBackend:
     """highway-fast-v0 (paper configuration); the controlled entity is the ego vehicle."""
 
-    def __init__(self, episode_steps: int = 0) -> None:
-        if episode_steps < 0:
-            raise ValueError(f"episode_steps must be >= 0 (0 = duration 100), got {episode_steps}")
+    def __init__(self, episode_steps: int = HIGHWAY_DURATION) -> None:
+        if episode_steps < 1:
+            raise ValueError(f"episode_steps must be >= 1 (the paper's: {HIGHWAY_DURATION}), got {episode_steps}")
         import gymnasium as gym  # heavy; imported when the backend is created
         import highway_env  # noqa: F401  (registers the highway-* ids)
 
-        config = dict(HIGHWAY_CONFIG)
-        if episode_steps:
-            config["duration"] = episode_steps
+        config = {**HIGHWAY_CONFIG, "duration": episode_steps}
         self._env = gym.make(HIGHWAY_ID, config=config)
         unwrapped: Any = self._env.unwrapped
         obs_type = unwrapped.observation_type

@@ -422,9 +422,9 @@ def test_agent_and_trainer_need_a_namespace(ros_context) -> None:
 def test_live_sumo_without_agent_keeps_the_signal_program(ros_context) -> None:
     """Live mode on SUMO, nobody answering: every decision is the backend's fallback (the signal's
     own program), counted, and reported as executed."""
-    from sim_bridge.backends import BackendOptions, make_backend
+    from sim_bridge.backends import SumoOptions, make_backend
 
-    backend = make_backend("sumo", BackendOptions(seconds=100))
+    backend = make_backend("sumo", SumoOptions(seconds=100))
     bridge = BridgeNode(
         backend,
         {
@@ -482,13 +482,22 @@ def test_every_node_parameter_is_described_by_its_field_docstring(ros_context) -
     docs = field_docs(BridgeConfig)
     assert docs["resend_after_s"].startswith("Lockstep: re-send reward + observation")
     bridge = BridgeNode(FakeBackend(), {"ns": NS}, context=ros_context)
+    # a sumo bridge declares SumoOptions' parameters (nothing starts before configure)
+    sumo = BridgeNode(None, {"ns": NS, "env": "sumo", "autostart": False}, {"seconds": 100}, context=ros_context)
     try:
-        for name in ("env", "resend_after_s", "overlap_metrics", "reward", "min_phase"):
-            desc = bridge.describe_parameter(name).description
-            assert desc, name
+        for name in ("env", "resend_after_s", "overlap_metrics", "episode_steps", "fail_at_step"):
+            assert bridge.describe_parameter(name).description, name
+        assert not bridge.has_parameter("reward")  # a fake bridge has no SUMO options
         assert bridge.describe_parameter("resend_after_s").description == docs["resend_after_s"]
+        for name in ("reward", "min_phase", "begin", "seconds"):
+            assert sumo.describe_parameter(name).description, name
+        assert sumo.describe_parameter("begin").description.startswith("Simulated second each episode starts at")
+        assert sumo.get_parameter_or("begin").type_ == Parameter.Type.NOT_SET  # the scenario's own
+        assert sumo.get_parameter("seconds").value == 100
+        assert sumo._options.begin is None and sumo._options.seconds == 100
     finally:
         bridge.destroy_node()
+        sumo.destroy_node()
 
 
 def test_a_second_publisher_on_a_role_topic_is_named(ros_context, tmp_path) -> None:

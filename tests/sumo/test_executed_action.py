@@ -3,11 +3,11 @@ executed action says so (the bridge puts it in the reward message, the agents le
 
 import numpy as np
 
-from sim_bridge.backends import BackendOptions, make_backend
+from sim_bridge.backends import SumoOptions, make_backend
 
 
 def test_a_change_before_min_green_is_reported_as_held() -> None:
-    b = make_backend("sumo", BackendOptions(seconds=100))
+    b = make_backend("sumo", SumoOptions(seconds=100))
     try:
         b.reset(0)
         asked = [0, 1, 1, 2, 3, 0, 0, 0]

@@ -19,7 +19,7 @@ import pytest
 
 from cea_ros.core.controllers import CONTROLLER_NAMES, build_controller
 from cea_ros.core.spaces import SpaceSpec
-from sim_bridge.backends import BackendError, BackendOptions, make_backend
+from sim_bridge.backends import BackendError, SumoOptions, make_backend
 from sim_bridge.backends.sumo import (
     EPISODE_METRICS,
     METRIC_NAMES,
@@ -40,8 +40,8 @@ def scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
     return str(tmp_path_factory.mktemp("scenarios"))
 
 
-def _options(scenario_dir: str, **kw: Any) -> BackendOptions:
-    return BackendOptions(scenario_dir=scenario_dir, **{"seconds": SECONDS, **kw})
+def _options(scenario_dir: str, **kw: Any) -> SumoOptions:
+    return SumoOptions(scenario_dir=scenario_dir, **{"seconds": SECONDS, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -347,7 +347,7 @@ def _sumo_rl_net(*parts: str) -> str:
 def test_sumo_rl_single_intersection_by_path() -> None:
     net = _sumo_rl_net("single-intersection", "single-intersection.net.xml")
     route = _sumo_rl_net("single-intersection", "single-intersection.rou.xml")
-    b = make_backend("sumo", BackendOptions(net=net, route=route, begin=0, seconds=50))
+    b = make_backend("sumo", SumoOptions(net=net, route=route, begin=0, seconds=50))
     try:
         s = b.spec
         assert s.extra["ts_id"] == "t" and s.action_n == 2 and s.extra["program_slots_s"] == [45, 45]
@@ -359,10 +359,10 @@ def test_sumo_rl_single_intersection_by_path() -> None:
         b.close()
 
 
-def _one_line_value_error(options: BackendOptions | dict[str, Any], match: str) -> None:
+def _one_line_value_error(options: SumoOptions | dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match) as info:
         if isinstance(options, dict):
-            make_backend("sumo", BackendOptions(**options))
+            make_backend("sumo", SumoOptions(**options))
         else:
             make_backend("sumo", options)
     assert "\n" not in str(info.value)

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sim_bridge.backends import BackendOptions, make_backend
+from sim_bridge.backends import SumoOptions, make_backend
 from sim_bridge.backends.sumo import SumoBackend, SumoConfig, scenario_config
 
 SECONDS = 300
@@ -26,7 +26,7 @@ def scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
 def task(scenario_dir: str) -> Iterator[SumoBackend]:
     b = make_backend(
         "sumo",
-        BackendOptions(
+        SumoOptions(
             scenario_dir=scenario_dir,
             seconds=SECONDS,
             observation="traffic",
@@ -108,11 +108,11 @@ def test_demand_per_episode_repeats_by_seed_and_differs_across_seeds(task: SumoB
 
 def test_bad_task_options_name_the_valid_values(scenario_dir: str) -> None:
     with pytest.raises(ValueError, match="observation 'nope' is not one of default, traffic"):
-        BackendOptions(observation="nope")
+        SumoOptions(observation="nope")
     with pytest.raises(ValueError, match="reward 'x' is not one of .*halting, wait"):
-        BackendOptions(reward="x")
+        SumoOptions(reward="x")
     with pytest.raises(ValueError, match="detection_m must be > 0"):
-        BackendOptions(detection_m=0.0)
+        SumoOptions(detection_m=0.0)
     cfg = scenario_config(scenario_dir=scenario_dir)
     with pytest.raises(ValueError, match=r"min_phase must be 0 .* >= yellow_time \+ min_green \(2 \+ 5 s\), got 6"):
         SumoConfig(net=cfg.net, route=cfg.route, min_phase=6)

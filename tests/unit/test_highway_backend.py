@@ -7,13 +7,13 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from sim_bridge.backends import BackendOptions, make_backend
+from sim_bridge.backends import HighwayOptions, make_backend
 from sim_bridge.backends.highway import ACTION_NAMES, EPISODE_METRICS, IDLE, METRIC_NAMES, HighwayBackend
 
 
 @pytest.fixture(scope="module")
 def backend() -> Iterator[HighwayBackend]:
-    b = make_backend("highway", BackendOptions())
+    b = make_backend("highway", HighwayOptions())
     assert isinstance(b, HighwayBackend)
     yield b
     b.close()
@@ -64,7 +64,7 @@ def test_metrics_speed_collision_length(backend: HighwayBackend) -> None:
 
 
 def test_episode_steps_replace_the_duration() -> None:
-    b = make_backend("highway", BackendOptions(episode_steps=3))
+    b = make_backend("highway", HighwayOptions(episode_steps=3))
     try:
         assert b.spec.extra["config"]["duration"] == 3
         b.reset(5)

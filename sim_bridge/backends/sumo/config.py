@@ -189,9 +189,9 @@ class SumoConfig:
 def scenario_config(
     net: str = "",
     route: str = "",
-    begin: int = -1,
-    seconds: int = 0,
-    episode_steps: int = 0,
+    begin: int | None = None,
+    seconds: int | None = None,
+    episode_steps: int | None = None,
     scenario_dir: str = "",
     scenario_seed: int = 0,
     demand_scale: float = 1.0,
@@ -202,8 +202,8 @@ def scenario_config(
 
     ``net`` empty: the 4-arm intersection generated (once) into ``scenario_dir`` (default
     :func:`sim_bridge.scenarios.default_cache_dir`) from ``scenario_seed``, episodes from
-    1000 s for 2000 s. ``begin`` -1 and ``seconds`` 0 mean those defaults (begin 0 for a net
-    given by path). ``episode_steps`` > 0 sets ``seconds = episode_steps * delta_time``.
+    1000 s for 2000 s. ``begin`` and ``seconds`` None mean those defaults (begin 0 for a net
+    given by path). ``episode_steps`` sets ``seconds = episode_steps * delta_time``.
     ``demand_scale`` multiplies the intersection's vehicles; ``demand_per_episode`` draws each
     episode's demand from its seed (both for the project's intersection only).
     ``options`` are the remaining :class:`SumoConfig` fields.
@@ -211,10 +211,12 @@ def scenario_config(
     if bool(net) != bool(route):
         missing = "--route" if net else "--net"
         raise ValueError(f"a SUMO scenario by path needs both --net and --route; {missing} is missing")
-    if begin < -1 or seconds < 0 or episode_steps < 0:
+    if (begin is not None and begin < 0) or (seconds is not None and seconds < 1):
         raise ValueError(
-            f"begin must be >= 0 (-1: default), seconds >= 0 (0: default); got begin {begin}, seconds {seconds}"
+            f"begin must be >= 0 and seconds >= 1 (leave either out: the scenario's own); got {begin}, {seconds}"
         )
+    if episode_steps is not None and episode_steps < 1:
+        raise ValueError(f"episode_steps must be >= 1 (leave it out: seconds / delta_time), got {episode_steps}")
     delta = int(options.get("delta_time", 5))
     if episode_steps and seconds and seconds != episode_steps * delta:
         raise ValueError(f"episode_steps {episode_steps} x delta_time {delta} s != seconds {seconds}; give one of them")
@@ -243,5 +245,7 @@ def scenario_config(
         net = str(Path(net).expanduser().resolve())
         route = ",".join(str(Path(r.strip()).expanduser().resolve()) for r in route.split(",") if r.strip())
         default_begin, default_seconds = 0, 2000
-    seconds = seconds or (episode_steps * delta if episode_steps else default_seconds)
-    return SumoConfig(net=net, route=route, begin=default_begin if begin == -1 else begin, seconds=seconds, **options)
+    if seconds is None:
+        seconds = episode_steps * delta if episode_steps else default_seconds
+    begin = default_begin if begin is None else begin
+    return SumoConfig(net=net, route=route, begin=begin, seconds=seconds, **options)
