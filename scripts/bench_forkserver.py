@@ -1,0 +1,107 @@
+"""Trial (issue 10): multiprocessing's forkserver, preloading sumo-rl, against the SUMO backend's
+zygote for the per-episode workers: time from asking for a worker to a loaded net, and whether an
+episode repeats (the same seed and actions give the same observations and metrics).
+
+    python scripts/bench_forkserver.py --workers 6
+
+Prints JSON; a launcher's first worker includes the launcher's own start. Both launchers fork the
+same worker function (``_worker_main``) from a process that imported sumo-rl once and never
+simulated.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import tempfile
+import time
+from dataclasses import asdict
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from scripts.common import OneLineParser
+from sim_bridge.backends.sumo.config import resolve_sumo_home, scenario_config
+from sim_bridge.backends.sumo.worker import Worker, Zygote, _worker_main
+
+
+def _forkserver_child(conn: Connection, payload: dict[str, Any]) -> None:
+    log = os.open(payload["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(log, 1)
+    os.dup2(log, 2)
+    os.close(log)
+    _worker_main(conn, payload)
+
+
+def _episode(send: Any, recv: Any, steps: int) -> str:
+    """Reset with seed 7, then ``steps`` decisions alternating the two phases: the observations and
+    metrics, as text (two runs repeat when their texts are equal)."""
+    send(("reset", 7))
+    out = [repr(recv()["obs"].tolist())]
+    for k in range(steps):
+        send(("step", (k // 4) % 2))
+        out.append(repr(recv()))  # the observation, then the metrics
+        out.append(repr(recv()))
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the trial; print its figures."""
+    p = OneLineParser(prog="bench_forkserver.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--workers", type=int, default=6, help="workers per launcher (default 6)")
+    p.add_argument("--steps", type=int, default=40, help="decisions of each worker's episode (default 40)")
+    args = p.parse_args(argv)
+    if args.workers < 1:
+        p.error("--workers must be >= 1")
+    resolve_sumo_home()
+    os.environ["LIBSUMO_AS_TRACI"] = "1"  # the forkserver inherits the parent's environment
+    work = Path(tempfile.mkdtemp(prefix="forkserver-trial-"))
+    cfg = scenario_config(seconds=200)
+    zygote_ms, zygote_obs = [], []
+    zygote = Zygote(cfg, work)
+    for i in range(args.workers):
+        t = time.perf_counter()
+        worker = Worker(cfg, zygote, work, i)
+        worker.wait_ready(60.0)
+        zygote_ms.append((time.perf_counter() - t) * 1e3)
+        zygote_obs.append(
+            _episode(
+                lambda m, w=worker: w.send(m, "stepping"), lambda w=worker: w.receive(60.0, "stepping"), args.steps
+            )
+        )
+        worker.stop()
+    zygote.stop()
+
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["__main__", "sumo_rl"])
+    fs_ms, fs_obs = [], []
+    for i in range(args.workers):
+        ours, theirs = ctx.Pipe()
+        payload = {"config": asdict(cfg), "tripinfo": str(work / f"fs-{i}.xml"), "log": str(work / f"fs-{i}.log")}
+        t = time.perf_counter()
+        proc = ctx.Process(target=_forkserver_child, args=(theirs, payload))
+        proc.start()
+        theirs.close()
+        kind, _ = ours.recv()
+        if kind != "ready":
+            p.error(f"forkserver worker {i} did not load: {kind}")
+        fs_ms.append((time.perf_counter() - t) * 1e3)
+        fs_obs.append(_episode(ours.send, lambda c=ours: c.recv()[1], args.steps))
+        ours.send(("close",))
+        proc.join(5.0)
+    result = {
+        "cpu": next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?"),
+        "load": round(os.getloadavg()[0], 2),
+        "zygote_worker_ms": [round(x) for x in zygote_ms],
+        "forkserver_worker_ms": [round(x) for x in fs_ms],
+        "zygote_episodes_repeat": len(set(zygote_obs)) == 1,
+        "forkserver_episodes_repeat": len(set(fs_obs)) == 1,
+        "zygote_equals_forkserver": zygote_obs[0] == fs_obs[0],
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
