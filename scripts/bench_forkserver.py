@@ -55,20 +55,32 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         p.error("--workers must be >= 1")
     resolve_sumo_home()
+    before = os.environ.get("LIBSUMO_AS_TRACI")
     os.environ["LIBSUMO_AS_TRACI"] = "1"  # the forkserver inherits the parent's environment
+    try:
+        result = _trial(args.workers, args.steps)
+    finally:
+        if before is None:
+            os.environ.pop("LIBSUMO_AS_TRACI", None)
+        else:
+            os.environ["LIBSUMO_AS_TRACI"] = before
+    print(json.dumps(result))
+    return 0
+
+
+def _trial(workers: int, steps: int) -> dict[str, Any]:
+    """The figures of one trial (see the module's docstring)."""
     work = Path(tempfile.mkdtemp(prefix="forkserver-trial-"))
     cfg = scenario_config(seconds=200)
     zygote_ms, zygote_obs = [], []
     zygote = Zygote(cfg, work)
-    for i in range(args.workers):
+    for i in range(workers):
         t = time.perf_counter()
         worker = Worker(cfg, zygote, work, i)
         worker.wait_ready(60.0)
         zygote_ms.append((time.perf_counter() - t) * 1e3)
         zygote_obs.append(
-            _episode(
-                lambda m, w=worker: w.send(m, "stepping"), lambda w=worker: w.receive(60.0, "stepping"), args.steps
-            )
+            _episode(lambda m, w=worker: w.send(m, "stepping"), lambda w=worker: w.receive(60.0, "stepping"), steps)
         )
         worker.stop()
     zygote.stop()
@@ -76,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(["__main__", "sumo_rl"])
     fs_ms, fs_obs = [], []
-    for i in range(args.workers):
+    for i in range(workers):
         ours, theirs = ctx.Pipe()
         payload = {"config": asdict(cfg), "tripinfo": str(work / f"fs-{i}.xml"), "log": str(work / f"fs-{i}.log")}
         t = time.perf_counter()
@@ -85,12 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         theirs.close()
         kind, _ = ours.recv()
         if kind != "ready":
-            p.error(f"forkserver worker {i} did not load: {kind}")
+            raise RuntimeError(f"forkserver worker {i} did not load: {kind}")
         fs_ms.append((time.perf_counter() - t) * 1e3)
-        fs_obs.append(_episode(ours.send, lambda c=ours: c.recv()[1], args.steps))
+        fs_obs.append(_episode(ours.send, lambda c=ours: c.recv()[1], steps))
         ours.send(("close",))
         proc.join(5.0)
-    result = {
+    return {
         "cpu": next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?"),
         "load": round(os.getloadavg()[0], 2),
         "zygote_worker_ms": [round(x) for x in zygote_ms],
@@ -99,8 +111,6 @@ def main(argv: list[str] | None = None) -> int:
         "forkserver_episodes_repeat": len(set(fs_obs)) == 1,
         "zygote_equals_forkserver": zygote_obs[0] == fs_obs[0],
     }
-    print(json.dumps(result))
-    return 0
 
 
 if __name__ == "__main__":
