@@ -270,8 +270,14 @@ class PPOConfig:
     """Box: the starting log standard deviation of the Gaussian before the squash."""
     max_grad_norm: float = 0.5
     """Gradient-norm clip for actor and critic (PPO's usual 0.5); 0 disables it."""
+    minibatches_per_step: int = 32
+    """Minibatch steps of a rollout's update done per env step, so that the update (epochs x
+    rollout_steps / minibatch_size steps) is spread over the next env steps instead of holding one
+    decision (a lockstep bridge falls back after 2 s); 0 = the whole update at once. The default, one
+    epoch per step, spreads the paper's update over 10 decisions, acted by the policy being updated."""
 
     def __post_init__(self) -> None:
+        _nonneg_int("minibatches_per_step", self.minibatches_per_step)
         for name in ("actor_lr", "critic_lr"):
             _in_range(name, getattr(self, name), 0.0, math.inf, lo_open=True, hi_open=True)
         for name in ("epochs", "rollout_steps", "minibatch_size", "hidden", "hidden_layers"):

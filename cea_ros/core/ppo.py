@@ -2,8 +2,10 @@
 
 * :meth:`PPOAgent.observe` appends a transition to the rollout; :meth:`PPOAgent.update` learns
   once ``rollout_steps`` are in (``epochs`` passes of minibatches) and starts a new rollout. The
-  policy does not change while a rollout is collected, so the old log-probabilities are those of
-  the current policy when the update starts: nothing has to travel with the action.
+  old log-probabilities are those of the policy when the update starts: nothing has to travel
+  with the action. The update's minibatch steps are spread over the next env steps
+  (``minibatches_per_step``), so the first transitions of the next rollout are acted by the policy
+  being updated (10 of 2048 with the defaults); 0 does the whole update in one call.
 * Advantages: GAE over each chain of consecutive transitions; the chain is cut where an episode
   ends or where a transition's next state is not the following transition's state (a step the
   stack skipped), and it bootstraps from ``V(s')`` unless the episode terminated.
@@ -96,6 +98,7 @@ class PPOAgent:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
         self.rollout: list[Transition] = []
+        self._pending: dict[str, Any] | None = None  # the rollout update in progress
         self.updates = 0
         self.grad_steps = 0
         self.rejected_transitions = 0
@@ -172,10 +175,21 @@ class PPOAgent:
         return adv, adv + v
 
     def update(self) -> dict[str, float]:
-        """Learn from the rollout once it holds ``rollout_steps`` transitions; else do nothing."""
+        """Learn from the rollout once it holds ``rollout_steps`` transitions, up to
+        ``minibatches_per_step`` minibatch steps per call; else do nothing."""
         cfg = self.config
-        if len(self.rollout) < cfg.rollout_steps:
+        if self._pending is None and len(self.rollout) >= cfg.rollout_steps:
+            self._pending = self._start_update()
+        if self._pending is None:
             return {}
+        budget = cfg.minibatches_per_step or math.inf
+        if len(self.rollout) >= cfg.rollout_steps:
+            budget = math.inf  # the next rollout is full: never fall behind
+        return self._continue_update(budget)
+
+    def _start_update(self) -> dict[str, Any]:
+        """Freeze the full rollout into an update (advantages, targets, old log-probabilities) and
+        start the next rollout."""
         obs = np.stack([t.obs for t in self.rollout]).astype(np.float32)
         nxt = np.stack([t.next_obs for t in self.rollout]).astype(np.float32)
         act = np.stack([np.asarray(t.action, dtype=np.float32).reshape(-1) for t in self.rollout])
@@ -184,35 +198,59 @@ class PPOAgent:
         obs_t, act_t = torch.as_tensor(obs, device=dev), torch.as_tensor(act, device=dev)
         if self.space.discrete:
             act_t = act_t[:, 0]
-        adv_t, ret_t = torch.as_tensor(adv, device=dev), torch.as_tensor(ret, device=dev)
         with torch.no_grad():
             old_logp, _ = self._log_prob(obs_t, act_t)
-        n = len(obs)
-        info: dict[str, float] = {}
-        clipped = 0.0
-        for _ in range(cfg.epochs):
-            order = self._rng.permutation(n)
-            for start in range(0, n - cfg.minibatch_size + 1, cfg.minibatch_size):
-                idx = torch.as_tensor(order[start : start + cfg.minibatch_size], device=dev)
-                a = adv_t[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                logp, entropy = self._log_prob(obs_t[idx], act_t[idx])
-                ratio = (logp - old_logp[idx]).exp()
-                surrogate = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
-                actor_loss = -surrogate.mean() - cfg.entropy_coef * entropy.mean()
-                critic_loss = F.mse_loss(self.critic(obs_t[idx]).squeeze(-1), ret_t[idx])
-                optimizer_step(self.actor_opt, actor_loss, self.actor, cfg.max_grad_norm)
-                optimizer_step(self.critic_opt, critic_loss, self.critic, cfg.max_grad_norm)
-                self.grad_steps += 1
-                clipped = float(((ratio - 1).abs() > cfg.clip).float().mean().item())
-                info = {
-                    "actor_loss": float(actor_loss.item()),
-                    "critic_loss": float(critic_loss.item()),
-                    "entropy": float(entropy.mean().item()),
-                }
         self.rollout = []
-        self.updates += 1
-        return {**info, "clip_fraction": clipped, "updates": float(self.updates), "grad_steps": float(self.grad_steps)}
+        return {
+            "obs": obs_t,
+            "act": act_t,
+            "adv": torch.as_tensor(adv, device=dev),
+            "ret": torch.as_tensor(ret, device=dev),
+            "old_logp": old_logp,
+            "epoch": 0,
+            "start": 0,
+            "order": self._rng.permutation(len(obs)),
+        }
+
+    def _continue_update(self, budget: float) -> dict[str, float]:
+        """Up to ``budget`` minibatch steps of the update in progress; its stats once it ends."""
+        cfg, u = self.config, self._pending
+        assert u is not None
+        n = len(u["obs"])
+        info: dict[str, float] = {}
+        done = 0
+        while done < budget:
+            idx = torch.as_tensor(u["order"][u["start"] : u["start"] + cfg.minibatch_size], device=self.device)
+            u["start"] += cfg.minibatch_size
+            info = self._minibatch_step(u, idx)
+            done += 1
+            if u["start"] + cfg.minibatch_size > n:  # the epoch is over
+                u["epoch"] += 1
+                if u["epoch"] >= cfg.epochs:
+                    self._pending = None
+                    self.updates += 1
+                    return {**info, "updates": float(self.updates), "grad_steps": float(self.grad_steps)}
+                u["start"], u["order"] = 0, self._rng.permutation(n)
+        return info
+
+    def _minibatch_step(self, u: dict[str, Any], idx: torch.Tensor) -> dict[str, float]:
+        cfg = self.config
+        a = u["adv"][idx]
+        a = (a - a.mean()) / (a.std() + 1e-8)
+        logp, entropy = self._log_prob(u["obs"][idx], u["act"][idx])
+        ratio = (logp - u["old_logp"][idx]).exp()
+        surrogate = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
+        actor_loss = -surrogate.mean() - cfg.entropy_coef * entropy.mean()
+        critic_loss = F.mse_loss(self.critic(u["obs"][idx]).squeeze(-1), u["ret"][idx])
+        optimizer_step(self.actor_opt, actor_loss, self.actor, cfg.max_grad_norm)
+        optimizer_step(self.critic_opt, critic_loss, self.critic, cfg.max_grad_norm)
+        self.grad_steps += 1
+        return {
+            "actor_loss": float(actor_loss.item()),
+            "critic_loss": float(critic_loss.item()),
+            "entropy": float(entropy.mean().item()),
+            "clip_fraction": float(((ratio - 1).abs() > cfg.clip).float().mean().item()),
+        }
 
     # ------------------------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
@@ -229,6 +267,7 @@ class PPOAgent:
             "gen": self._gen.get_state(),
             "rng": self._rng.bit_generator.state,
             "counters": [self.updates, self.grad_steps, self.rejected_transitions],
+            "pending": None if self._pending is None else _pending_state(self._pending),
             "rollout": {
                 "obs": torch.as_tensor(np.array([t.obs for t in roll], dtype=np.float64)),
                 "action": torch.as_tensor(np.array([np.asarray(t.action).reshape(-1) for t in roll], dtype=np.float64)),
@@ -256,6 +295,8 @@ class PPOAgent:
         self._gen.set_state(state["gen"])
         self._rng.bit_generator.state = state["rng"]
         self.updates, self.grad_steps, self.rejected_transitions = (int(x) for x in state["counters"])
+        pending = state.get("pending")  # states saved before updates were spread have none
+        self._pending = None if pending is None else _load_pending(pending, self.device)
         r = state["rollout"]
         self.rollout = [
             Transition(o.numpy(), a.numpy(), rew, n.numpy(), term, trunc)
@@ -263,3 +304,20 @@ class PPOAgent:
                 r["obs"], r["action"], r["reward"], r["next_obs"], r["terminated"], r["truncated"]
             )
         ]
+
+
+def _pending_state(u: dict[str, Any]) -> dict[str, Any]:
+    """An update in progress as a checkpoint holds it (tensors and ints; copies)."""
+    return {
+        **{k: u[k].detach().cpu().clone() for k in ("obs", "act", "adv", "ret", "old_logp")},
+        "order": torch.as_tensor(u["order"]),
+        "position": [int(u["epoch"]), int(u["start"])],
+    }
+
+
+def _load_pending(state: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """The update in progress from :func:`_pending_state`."""
+    u: dict[str, Any] = {k: state[k].to(device) for k in ("obs", "act", "adv", "ret", "old_logp")}
+    u["order"] = state["order"].numpy()
+    u["epoch"], u["start"] = (int(x) for x in state["position"])
+    return u

@@ -138,3 +138,49 @@ def test_bad_input_and_the_factory() -> None:
         build_agent("ppo", BOX, 0, {"rollout_steps": 8, "minibatch_size": 16})
     with pytest.raises(ValueError, match="per"):
         build_agent("ppo", BOX, 0, {"per": True})
+
+
+def _fixed_rollout(agent: PPOAgent, n: int, start: int = 0) -> None:
+    """``n`` bandit transitions with actions that do not depend on the agent (for exact comparisons)."""
+    for i in range(start, start + n):
+        obs = np.eye(3)[i % 3]
+        agent.observe(Transition(obs, np.array([float(i % 2)]), float(i % 3 == 0), obs, True, False))
+
+
+def test_a_spread_update_ends_where_the_whole_one_does() -> None:
+    whole = PPOAgent(DISCRETE, PPOConfig(**{**SMALL.__dict__, "minibatches_per_step": 0}), seed=3)
+    spread = PPOAgent(DISCRETE, PPOConfig(**{**SMALL.__dict__, "minibatches_per_step": 3}), seed=3)
+    _fixed_rollout(whole, 64)
+    _fixed_rollout(spread, 64)
+    assert whole.update()["updates"] == 1.0 and whole.grad_steps == 16  # 4 epochs x 4 minibatches
+    calls = 0
+    while spread.updates == 0:
+        info = spread.update()
+        calls += 1
+        assert spread.grad_steps == min(3 * calls, 16) and "actor_loss" in info
+    assert calls == 6 and spread.rollout == []  # ceil(16 / 3) calls; the next rollout started at once
+    assert_same(spread.actor.state_dict(), whole.actor.state_dict())
+    assert_same(spread.critic.state_dict(), whole.critic.state_dict())
+    assert spread.update() == {}  # nothing pending, the new rollout is empty
+
+
+def test_an_update_in_progress_survives_a_checkpoint_and_a_full_rollout_finishes_it() -> None:
+    cfg = PPOConfig(**{**SMALL.__dict__, "minibatches_per_step": 2})
+    a = PPOAgent(DISCRETE, cfg, seed=1)
+    _fixed_rollout(a, 64)
+    a.update()
+    a.update()  # 4 of 16 steps done
+    state = saved(a.state_dict())
+    b = PPOAgent(DISCRETE, cfg, seed=9)
+    b.load_state_dict(state)
+    assert_same(b.state_dict(), a.state_dict())
+    for agent in (a, b):
+        _fixed_rollout(agent, 64, start=64)  # the next rollout fills before the update is done
+        agent.update()  # so this call finishes it
+        assert agent.updates == 1 and agent.grad_steps == 16
+    assert_same(b.state_dict(), a.state_dict())
+    old = saved(a.state_dict())
+    del old["pending"]  # a state saved before updates were spread
+    c = PPOAgent(DISCRETE, cfg, seed=9)
+    c.load_state_dict(old)
+    assert c._pending is None and len(c.rollout) == 64
