@@ -17,7 +17,8 @@ writes into ``--out`` (default ``GRID/report``):
 Per seed: Mean and Std of the episode returns over the whole training curve, Final the mean
 return of the last 10 % of the episodes (at least one); a table cell is the mean over seeds with
 the min-max in brackets and the number of seeds. A folder without a readable metrics.csv and
-summary.json, or with fewer steps than its cell asked for, is listed as left out, never fatal.
+summary.json, interrupted, or with fewer steps than its cell asked for, is listed as left out,
+never fatal.
 Needs matplotlib (the ``plot`` or ``test`` extra).
 """
 
@@ -99,6 +100,8 @@ def read_run(task: str, algo: str, seed: int, path: Path, want_steps: int) -> Ru
     if len(returns) == 0 or not np.isfinite(returns).all():
         raise ValueError("metrics.csv holds no finished episode (or a non-finite return)")
     done = int(summary.get("steps", 0))
+    if summary.get("interrupted"):
+        raise ValueError(f"interrupted ({summary['interrupted']}) at {done} steps: run the grid again to resume it")
     if want_steps and done < want_steps:
         raise ValueError(f"incomplete: {done} of {want_steps} steps")
     try:  # run_stack's greedy evaluation of the newest checkpoint (SUMO): the learned controller first

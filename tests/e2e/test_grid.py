@@ -49,6 +49,14 @@ def test_a_grid_of_two_tiny_cells_completes_and_is_then_skipped(tmp_path: Path) 
     )
     assert again.returncode == 0 and "2/2 done, 0 failed, 0 running" in again.stdout
     assert states(out)["cartpole/rdqn/seed-0"]["wall_s"] == s["cartpole/rdqn/seed-0"]["wall_s"]  # not run again
+    part = subprocess.run(  # a sitting on a part of the grid keeps the other cells' records
+        [*GRID, "--out", str(out), "--grid", str(grid), "--direct", "--tasks", "pendulum"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert part.returncode == 0 and "1/1 done" in part.stdout
+    assert states(out)["cartpole/rdqn/seed-0"] == s["cartpole/rdqn/seed-0"]  # kept, unchanged
 
 
 def test_an_interrupted_stack_cell_resumes_from_its_checkpoint(tmp_path: Path) -> None:

@@ -17,14 +17,14 @@ from scripts.report import ema
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def fake_run(path: Path, returns: list[float], steps_each: int = 10) -> None:
+def fake_run(path: Path, returns: list[float], steps_each: int = 10, interrupted: str = "") -> None:
     path.mkdir(parents=True)
     with (path / "metrics.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["episode", "step", "return", "length", "wall_s", "fallbacks", "pool_real", "pool_cf"])
         for i, r in enumerate(returns):
             w.writerow([i, (i + 1) * steps_each, r, steps_each, 0.1, 0, (i + 1) * steps_each, i])
-    (path / "summary.json").write_text(json.dumps({"steps": len(returns) * steps_each}))
+    (path / "summary.json").write_text(json.dumps({"steps": len(returns) * steps_each, "interrupted": interrupted}))
 
 
 def test_table2_by_hand_and_bad_folders_left_out(tmp_path: Path) -> None:
@@ -32,6 +32,7 @@ def test_table2_by_hand_and_bad_folders_left_out(tmp_path: Path) -> None:
     fake_run(grid / "pendulum/sac/seed-1", [float(x) for x in range(1, 21)])  # 20 episodes
     fake_run(grid / "pendulum/sac/seed-2", [10.0] * 10)
     fake_run(grid / "pendulum/ppo/seed-1", [1.0, 2.0])  # asked for 100 steps below: incomplete
+    fake_run(grid / "pendulum/ppo/seed-2", [1.0, 2.0], interrupted="SIGINT")  # not in grid.json: by its summary
     bad = grid / "pendulum/ddpg/seed-1"
     bad.mkdir(parents=True)
     (bad / "metrics.csv").write_text("episode,step,return\n0,oops,1\n")
@@ -54,6 +55,7 @@ def test_table2_by_hand_and_bad_folders_left_out(tmp_path: Path) -> None:
     md = (grid / "report" / "report.md").read_text()
     assert "| sac | 10.2 (10.0 to 10.5, n=2) |" in md and "-624.6 / 401.7 / -345.7" in md  # beside the paper's
     assert "pendulum/ppo/seed-1: incomplete: 20 of 100 steps" in md
+    assert "pendulum/ppo/seed-2: interrupted (SIGINT) at 20 steps" in md
     assert "pendulum/ddpg/seed-1: metrics.csv unreadable" in md
     assert (grid / "report" / "curves_pendulum.png").stat().st_size > 0
     assert (grid / "report" / "pool_pendulum.png").stat().st_size > 0
