@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from scripts.common import OneLineParser
-from sim_bridge.backends.sumo.config import resolve_sumo_home, scenario_config
+from sim_bridge.backends.sumo.config import SumoConfig, resolve_sumo_home, scenario_config
 from sim_bridge.backends.sumo.worker import Worker, Zygote, _worker_main
 
 
@@ -69,39 +69,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _trial(workers: int, steps: int) -> dict[str, Any]:
-    """The figures of one trial (see the module's docstring)."""
-    work = Path(tempfile.mkdtemp(prefix="forkserver-trial-"))
-    cfg = scenario_config(seconds=200)
-    zygote_ms, zygote_obs = [], []
-    zygote = Zygote(cfg, work)
-    for i in range(workers):
-        t = time.perf_counter()
-        worker = Worker(cfg, zygote, work, i)
-        worker.wait_ready(60.0)
-        zygote_ms.append((time.perf_counter() - t) * 1e3)
-        zygote_obs.append(
-            _episode(lambda m, w=worker: w.send(m, "stepping"), lambda w=worker: w.receive(60.0, "stepping"), steps)
-        )
-        worker.stop()
-    zygote.stop()
-
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["__main__", "sumo_rl"])
-    fs_ms, fs_obs = [], []
-    for i in range(workers):
-        ours, theirs = ctx.Pipe()
-        payload = {"config": asdict(cfg), "tripinfo": str(work / f"fs-{i}.xml"), "log": str(work / f"fs-{i}.log")}
-        t = time.perf_counter()
-        proc = ctx.Process(target=_forkserver_child, args=(theirs, payload))
-        proc.start()
-        theirs.close()
-        kind, _ = ours.recv()
-        if kind != "ready":
-            raise RuntimeError(f"forkserver worker {i} did not load: {kind}")
-        fs_ms.append((time.perf_counter() - t) * 1e3)
-        fs_obs.append(_episode(ours.send, lambda c=ours: c.recv()[1], steps))
-        ours.send(("close",))
-        proc.join(5.0)
+    """The figures of one trial (see the module's docstring); every process it starts is stopped."""
+    with tempfile.TemporaryDirectory(prefix="forkserver-trial-") as tmp:
+        work = Path(tmp)
+        cfg = scenario_config(seconds=200)
+        zygote_ms, zygote_obs = _zygote_workers(cfg, work, workers, steps)
+        fs_ms, fs_obs = _forkserver_workers(cfg, work, workers, steps)
     return {
         "cpu": next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?"),
         "load": round(os.getloadavg()[0], 2),
@@ -111,6 +84,56 @@ def _trial(workers: int, steps: int) -> dict[str, Any]:
         "forkserver_episodes_repeat": len(set(fs_obs)) == 1,
         "zygote_equals_forkserver": zygote_obs[0] == fs_obs[0],
     }
+
+
+def _zygote_workers(cfg: SumoConfig, work: Path, workers: int, steps: int) -> tuple[list[float], list[str]]:
+    ms, episodes = [], []
+    zygote = Zygote(cfg, work)
+    try:
+        for i in range(workers):
+            t = time.perf_counter()
+            worker = Worker(cfg, zygote, work, i)
+            try:
+                worker.wait_ready(60.0)
+                ms.append((time.perf_counter() - t) * 1e3)
+                episodes.append(
+                    _episode(
+                        lambda m, w=worker: w.send(m, "stepping"), lambda w=worker: w.receive(60.0, "stepping"), steps
+                    )
+                )
+            finally:
+                worker.stop()
+    finally:
+        zygote.stop()
+    return ms, episodes
+
+
+def _forkserver_workers(cfg: SumoConfig, work: Path, workers: int, steps: int) -> tuple[list[float], list[str]]:
+    """The forkserver (started here, with ``LIBSUMO_AS_TRACI`` set) outlives the call, as
+    multiprocessing's server does: it ends with this process."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["__main__", "sumo_rl"])
+    ms, episodes = [], []
+    for i in range(workers):
+        ours, theirs = ctx.Pipe()
+        payload = {"config": asdict(cfg), "tripinfo": str(work / f"fs-{i}.xml"), "log": str(work / f"fs-{i}.log")}
+        t = time.perf_counter()
+        proc = ctx.Process(target=_forkserver_child, args=(theirs, payload))
+        proc.start()
+        theirs.close()
+        try:
+            if not ours.poll(60.0) or ours.recv()[0] != "ready":
+                raise RuntimeError(f"forkserver worker {i} did not load its net within 60 s")
+            ms.append((time.perf_counter() - t) * 1e3)
+            episodes.append(_episode(ours.send, lambda c=ours: c.recv()[1], steps))
+            ours.send(("close",))
+            proc.join(5.0)
+        finally:
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(5.0)
+            ours.close()
+    return ms, episodes
 
 
 if __name__ == "__main__":

@@ -37,8 +37,14 @@ types, defaults and help come from the dataclass; the fields not listed here are
 
 
 def _help(doc: str) -> str:
-    """A field's docstring as command-line help: its first sentence, ``None:`` read as the default."""
-    return doc.split(". ")[0].rstrip(".").replace("``", "").replace("None:", "default:")
+    """A field's docstring as command-line help: its first sentence, ``None:`` read as the default,
+    the fields it names (``net`` or snake_case) written as their flags."""
+    import re
+
+    flags = {**SUMO_FLAGS, "episode_steps": "--episode-steps"}
+    text = doc.split(". ")[0].rstrip(".").replace("None:", "default:")
+    text = re.sub(r"``([a-z_]+)``", lambda m: flags.get(m[1], m[1]), text)
+    return re.sub(r"\b[a-z]+(?:_[a-z]+)+\b", lambda m: flags.get(m[0], m[0]), text).replace("``", "")
 
 
 def add_sumo_args(p: argparse.ArgumentParser) -> None:

@@ -165,8 +165,6 @@ class Grid:
     def __init__(self, cells: list[Cell], out: Path, jobs: int, direct: bool, domain_base: int) -> None:
         self.cells, self.out, self.jobs, self.direct, self.domain_base = cells, out, jobs, direct, domain_base
         known = self._read_states()
-        mine = {c.name for c in cells}
-        self._others = [row for name, row in known.items() if name not in mine]  # other sittings' cells
         for c in cells:
             before = known.get(c.name, {})
             if before.get("steps") == c.steps:  # the same cell in an earlier sitting: its record goes on
@@ -188,8 +186,11 @@ class Grid:
             return {}
 
     def save(self) -> None:
-        """Write every cell's state to ``OUT/grid.json``, keeping the cells other sittings asked for."""
-        rows = self._others + [{"name": c.name, **asdict(c)} for c in self.cells]
+        """Write every cell's state to ``OUT/grid.json``, keeping (as they are in the file now) the
+        cells other sittings asked for."""
+        mine = {c.name for c in self.cells}
+        others = [row for name, row in self._read_states().items() if name not in mine]
+        rows = others + [{"name": c.name, **asdict(c)} for c in self.cells]
         write_json_atomic(self.out / "grid.json", {"direct": self.direct, "cells": rows})
 
     def _start(self, cell: Cell) -> None:

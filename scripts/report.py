@@ -100,7 +100,7 @@ def read_run(task: str, algo: str, seed: int, path: Path, want_steps: int) -> Ru
     if len(returns) == 0 or not np.isfinite(returns).all():
         raise ValueError("metrics.csv holds no finished episode (or a non-finite return)")
     done = int(summary.get("steps", 0))
-    if summary.get("interrupted"):
+    if summary.get("interrupted") and (not want_steps or done < want_steps):
         raise ValueError(f"interrupted ({summary['interrupted']}) at {done} steps: run the grid again to resume it")
     if want_steps and done < want_steps:
         raise ValueError(f"incomplete: {done} of {want_steps} steps")

@@ -2,10 +2,12 @@
 
 * :meth:`PPOAgent.observe` appends a transition to the rollout; :meth:`PPOAgent.update` learns
   once ``rollout_steps`` are in (``epochs`` passes of minibatches) and starts a new rollout. The
-  old log-probabilities are those of the policy when the update starts: nothing has to travel
+  old log-probabilities are those of the policy when the update starts, so nothing has to travel
   with the action. The update's minibatch steps are spread over the next env steps
-  (``minibatches_per_step``), so the first transitions of the next rollout are acted by the policy
-  being updated (10 of 2048 with the defaults); 0 does the whole update in one call.
+  (``minibatches_per_step``; 0 does the whole update in one call). The first transitions of the
+  next rollout (10 of 2048 with the defaults) are then acted by the policy being updated, while
+  their old log-probabilities come from the policy at the next update's start: a small
+  approximation, the price of never holding a decision for the whole update.
 * Advantages: GAE over each chain of consecutive transitions; the chain is cut where an episode
   ends or where a transition's next state is not the following transition's state (a step the
   stack skipped), and it bootstraps from ``V(s')`` unless the episode terminated.
@@ -178,14 +180,16 @@ class PPOAgent:
         """Learn from the rollout once it holds ``rollout_steps`` transitions, up to
         ``minibatches_per_step`` minibatch steps per call; else do nothing."""
         cfg = self.config
+        info: dict[str, float] = {}
+        if self._pending is not None and len(self.rollout) >= cfg.rollout_steps:
+            info = self._continue_update(math.inf)  # the next rollout is full: never fall behind
         if self._pending is None and len(self.rollout) >= cfg.rollout_steps:
             self._pending = self._start_update()
-        if self._pending is None:
+        if self._pending is not None:
+            info = self._continue_update(cfg.minibatches_per_step or math.inf) or info
+        if not info:
             return {}
-        budget = cfg.minibatches_per_step or math.inf
-        if len(self.rollout) >= cfg.rollout_steps:
-            budget = math.inf  # the next rollout is full: never fall behind
-        return self._continue_update(budget)
+        return {**info, "updates": float(self.updates), "grad_steps": float(self.grad_steps)}
 
     def _start_update(self) -> dict[str, Any]:
         """Freeze the full rollout into an update (advantages, targets, old log-probabilities) and
@@ -213,7 +217,7 @@ class PPOAgent:
         }
 
     def _continue_update(self, budget: float) -> dict[str, float]:
-        """Up to ``budget`` minibatch steps of the update in progress; its stats once it ends."""
+        """Up to ``budget`` minibatch steps of the update in progress; the last step's stats."""
         cfg, u = self.config, self._pending
         assert u is not None
         n = len(u["obs"])
@@ -229,7 +233,7 @@ class PPOAgent:
                 if u["epoch"] >= cfg.epochs:
                     self._pending = None
                     self.updates += 1
-                    return {**info, "updates": float(self.updates), "grad_steps": float(self.grad_steps)}
+                    return info
                 u["start"], u["order"] = 0, self._rng.permutation(n)
         return info
 

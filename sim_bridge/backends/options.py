@@ -81,7 +81,7 @@ class SumoOptions:
     detection_m: float = 150.0
     """Metres before the stop line the ``traffic`` observation sees."""
     action_mask: bool = False
-    """Declare which phases are feasible (``mask:<k>`` components, the spec's action_mask)."""
+    """Declare which phases are feasible (``mask:<k>`` components, named in the spec's action mask)."""
     min_phase: int | None = None
     """Minimum seconds a phase is shown, its yellow included; None: yellow 2 + min green 5."""
     max_green_s: int | None = None

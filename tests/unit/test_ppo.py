@@ -158,6 +158,7 @@ def test_a_spread_update_ends_where_the_whole_one_does() -> None:
         info = spread.update()
         calls += 1
         assert spread.grad_steps == min(3 * calls, 16) and "actor_loss" in info
+        assert info["grad_steps"] == spread.grad_steps and info["updates"] == spread.updates  # every call
     assert calls == 6 and spread.rollout == []  # ceil(16 / 3) calls; the next rollout started at once
     assert_same(spread.actor.state_dict(), whole.actor.state_dict())
     assert_same(spread.critic.state_dict(), whole.critic.state_dict())
@@ -176,11 +177,23 @@ def test_an_update_in_progress_survives_a_checkpoint_and_a_full_rollout_finishes
     assert_same(b.state_dict(), a.state_dict())
     for agent in (a, b):
         _fixed_rollout(agent, 64, start=64)  # the next rollout fills before the update is done
-        agent.update()  # so this call finishes it
-        assert agent.updates == 1 and agent.grad_steps == 16
+        info = agent.update()  # so this call finishes it and starts the next (2 steps of it)
+        assert agent.updates == 1 and agent.grad_steps == 18 and agent.rollout == []
+        assert info["updates"] == 1.0 and info["grad_steps"] == 18.0
     assert_same(b.state_dict(), a.state_dict())
     old = saved(a.state_dict())
     del old["pending"]  # a state saved before updates were spread
     c = PPOAgent(DISCRETE, cfg, seed=9)
     c.load_state_dict(old)
-    assert c._pending is None and len(c.rollout) == 64
+    assert c._pending is None and c.updates == 1 and c.grad_steps == 18
+
+
+def test_a_slow_update_never_lets_the_rollout_grow_past_its_size() -> None:
+    # 40 minibatch steps an update at 1 per env step: each rollout of 16 fills before its update ends
+    cfg = PPOConfig(hidden=8, rollout_steps=16, minibatch_size=4, epochs=10, minibatches_per_step=1)
+    agent = PPOAgent(DISCRETE, cfg, seed=0)
+    for i in range(200):
+        _fixed_rollout(agent, 1, start=i)
+        assert len(agent.rollout) <= 16
+        agent.update()
+    assert agent.updates >= 10 and agent.grad_steps >= 10 * 40
