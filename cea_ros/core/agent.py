@@ -49,3 +49,20 @@ class Agent(Protocol):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore from :meth:`state_dict`."""
         ...
+
+
+@runtime_checkable
+class AugmenterLike(Protocol):
+    """What an agent needs of a counterfactual augmenter (``cea_ros.core.augmenter``)."""
+
+    def on_env_step(self, transition: Transition) -> dict[str, float]:
+        """Called once per real env step after the real row was stored; may add counterfactual rows."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """The augmenter's state."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from :meth:`state_dict`."""
+        ...

@@ -14,18 +14,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from cea_ros.core.agent import Transition
+from cea_ros.core.agent import AugmenterLike, Transition
 from cea_ros.core.buffers import Batch, PrioritizedReplayBuffer, ReplayBuffer
 from cea_ros.core.config import config_to_dict
-from cea_ros.core.networks import (
-    AugmenterLike,
-    UpdateSchedule,
-    finite_rows,
-    optimizer_step,
-    saveable,
-    transition_is_finite,
-)
+from cea_ros.core.finite import finite_rows, transition_is_finite
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.state_utils import saveable
+from cea_ros.core.updates import UpdateSchedule, optimizer_step
 
 _COUNTERS = ("grad_steps", "nonfinite_rows", "skipped_steps", "rejected_transitions")
 

@@ -21,16 +21,10 @@ import torch
 from cea_ros.core.agent import Transition
 from cea_ros.core.backbone import OffPolicyAgent
 from cea_ros.core.config import DDPGConfig
-from cea_ros.core.networks import (
-    Actor,
-    Critic,
-    clone_state,
-    derive_seeds,
-    hard_update,
-    load_optimizer_state,
-    soft_update,
-)
+from cea_ros.core.networks import Actor, Critic
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
+from cea_ros.core.updates import hard_update, soft_update
 
 _SHAPE_FIELDS = ("hidden", "hidden_layers", "buffer_size", "per")
 

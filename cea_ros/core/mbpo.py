@@ -24,9 +24,11 @@ from torch import nn
 
 from cea_ros.core.buffers import Batch, ReplayBuffer
 from cea_ros.core.config import MBPOConfig
-from cea_ros.core.networks import clone_state, derive_seeds, load_optimizer_state, mlp, optimizer_step
+from cea_ros.core.networks import mlp
 from cea_ros.core.sac import SACAgent
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
+from cea_ros.core.updates import optimizer_step
 
 
 class EnsembleModel(nn.Module):

@@ -1,4 +1,4 @@
-"""Shared network and learner pieces of the backbones (Rainbow, DDPG).
+"""The networks of the learners (Rainbow's noisy dueling C51 net, the actor and critic MLPs), seeded layers.
 
 Every layer is initialised from a ``torch.Generator`` passed in, never from the global RNG, so an
 agent's weights follow from its seed alone (``nn.Linear`` would draw from the global RNG).
@@ -6,17 +6,13 @@ agent's weights follow from its seed alone (``nn.Linear`` would draw from the gl
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-from cea_ros.core.agent import Transition
 
 
 class SeededLinear(nn.Module):
@@ -168,151 +164,3 @@ class Critic(BoxModule):
         """Q-values, shape ``(B,)``."""
         a = (action - self.center) / self.half_width
         return self.body(torch.cat([obs, a], dim=-1)).squeeze(-1)
-
-
-@torch.no_grad()
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """``target <- (1 - tau) target + tau source`` over parameters (buffers are copied)."""
-    for t, s in zip(target.parameters(), source.parameters()):
-        t.lerp_(s, tau)
-    for tb, sb in zip(target.buffers(), source.buffers()):
-        tb.copy_(sb)
-
-
-@torch.no_grad()
-def hard_update(target: nn.Module, source: nn.Module) -> None:
-    """Copy every parameter and buffer of ``source`` into ``target``."""
-    target.load_state_dict(source.state_dict())
-
-
-def optimizer_step(
-    optimizer: torch.optim.Optimizer, loss: torch.Tensor, module: nn.Module, max_grad_norm: float
-) -> None:
-    """One optimiser step on ``loss``, the gradients of ``module`` clipped to ``max_grad_norm`` when > 0."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    if max_grad_norm > 0:
-        torch.nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
-    optimizer.step()
-
-
-def finite_rows(*arrays: np.ndarray) -> np.ndarray:
-    """Boolean mask of the rows (first axis) where every value of every array is finite."""
-    mask = np.ones(len(arrays[0]), dtype=bool)
-    for a in arrays:
-        a = np.asarray(a)
-        mask &= np.isfinite(a.reshape(len(a), -1)).all(axis=1)
-    return mask
-
-
-def transition_is_finite(t: Transition) -> bool:
-    """True when obs, action, reward and next_obs of ``t`` hold only finite numbers."""
-    return bool(
-        np.all(np.isfinite(t.obs))
-        and np.all(np.isfinite(t.action))
-        and math.isfinite(float(t.reward))
-        and np.all(np.isfinite(t.next_obs))
-    )
-
-
-def saveable(obj: Any) -> Any:
-    """A copy of ``obj`` with numpy arrays as tensors and numpy scalars as Python numbers.
-
-    The result holds only what ``torch.load(weights_only=True)`` accepts (given ``obj`` holds
-    nothing stranger than numpy values, containers and plain Python values).
-    """
-    if isinstance(obj, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(obj).copy())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, dict):
-        return {k: saveable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(saveable(v) for v in obj)
-    return obj
-
-
-def derive_seeds(seed: int, n: int) -> list[int]:
-    """``n`` independent integer seeds from one seed (numpy ``SeedSequence``)."""
-    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(n)]
-
-
-def clone_state(obj: Any) -> Any:
-    """Deep copy of a state dict with every tensor detached, cloned and moved to the CPU."""
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().cpu().clone()
-    if isinstance(obj, dict):
-        return type(obj)((k, clone_state(v)) for k, v in obj.items())
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(clone_state(v) for v in obj)
-    return copy.deepcopy(obj)
-
-
-def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
-    """``optimizer.load_state_dict`` that also accepts the state with string keys and lists.
-
-    A serialiser that turns dict keys into strings (JSON-like formats) would otherwise make torch
-    drop the per-parameter state silently: it looks the state up by the integer parameter ids.
-    """
-    per_param = {int(k): v for k, v in state["state"].items()}
-    groups = [{**g, "params": [int(i) for i in g["params"]]} for g in state["param_groups"]]
-    optimizer.load_state_dict({"state": per_param, "param_groups": groups})
-
-
-@runtime_checkable
-class AugmenterLike(Protocol):
-    """What an agent needs of a counterfactual augmenter (``cea_ros.core.augmenter``)."""
-
-    def on_env_step(self, transition: Transition) -> dict[str, float]:
-        """Called once per real env step after the real row was stored; may add counterfactual rows."""
-        ...
-
-    def state_dict(self) -> dict[str, Any]:
-        """The augmenter's state."""
-        ...
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore from :meth:`state_dict`."""
-        ...
-
-
-class UpdateSchedule:
-    """When gradient steps are due: after ``warmup`` env steps, one round every ``train_every``.
-
-    :meth:`observed` is called once per stored real transition; :meth:`take` returns the number of
-    gradient steps to run now (``gradient_steps`` when a round is due, else 0) and consumes the
-    round. Steps observed while nobody called :meth:`take` are not made up later: one call never
-    does more than one round, so the work per ``update()`` is bounded.
-    """
-
-    def __init__(self, warmup: int, train_every: int, gradient_steps: int) -> None:
-        self.warmup = warmup
-        self.train_every = train_every
-        self.gradient_steps = gradient_steps
-        self.env_steps = 0
-        self.since_round = 0
-        self.rounds = 0
-
-    def observed(self) -> None:
-        """Count one real env step."""
-        self.env_steps += 1
-        if self.env_steps >= self.warmup:
-            self.since_round += 1
-
-    def take(self) -> int:
-        """Gradient steps due now (consumes the round)."""
-        if self.since_round >= self.train_every:
-            self.since_round = 0
-            self.rounds += 1
-            return self.gradient_steps
-        return 0
-
-    def state_dict(self) -> dict[str, int]:
-        """Counters."""
-        return {"env_steps": self.env_steps, "since_round": self.since_round, "rounds": self.rounds}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore the counters."""
-        self.env_steps = int(state["env_steps"])
-        self.since_round = int(state["since_round"])
-        self.rounds = int(state["rounds"])

@@ -28,16 +28,11 @@ from torch import nn
 
 from cea_ros.core.agent import Transition
 from cea_ros.core.config import PPOConfig, config_to_dict
-from cea_ros.core.networks import (
-    BoxModule,
-    clone_state,
-    derive_seeds,
-    load_optimizer_state,
-    mlp,
-    optimizer_step,
-    transition_is_finite,
-)
+from cea_ros.core.finite import transition_is_finite
+from cea_ros.core.networks import BoxModule, mlp
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
+from cea_ros.core.updates import optimizer_step
 
 _SHAPE_FIELDS = ("hidden", "hidden_layers", "rollout_steps")
 _EDGE = 1e-6

@@ -31,8 +31,10 @@ from cea_ros.core.agent import Transition
 from cea_ros.core.backbone import OffPolicyAgent
 from cea_ros.core.buffers import NStepAccumulator, NStepReplayBuffer, NStepTransition
 from cea_ros.core.config import RainbowConfig
-from cea_ros.core.networks import RainbowNet, clone_state, derive_seeds, hard_update, load_optimizer_state
+from cea_ros.core.networks import RainbowNet
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
+from cea_ros.core.updates import hard_update
 
 _SHAPE_FIELDS = ("hidden", "atoms", "n_step", "memory_size", "per")
 """Config fields a saved state must share with the agent loading it."""

@@ -23,16 +23,10 @@ from torch import nn
 from cea_ros.core.agent import Transition
 from cea_ros.core.backbone import OffPolicyAgent
 from cea_ros.core.config import SACConfig
-from cea_ros.core.networks import (
-    BoxModule,
-    clone_state,
-    derive_seeds,
-    hard_update,
-    load_optimizer_state,
-    mlp,
-    soft_update,
-)
+from cea_ros.core.networks import BoxModule, mlp
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
+from cea_ros.core.updates import hard_update, soft_update
 
 _SHAPE_FIELDS: tuple[str, ...] = ("hidden", "hidden_layers", "buffer_size", "per")
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0

@@ -7,8 +7,8 @@ import torch
 from cea_ros.core.agent import Agent, Transition
 from cea_ros.core.config import DDPGConfig
 from cea_ros.core.ddpg import DDPGAgent
-from cea_ros.core.networks import soft_update
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.core.updates import soft_update
 from tests.unit.state_helpers import assert_same, saved
 
 SPACE = SpaceSpec(obs_size=3, action_kind="box", action_low=(-2.0, 0.0), action_high=(2.0, 1.0))
