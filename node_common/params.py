@@ -21,8 +21,13 @@ from node_common.docs import field_docs
 T = TypeVar("T")
 
 _ALLOWED = (bool, int, float, str)
-_UNSET_TYPES = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE}
-_UNSET_TYPES[str] = Parameter.Type.STRING
+_UNSET_TYPES: dict[type, Parameter.Type] = {
+    bool: Parameter.Type.BOOL,
+    int: Parameter.Type.INTEGER,
+    float: Parameter.Type.DOUBLE,
+    str: Parameter.Type.STRING,
+}
+"""The ROS type of a parameter declared unset, by its field's annotated type."""
 
 
 def _optional_type(cls: type, name: str) -> Parameter.Type:

@@ -17,7 +17,7 @@ writes into ``--out`` (default ``GRID/report``):
 Per seed: Mean and Std of the episode returns over the whole training curve, Final the mean
 return of the last 10 % of the episodes (at least one); a table cell is the mean over seeds with
 the min-max in brackets and the number of seeds. A folder without a readable metrics.csv and
-summary.json, interrupted, or with fewer steps than its cell asked for, is listed as left out,
+summary.json, with fewer steps than its cell asked for, or interrupted before them, is listed as left out,
 never fatal.
 Needs matplotlib (the ``plot`` or ``test`` extra).
 """
