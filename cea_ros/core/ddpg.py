@@ -21,6 +21,7 @@ import torch
 from cea_ros.core.agent import Transition
 from cea_ros.core.backbone import OffPolicyAgent
 from cea_ros.core.config import DDPGConfig
+from cea_ros.core.flat_adam import FlatAdam
 from cea_ros.core.networks import Actor, Critic
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
@@ -59,8 +60,8 @@ class DDPGAgent(OffPolicyAgent):
         self.critic_target = Critic(space.obs_size, low, high, cfg.hidden, cfg.hidden_layers, gen).to(self.device)
         hard_update(self.actor_target, self.actor)
         hard_update(self.critic_target, self.critic)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
+        self.actor_opt = FlatAdam(self.actor, lr=cfg.actor_lr)
+        self.critic_opt = FlatAdam(self.critic, lr=cfg.critic_lr)
         self._rng = np.random.default_rng(s_act)
         self._init_replay(cfg.buffer_size, space.action_size, s_buf)
         self._init_learner()

@@ -35,7 +35,8 @@ class SeededLinear(nn.Module):
 
 
 def _scale_noise(x: torch.Tensor) -> torch.Tensor:
-    return x.sign() * x.abs().sqrt()
+    """``sign(x) sqrt(|x|)``, in place over a fresh ``x`` (three passes instead of four)."""
+    return x.abs().sqrt_().copysign_(x)
 
 
 class NoisyLinear(nn.Module):
@@ -71,7 +72,7 @@ class NoisyLinear(nn.Module):
         dev = self.weight_mu.device
         e_in = _scale_noise(torch.randn(self.in_features, generator=generator, device=dev))
         e_out = _scale_noise(torch.randn(self.out_features, generator=generator, device=dev))
-        self.weight_epsilon.copy_(torch.outer(e_out, e_in))
+        torch.outer(e_out, e_in, out=self.weight_epsilon)
         self.bias_epsilon.copy_(e_out)
 
     def forward(self, x: torch.Tensor, noisy: bool = True) -> torch.Tensor:
@@ -98,12 +99,21 @@ class RainbowNet(nn.Module):
         self.val_hidden = NoisyLinear(hidden, hidden, noisy_std, generator)
         self.val = NoisyLinear(hidden, atoms, noisy_std, generator)
 
-    def forward(self, x: torch.Tensor, noisy: bool = True) -> torch.Tensor:
-        """Log-probabilities of the return atoms for every action (mean weights if not ``noisy``)."""
+    def logits(self, x: torch.Tensor, noisy: bool = True) -> torch.Tensor:
+        """Unnormalised return-atom scores ``(B, actions, atoms)``: ``val + adv - mean(adv)``."""
         h = F.relu(self.feature(x))
         adv = self.adv(F.relu(self.adv_hidden(h, noisy)), noisy).view(-1, self.n_actions, self.atoms)
         val = self.val(F.relu(self.val_hidden(h, noisy)), noisy).view(-1, 1, self.atoms)
-        return F.log_softmax(val + adv - adv.mean(dim=1, keepdim=True), dim=-1)
+        return val + adv - adv.mean(dim=1, keepdim=True)
+
+    def forward(self, x: torch.Tensor, noisy: bool = True) -> torch.Tensor:
+        """Log-probabilities of the return atoms for every action (mean weights if not ``noisy``)."""
+        return F.log_softmax(self.logits(x, noisy), dim=-1)
+
+    def log_probs_of(self, x: torch.Tensor, actions: torch.Tensor, noisy: bool = True) -> torch.Tensor:
+        """``forward(x)[i, actions[i]]``, ``(B, atoms)``, normalising only the chosen rows."""
+        z = self.logits(x, noisy)
+        return F.log_softmax(z[torch.arange(len(z), device=z.device), actions], dim=-1)
 
     def reset_noise(self, generator: torch.Generator) -> None:
         """Redraw the noise of every noisy layer."""

@@ -29,6 +29,7 @@ from torch import nn
 from cea_ros.core.agent import Transition
 from cea_ros.core.config import PPOConfig, config_to_dict
 from cea_ros.core.finite import transition_is_finite
+from cea_ros.core.flat_adam import FlatAdam
 from cea_ros.core.networks import BoxModule, mlp
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
@@ -92,8 +93,8 @@ class PPOAgent:
                 space.obs_size, low, high, cfg.hidden, cfg.hidden_layers, cfg.init_log_std, gen
             ).to(self.device)
         self.critic = mlp(body + [1], gen, last_bound=1.0 / math.sqrt(cfg.hidden)).to(self.device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
+        self.actor_opt = FlatAdam(self.actor, lr=cfg.actor_lr)
+        self.critic_opt = FlatAdam(self.critic, lr=cfg.critic_lr)
         self.rollout: list[Transition] = []
         self._pending: dict[str, Any] | None = None  # the rollout update in progress
         self.updates = 0

@@ -31,6 +31,7 @@ from cea_ros.core.agent import Transition
 from cea_ros.core.backbone import OffPolicyAgent
 from cea_ros.core.buffers import NStepAccumulator, NStepReplayBuffer, NStepTransition
 from cea_ros.core.config import RainbowConfig
+from cea_ros.core.flat_adam import FlatAdam
 from cea_ros.core.networks import RainbowNet
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
@@ -59,8 +60,10 @@ def project_distribution(
     lo = pos.floor().long()
     hi = pos.ceil().long()
     # a shifted atom that lands exactly on an atom would get no mass (hi - pos = pos - lo = 0)
-    lo[(hi > 0) & (lo == hi)] -= 1
-    hi[(lo < atoms - 1) & (lo == hi)] += 1
+    same = lo == hi
+    down = same & (hi > 0)
+    lo = lo - down.long()
+    hi = hi + (same & ~down & (lo < atoms - 1)).long()
     proj = torch.zeros(n * atoms, device=dev)
     offset = (torch.arange(n, device=dev) * atoms)[:, None]
     proj.index_add_(0, (lo + offset).view(-1), (next_p * (hi.float() - pos)).view(-1))
@@ -97,7 +100,7 @@ class RainbowAgent(OffPolicyAgent):
         hard_update(self.target, self.online)
         self.online.reset_noise(self._noise_gen)
         self.target.reset_noise(self._noise_gen)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr, foreach=True)
+        self.optimizer = FlatAdam(self.online, lr=cfg.lr)
         self.support = torch.linspace(cfg.v_min, cfg.v_max, cfg.atoms, device=self.device)
 
         self._init_replay(cfg.memory_size, 1, s_buf)
@@ -190,7 +193,7 @@ class RainbowAgent(OffPolicyAgent):
         disc = torch.cat([t(v[3]) for v in views])
         proj = self._projected_target(rew, nxt, done, disc)
         m = len(obs)
-        logp = self.online(obs)[torch.arange(m, device=dev), act]
+        logp = self.online.log_probs_of(obs, act)
         elem = torch.zeros(m, device=dev)
         for k in range(len(views)):
             elem = elem - (proj[k * m : (k + 1) * m] * logp).sum(-1)
@@ -215,12 +218,11 @@ class RainbowAgent(OffPolicyAgent):
     ) -> torch.Tensor:
         """Double-Q C51 target: next action by the online net (among the actions feasible in the
         next state), its distribution by the target net."""
-        n = len(rew)
         q_next = (self.online(nxt).exp() * self.support).sum(-1)
         if self.space.action_mask:  # the argmax ranges over the actions feasible in s' only
             q_next = q_next.masked_fill(~torch.as_tensor(self.space.feasible(nxt.cpu().numpy())), -torch.inf)
         next_action = q_next.argmax(dim=1)
-        next_p = self.target(nxt).exp()[torch.arange(n, device=self.device), next_action]
+        next_p = self.target.log_probs_of(nxt, next_action).exp()
         return project_distribution(next_p, rew, done, disc, self.config.v_min, self.config.v_max)
 
     # ------------------------------------------------------------------------- persistence

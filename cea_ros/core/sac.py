@@ -23,6 +23,7 @@ from torch import nn
 from cea_ros.core.agent import Transition
 from cea_ros.core.backbone import OffPolicyAgent
 from cea_ros.core.config import SACConfig
+from cea_ros.core.flat_adam import FlatAdam
 from cea_ros.core.networks import BoxModule, mlp
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.core.state_utils import clone_state, derive_seeds, load_optimizer_state
@@ -116,8 +117,8 @@ class SACAgent(OffPolicyAgent):
         self.critic_target = _TwinQ(space, cfg.hidden, cfg.hidden_layers, gen).to(self.device)
         hard_update(self.critic_target, self.critic)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=self.device, requires_grad=True)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
+        self.actor_opt = FlatAdam(self.actor, lr=cfg.actor_lr)
+        self.critic_opt = FlatAdam(self.critic, lr=cfg.critic_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, foreach=True)
         self._init_replay(cfg.buffer_size, space.action_size, s_buf)
         self._init_learner()

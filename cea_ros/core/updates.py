@@ -7,6 +7,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from cea_ros.core.flat_adam import FlatAdam
+
 
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -29,6 +31,9 @@ def optimizer_step(
     """One optimiser step on ``loss``, the gradients of ``module`` clipped to ``max_grad_norm`` when > 0."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    if isinstance(optimizer, FlatAdam):
+        optimizer.clip_and_step(max_grad_norm)
+        return
     if max_grad_norm > 0:
         torch.nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
     optimizer.step()
