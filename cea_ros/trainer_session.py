@@ -68,6 +68,8 @@ class TrainerSession:
         self.next_episode = 0  # episode id the bridge starts at (after a resume: the checkpoint's + 1)
         self.restore_bytes: bytes | None = None  # what the node serves on agent/restore
         self._asked_meta: dict[str, int] = {}
+        self._asked_wall_s = 0.0
+        """Seconds from this trainer's start (this sitting's, on a resume) to the checkpoint's asking."""
         self._started = time.monotonic()
         self._finalized = False
         steps = episodes = 0
@@ -164,6 +166,7 @@ class TrainerSession:
             "episodes": self.recorder.episodes,
             "next_episode": (last.episode + 1) if last else self.next_episode,
         }
+        self._asked_wall_s = round(time.monotonic() - self._started, 3)
 
     def failed(self, why: str) -> None:
         """A checkpoint could not be asked for or was not answered: counted and logged."""
@@ -192,6 +195,7 @@ class TrainerSession:
                 env.pack(),
                 {
                     **meta,
+                    "trainer_wall_s": self._asked_wall_s,
                     "algo": env.algo,
                     "env": self.spec.env if self.spec else None,
                     "versions": package_versions(),
