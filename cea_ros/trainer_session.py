@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -71,6 +72,7 @@ class TrainerSession:
         self._asked_wall_s = 0.0
         """Seconds from this trainer's start (this sitting's, on a resume) to the checkpoint's asking."""
         self._started = time.monotonic()
+        self._sitting = uuid.uuid4().hex[:12]  # tells this sitting's checkpoints from a resumed run's others
         self._finalized = False
         steps = episodes = 0
         if cfg.resume:
@@ -196,6 +198,7 @@ class TrainerSession:
                 {
                     **meta,
                     "trainer_wall_s": self._asked_wall_s,
+                    "trainer_sitting": self._sitting,
                     "algo": env.algo,
                     "env": self.spec.env if self.spec else None,
                     "versions": package_versions(),

@@ -68,8 +68,9 @@ def curve_with_wall(run: Path) -> list[tuple[int, float, float]]:
     """``(step, training wall seconds so far, evaluation trip delay)`` per evaluated checkpoint of a
     run folder: SB3's (``train_wall_s`` in its eval_curve.csv) or ours: the trainer's clock when it
     asked for the checkpoint (``trainer_wall_s`` in the manifest: from the trainer's start, so the
-    SUMO starts and resets count, as in SB3's), or, for runs older than that field, the wall time of
-    the episodes in metrics.csv up to the checkpoint's step and the elapsed share of the one in
+    SUMO starts and resets count, as in SB3's) when every evaluated checkpoint comes from one
+    sitting (``trainer_sitting``; a resume restarts the clock), or else the wall time of the
+    episodes in metrics.csv up to the checkpoint's step and the elapsed share of the one in
     progress (which leaves out the time between episodes)."""
     with open(run / "eval_curve.csv") as f:
         rows = list(csv.DictReader(f))
@@ -77,10 +78,11 @@ def curve_with_wall(run: Path) -> list[tuple[int, float, float]]:
         return [(int(r["step"]), float(r["train_wall_s"]), float(r["trip_delay"])) for r in rows]
     try:
         manifest = json.loads((run / "checkpoints" / "manifest.json").read_text())["checkpoints"]
-        walls = {name: float(m["trainer_wall_s"]) for name, m in manifest.items()}
-        curve = sorted((int(r["step"]), walls[r["checkpoint"]], float(r["trip_delay"])) for r in rows)
-        if all(a[1] <= b[1] for a, b in zip(curve, curve[1:])):  # one sitting (a resume restarts the clock)
-            return curve
+        entries = [manifest[r["checkpoint"]] for r in rows]
+        if len({str(m["trainer_sitting"]) for m in entries}) == 1:
+            return sorted(
+                (int(r["step"]), float(m["trainer_wall_s"]), float(r["trip_delay"])) for r, m in zip(rows, entries)
+            )
     except (OSError, ValueError, KeyError, TypeError):
         pass  # an older run: from its episodes
     with open(run / "metrics.csv") as f:

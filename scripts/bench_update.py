@@ -32,13 +32,14 @@ from cea_ros.core.agent import Transition
 from cea_ros.core.factory import build_agent
 from cea_ros.core.spaces import SpaceSpec
 from scripts.bench_flood import cpu_model
+from scripts.common import OneLineParser
 
 ALGOS = ("rdqn", "rdqn-per", "ddpg", "ddpg-per", "sac", "sac-per")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--algo", default="rdqn", choices=ALGOS, help="the learner (default rdqn)")
     p.add_argument("--obs", type=int, default=40, help="observation components (default 40: the SUMO traffic task)")
     p.add_argument("--actions", type=int, default=4, help="discrete actions (default 4)")
@@ -79,8 +80,11 @@ def _agent(args: argparse.Namespace, space: SpaceSpec, reference: bool) -> Any:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: 0 on success, 2 on bad arguments."""
     args = build_parser().parse_args(argv)
-    if min(args.obs, args.batch, args.hidden, args.steps, args.rounds) < 1 or args.buffer < args.batch:
-        print("bench_update.py: error: sizes must be >= 1 and --buffer >= --batch", file=sys.stderr)
+    if min(args.obs, args.actions, args.batch, args.hidden, args.steps, args.rounds) < 1 or args.box < 0:
+        print("bench_update.py: error: sizes must be >= 1 (--box >= 0)", file=sys.stderr)
+        return 2
+    if args.buffer < args.batch:
+        print("bench_update.py: error: --buffer must be >= --batch", file=sys.stderr)
         return 2
     if args.box and args.algo.startswith("rdqn"):
         print("bench_update.py: error: --box is for ddpg and sac; rdqn takes --actions", file=sys.stderr)

@@ -10,7 +10,9 @@ test checks it), and its ``state_dict`` is Adam's, so checkpoints load either wa
 
 It needs a gradient for every parameter at every step (dense networks whose every weight is in
 the loss); a parameter without one is an error rather than a silent difference from torch (whose
-Adam skips it). The gradients are copied into the flat buffer once per step (one ``cat``).
+Adam skips it). The gradients are copied into the flat buffer once per step (one ``cat``). It has
+one parameter group, no step hooks and no LR scheduler support, and the module's parameters must
+stay views of the buffer (build it after ``.to(device)``; a replaced ``param.data`` is an error).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class FlatAdam(torch.optim.Adam):
         dev, dtype = params[0].device, params[0].dtype
         if any(p.device != dev or p.dtype != dtype for p in params):
             raise ValueError("FlatAdam needs every parameter on one device with one dtype")
+        self._module = module
         self._params = params
         n = sum(p.numel() for p in params)
         self._flat = torch.empty(n, device=dev, dtype=dtype)
@@ -55,6 +58,13 @@ class FlatAdam(torch.optim.Adam):
                 self._spans.append((off, k))
                 off += k
         self._grad_views = [self._grad[o : o + k].view_as(p) for p, (o, k) in zip(params, self._spans)]
+        self._param_ptrs = [self._flat[o : o + k].data_ptr() for o, k in self._spans]
+
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        """torch's, while building; afterwards an error (the flat buffer holds one module's parameters)."""
+        if hasattr(self, "_flat"):
+            raise ValueError("FlatAdam has one parameter group (its module's); build another optimiser for more")
+        super().add_param_group(param_group)
 
     def _view(self, buf: torch.Tensor, i: int) -> torch.Tensor:
         o, k = self._spans[i]
@@ -62,6 +72,14 @@ class FlatAdam(torch.optim.Adam):
 
     def _gather_grads(self) -> None:
         """Copy every parameter's gradient into the flat buffer and point ``.grad`` at its slice."""
+        now = [p for p in self._module.parameters() if p.requires_grad]
+        for i, (p, ptr) in enumerate(zip(self._params, self._param_ptrs)):
+            if p.data_ptr() != ptr or i >= len(now) or now[i] is not p:
+                raise RuntimeError(
+                    f"FlatAdam: parameter {i} {tuple(p.shape)} no longer lives in the flat buffer (was the "
+                    "module moved with .to() or loaded with assign=True after the optimiser was built?); "
+                    "build the optimiser after the module is in place"
+                )
         grads = [p.grad for p in self._params]
         for i, g in enumerate(grads):
             if g is None:
@@ -129,11 +147,20 @@ class FlatAdam(torch.optim.Adam):
         denom.div_(bias_correction2**0.5)
         denom.add_(eps)
         self._flat.addcdiv_(self._exp_avg, denom, value=step_size)
+        # written through the buffer, so autograd would not see it: a graph built before this step
+        # must fail on backward, as with torch's Adam
+        torch.autograd.graph.increment_version(self._params)
 
     def _adopt_state(self) -> None:
         """Point Adam's per-parameter state at the flat buffers (copying any loaded values in)."""
-        first = self.state.get(self._params[0], {})
-        step = float(first["step"]) if "step" in first else 0.0
+        steps = {float(self.state[p]["step"]) for p in self._params if "step" in self.state.get(p, {})}
+        partial = any("exp_avg" not in self.state.get(p, {}) for p in self._params)
+        if len(steps) > 1 or (steps and partial):
+            raise ValueError(
+                "FlatAdam: this optimiser state has per-parameter step counts that differ (or parameters "
+                "without state); load it into torch.optim.Adam instead"
+            )
+        step = steps.pop() if steps else 0.0
         self._steps = []
         for i, p in enumerate(self._params):
             st = self.state[p]

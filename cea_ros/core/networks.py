@@ -35,8 +35,7 @@ class SeededLinear(nn.Module):
 
 
 def _scale_noise(x: torch.Tensor) -> torch.Tensor:
-    """``sign(x) sqrt(|x|)``, in place over a fresh ``x`` (three passes instead of four)."""
-    return x.abs().sqrt_().copysign_(x)
+    return x.sign() * x.abs().sqrt()
 
 
 class NoisyLinear(nn.Module):

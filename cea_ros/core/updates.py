@@ -28,7 +28,9 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
 def optimizer_step(
     optimizer: torch.optim.Optimizer, loss: torch.Tensor, module: nn.Module, max_grad_norm: float
 ) -> None:
-    """One optimiser step on ``loss``, the gradients of ``module`` clipped to ``max_grad_norm`` when > 0."""
+    """One optimiser step on ``loss``, the gradients of ``module`` clipped to ``max_grad_norm`` when > 0.
+
+    A :class:`FlatAdam` clips the gradients of its own module (the one it was built over)."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     if isinstance(optimizer, FlatAdam):

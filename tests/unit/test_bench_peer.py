@@ -8,7 +8,7 @@ from pathlib import Path
 from scripts.bench_peer import curve_with_wall
 
 
-def _run(tmp_path: Path, walls: dict[str, float] | None) -> Path:
+def _run(tmp_path: Path, walls: dict[str, float] | None, sittings: tuple[str, str] = ("s1", "s1")) -> Path:
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "eval_curve.csv").write_text(
         "checkpoint,step,trip_delay\nstep-000000004.ckpt,4,30.0\nstep-000000008.ckpt,8,20.0\n"
@@ -16,7 +16,11 @@ def _run(tmp_path: Path, walls: dict[str, float] | None) -> Path:
     # two episodes of 5 steps, 1.0 s and 2.0 s long (the time between them is not in metrics.csv)
     (tmp_path / "metrics.csv").write_text("episode,step,length,wall_s\n0,5,5,1.0\n1,10,5,2.0\n")
     entries = {
-        f"step-{s:09d}.ckpt": {"steps": s, **({"trainer_wall_s": walls[str(s)]} if walls else {})} for s in (4, 8)
+        f"step-{s:09d}.ckpt": {
+            "steps": s,
+            **({"trainer_wall_s": walls[str(s)], "trainer_sitting": sit} if walls else {}),
+        }
+        for s, sit in zip((4, 8), sittings)
     }
     (tmp_path / "checkpoints" / "manifest.json").write_text(json.dumps({"checkpoints": entries, "best": None}))
     return tmp_path
@@ -32,6 +36,8 @@ def test_older_runs_fall_back_to_the_episodes(tmp_path: Path) -> None:
     assert [(s, round(w, 6), d) for s, w, d in got] == [(4, 0.8, 30.0), (8, 2.2, 20.0)]
 
 
-def test_a_resumed_run_whose_clock_restarted_falls_back_to_the_episodes(tmp_path: Path) -> None:
-    got = curve_with_wall(_run(tmp_path, {"4": 3.0, "8": 0.5}))
+def test_a_resumed_run_falls_back_to_the_episodes(tmp_path: Path) -> None:
+    """Checkpoints of two sittings: each clock starts at its trainer's start, even where the two
+    happen to increase, so the curve comes from the episodes."""
+    got = curve_with_wall(_run(tmp_path, {"4": 3.0, "8": 5.0}, sittings=("s1", "s2")))
     assert [round(w, 6) for _, w, _ in got] == [0.8, 2.2]

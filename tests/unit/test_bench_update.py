@@ -18,9 +18,22 @@ def test_prints_both_timings(argv: list[str], capsys: pytest.CaptureFixture[str]
 
 @pytest.mark.parametrize(
     "argv, says",
-    [(["--batch", "0"], ">= 1"), (["--algo", "ddpg"], "--box"), (["--box", "2"], "rdqn takes --actions")],
+    [
+        (["--batch", "0"], ">= 1"),
+        (["--actions", "0"], ">= 1"),
+        (["--algo", "sac", "--box", "-1"], "--box >= 0"),
+        (["--buffer", "10"], "--buffer must be >= --batch"),
+        (["--algo", "ddpg"], "--box"),
+        (["--box", "2"], "rdqn takes --actions"),
+    ],
 )
 def test_bad_arguments_get_one_line(argv: list[str], says: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert says in err and err.count("\n") == 1
+
+
+def test_an_unknown_algo_gets_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--algo", "dqn"])
+    assert exc.value.code == 2 and capsys.readouterr().err.count("\n") == 1

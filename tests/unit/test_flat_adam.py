@@ -71,15 +71,20 @@ def test_state_dict_moves_between_torch_adam_and_flat_adam() -> None:
 
 
 def test_fresh_state_loads_and_parameters_stay_views() -> None:
-    net = _net()
-    opt = FlatAdam(net, lr=1e-3)
+    """A never-stepped state loads; weights loaded into the module afterwards are trained in place."""
+    ref, flat = _net(seed=5), _net()
+    opt = FlatAdam(flat, lr=1e-3)
     opt.load_state_dict(torch.optim.Adam(_net().parameters(), lr=1e-3).state_dict())  # never stepped
-    before = [p.detach().clone() for p in net.parameters()]
-    net.load_state_dict(_net(seed=5).state_dict())  # copies into the views
-    _train(net, opt, range(3), 0.0, 1.0)
-    assert any(not torch.equal(a, b) for a, b in zip(before, net.parameters()))
-    assert all(p.data_ptr() >= opt._flat.data_ptr() for p in net.parameters())
-    assert sum(p.numel() for p in net.parameters()) == opt._flat.numel()
+    flat.load_state_dict(ref.state_dict())  # copies into the views
+    for i, p in enumerate(flat.parameters()):
+        o, k = opt._spans[i]
+        assert p.data_ptr() == opt._flat[o : o + k].data_ptr()
+    loaded = [p.detach().clone() for p in flat.parameters()]
+    opt_ref = torch.optim.Adam(ref.parameters(), lr=1e-3, foreach=True)
+    _train(flat, opt, range(3), 0.0, 1.0)
+    _train(ref, opt_ref, range(3), 0.0, 1.0)
+    assert all(not torch.equal(a, b) for a, b in zip(loaded, flat.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(ref.parameters(), flat.parameters()))
 
 
 def test_a_parameter_without_gradient_is_an_error() -> None:
@@ -90,18 +95,51 @@ def test_a_parameter_without_gradient_is_an_error() -> None:
         optimizer_step(opt, loss, net, 0.0)
 
 
-def test_accumulated_gradients_without_zero_grad_are_kept() -> None:
-    """Two backwards without zero_grad sum their gradients, as with torch's Adam."""
+@pytest.mark.parametrize("mode", ["no_zero_grad", "zero_in_place"])
+def test_gradients_kept_across_steps_or_zeroed_in_place_match_torch(mode: str) -> None:
+    """Without zero_grad the next backward adds to the (clipped) gradients already in the buffer;
+    ``zero_grad(set_to_none=False)`` zeroes them in place: both as torch's Adam."""
     ref, flat = _net(), _net()
     opt_ref = torch.optim.Adam(ref.parameters(), lr=1e-3, foreach=True)
     opt_flat = FlatAdam(flat, lr=1e-3)
-    for net, opt in ((ref, opt_ref), (flat, opt_flat)):
-        for k in range(3):
-            opt.zero_grad()
+    for k in range(4):
+        for net, opt in ((ref, opt_ref), (flat, opt_flat)):
+            if mode == "zero_in_place":
+                opt.zero_grad(set_to_none=False)
             _loss(net, k, 1.0).backward()
             _loss(net, k + 100, 1.0).backward()
-            opt.step()
+        torch.nn.utils.clip_grad_norm_(ref.parameters(), 0.5)
+        opt_ref.step()
+        opt_flat.clip_and_step(0.5)
     assert all(torch.equal(a, b) for a, b in zip(ref.parameters(), flat.parameters()))
+
+
+def test_a_graph_built_before_the_step_fails_on_backward_as_with_torch() -> None:
+    net = _net()
+    opt = FlatAdam(net, lr=1e-3)
+    stale = _loss(net, 1, 1.0)  # built on the weights before the step
+    optimizer_step(opt, _loss(net, 0, 1.0), net, 0.0)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        stale.backward()
+
+
+def test_misuse_is_an_error_not_a_silent_difference() -> None:
+    net = _net()
+    opt = FlatAdam(net, lr=1e-3)
+    with pytest.raises(ValueError, match="one parameter group"):
+        opt.add_param_group({"params": [torch.zeros(2, requires_grad=True)]})
+    state = torch.optim.Adam(_net().parameters(), lr=1e-3, foreach=True).state_dict()
+    first = next(iter(_net().parameters()))
+    state["state"] = {
+        0: {"step": torch.tensor(3.0), "exp_avg": torch.zeros_like(first), "exp_avg_sq": torch.zeros_like(first)}
+    }
+    with pytest.raises(ValueError, match="step counts that differ"):
+        opt.load_state_dict(state)  # only parameter 0 has state
+    moved = _net()
+    opt_moved = FlatAdam(moved, lr=1e-3)
+    moved.load_state_dict(_net(seed=3).state_dict(), assign=True)  # the parameters leave the buffer
+    with pytest.raises(RuntimeError, match="no longer lives in the flat buffer"):
+        optimizer_step(opt_moved, _loss(moved, 0, 1.0), moved, 0.0)
 
 
 def _rainbow(flat: bool) -> RainbowAgent:
@@ -194,3 +232,55 @@ def test_noise_is_the_factorised_sign_sqrt_outer_product() -> None:
     f_in, f_out = e_in.sign() * e_in.abs().sqrt(), e_out.sign() * e_out.abs().sqrt()
     assert torch.equal(layer.weight_epsilon, torch.outer(f_out, f_in))
     assert torch.equal(layer.bias_epsilon, f_out)
+
+
+def _projection_with_masked_writes(next_p, reward, done, discount, v_min, v_max):  # type: ignore[no-untyped-def]
+    """The C51 projection as it was written before (masked index writes), kept as the reference."""
+    n, atoms = next_p.shape
+    support = torch.linspace(v_min, v_max, atoms)
+    dz = (v_max - v_min) / (atoms - 1)
+    tz = reward[:, None] + (1.0 - done[:, None]) * discount[:, None] * support[None, :]
+    pos = (tz.clamp(v_min, v_max) - v_min) / dz
+    lo, hi = pos.floor().long(), pos.ceil().long()
+    lo[(hi > 0) & (lo == hi)] -= 1
+    hi[(lo < atoms - 1) & (lo == hi)] += 1
+    proj = torch.zeros(n * atoms)
+    offset = (torch.arange(n) * atoms)[:, None]
+    proj.index_add_(0, (lo + offset).view(-1), (next_p * (hi.float() - pos)).view(-1))
+    proj.index_add_(0, (hi + offset).view(-1), (next_p * (pos - lo.float())).view(-1))
+    return proj.view(n, atoms)
+
+
+@pytest.mark.parametrize("atoms", [2, 3, 11, 51])
+def test_projection_equals_the_masked_write_formula_bit_for_bit(atoms: int) -> None:
+    from cea_ros.core.rainbow import project_distribution
+
+    g = torch.Generator().manual_seed(atoms)
+    n = 64
+    p = torch.rand(n, atoms, generator=g)
+    p = p / p.sum(1, keepdim=True)
+    reward = torch.randn(n, generator=g) * 8
+    dz = 10.0 / (atoms - 1)
+    reward[:8] = torch.tensor([0.0, -10.0, 10.0, dz, -dz, 1e6, -1e6, -0.0])  # on atoms, the edges, far out
+    done = (torch.rand(n, generator=g) < 0.2).float()
+    disc = torch.where(torch.rand(n, generator=g) < 0.5, torch.tensor(1.0), torch.tensor(0.9))
+    got = project_distribution(p, reward, done, disc, -10.0, 0.0 if atoms == 2 else 10.0)
+    want = _projection_with_masked_writes(p, reward, done, disc, -10.0, 0.0 if atoms == 2 else 10.0)
+    assert torch.equal(got, want)
+
+
+def test_log_probs_of_gradients_equal_the_indexed_forwards() -> None:
+    from cea_ros.core.networks import RainbowNet
+
+    x = torch.randn(40, 5, generator=torch.Generator().manual_seed(2))
+    a = torch.randint(0, 4, (40,), generator=torch.Generator().manual_seed(3))
+    w = torch.rand(40, 21, generator=torch.Generator().manual_seed(4))
+    grads = []
+    for chosen_first in (True, False):
+        net = RainbowNet(5, 4, 21, 16, 0.5, torch.Generator().manual_seed(0))
+        net.reset_noise(torch.Generator().manual_seed(1))
+        logp = net.log_probs_of(x, a) if chosen_first else net(x)[torch.arange(40), a]
+        (w * logp).sum().backward()
+        grads.append([p.grad.clone() for p in net.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 0
+    assert all(torch.equal(u, v) for u, v in zip(*grads))

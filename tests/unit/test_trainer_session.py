@@ -54,6 +54,7 @@ def test_episodes_checkpoints_and_the_summary(tmp_path: Path) -> None:
     assert s.checkpoints_written == 1 and s.checkpoint_errors == 1 and "checkpoint not written" in logs[-1]
     entry = json.loads((tmp_path / "checkpoints" / "manifest.json").read_text())["checkpoints"]["step-000000008.ckpt"]
     assert entry["steps"] == 8 and 0.0 <= entry["trainer_wall_s"] <= s.summary()["wall_s"]  # the asking's clock
+    assert entry["trainer_sitting"] and session(tmp_path / "other", [])._sitting != entry["trainer_sitting"]
     s.on_stats({"bridge": {"state": "finished", "steps": "8"}})
     assert s.record_problem("/fake/reward") == ""
     s.finalize({**s.summary(), "extra": 1})
