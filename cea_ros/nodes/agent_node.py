@@ -8,6 +8,8 @@ and checkpoint logic is the session's. No filesystem access.
 from __future__ import annotations
 
 import array
+import sys
+import threading
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -18,7 +20,13 @@ from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from cea_ros.agent_session import AgentSession
-from cea_ros.nodes.agent_config import AgentFactory, AgentNodeConfig, check_algo, default_agent_factory
+from cea_ros.nodes.agent_config import (
+    STAND_IN_ALGOS,
+    AgentFactory,
+    AgentNodeConfig,
+    check_algo,
+    default_agent_factory,
+)
 from msgs_py import codecs
 from msgs_py.codecs import Action
 from msgs_py.errors import ContractError
@@ -30,6 +38,11 @@ from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
 
 __all__ = ["AgentFactory", "AgentNode", "AgentNodeConfig", "check_algo", "default_agent_factory", "main"]
+
+
+def _prewarm_torch_optim() -> None:
+    """Import what torch's optimisers import on their first use (``torch._dynamo``)."""
+    import torch._dynamo  # noqa: F401
 
 
 class AgentNode(Node):
@@ -47,6 +60,12 @@ class AgentNode(Node):
             import torch
 
             torch.set_num_threads(self.cfg.torch_threads)  # process-wide: this is the process's edge
+        self._prewarm: threading.Thread | None = None
+        if self.cfg.algo not in STAND_IN_ALGOS and "torch._dynamo" not in sys.modules:
+            # torch's first optimiser imports torch._dynamo (1.6-2 s on this machine class): do it
+            # now, while the bridge starts its simulator, rather than once the spec has come
+            self._prewarm = threading.Thread(target=_prewarm_torch_optim, name="torch-prewarm")
+            self._prewarm.start()
         self.topics = Topics.of(self.cfg.ns)
         log = self.get_logger()
         # Throttled here, before rclpy's logger: its own throttle finds the caller's source line
@@ -135,6 +154,8 @@ class AgentNode(Node):
     def destroy_node(self) -> None:
         """Finish the learning in flight and stop the learner thread, then the node."""
         self.session.close()
+        if self._prewarm is not None:
+            self._prewarm.join()
         super().destroy_node()
 
     def stats(self) -> dict[str, float | int | str]:
