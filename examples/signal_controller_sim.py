@@ -267,6 +267,7 @@ class SignalController:
         self.chosen: int | None = None
         self.stop_reason = ""
         self._last_stats = 0.0
+        self._stats_readers = 0
         self._spec_pub = self.node.create_publisher(String, args.spec_topic, SPEC_QOS)
         self._obs_pub = self.node.create_publisher(Float64MultiArray, args.observation_topic, OBS_QOS)
         self._rew_pub = self.node.create_publisher(Float64MultiArray, args.reward_topic, REWARD_QOS)
@@ -397,10 +398,13 @@ class SignalController:
         self.chosen = int(a)  # the newest valid answer wins
 
     def tick(self, timeout_s: float) -> None:
-        """Serve ROS callbacks for up to ``timeout_s``; publish stats when one second has passed."""
+        """Serve ROS callbacks for up to ``timeout_s``; publish stats when one second has passed or
+        a new reader joined (the stats topic keeps nothing for late joiners)."""
         self.executor.spin_once(timeout_sec=max(0.0, timeout_s))
-        if time.monotonic() - self._last_stats >= 1.0:
+        readers = self._stats_pub.get_subscription_count()
+        if time.monotonic() - self._last_stats >= 1.0 or readers > self._stats_readers:
             self.publish_stats()
+        self._stats_readers = readers
 
     def wait_for_action(self, until: float, first_wins: bool) -> int | None:
         """Wait until the wall-clock ``until`` (or the first valid action) for this decision's action."""
