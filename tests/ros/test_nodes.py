@@ -557,7 +557,8 @@ def test_managed_bridge_and_trainer_wait_for_their_lifecycle_transitions(ros_con
         assert agent.session.spec is None and not (tmp_path / "run").exists() and probe.obs == []
         assert not bridge.finished and bridge.role_failure == "" and not trainer.done
         assert "never configured" in trainer.record_problem()
-        assert change.wait_for_service(timeout_sec=5.0)
+        # Service discovery went past 5 s once in CI (1 in many runs); 20 s, and the graph if not.
+        assert change.wait_for_service(timeout_sec=20.0), probe.node.get_service_names_and_types()
         req = ChangeState.Request()
         req.transition.id = LcTransition.TRANSITION_CONFIGURE
         fut = change.call_async(req)
