@@ -45,3 +45,11 @@ def parse_algo(algo: str) -> AlgoParts:
         raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
     parts = algo.split("-")
     return AlgoParts(parts[0], "cea" in parts, "per" in parts)
+
+
+def uses_torch_adam(algo: str) -> bool:
+    """Whether ``algo`` builds one of torch's own optimisers (the STA's, SAC's temperature, MBPO's
+    model), whose first use imports ``torch._dynamo`` (1-2 s); the rest use only ``FlatAdam``,
+    which does not. The agent node imports it ahead, on a thread, for the former only."""
+    parts = parse_algo(algo)
+    return parts.cea or parts.backbone in ("sac", "mbpo")

@@ -23,6 +23,18 @@ import torch
 from torch import nn
 
 
+def _undecorated(method: Any) -> Any:
+    """``method`` without torch's ``_disable_dynamo`` wrapper, whose first call imports
+    ``torch._dynamo`` (1-2 s, in a run's clock). Outside ``torch.compile`` the wrapper changes
+    nothing else; a torch without ``__wrapped__`` gets the wrapped method."""
+    return getattr(method, "__wrapped__", method)
+
+
+_ADD_PARAM_GROUP = _undecorated(torch.optim.Optimizer.add_param_group)
+_STATE_DICT = _undecorated(torch.optim.Optimizer.state_dict)
+_LOAD_STATE_DICT = _undecorated(torch.optim.Optimizer.load_state_dict)
+
+
 class FlatAdam(torch.optim.Adam):
     """``torch.optim.Adam`` over one module's parameters held in one flat buffer (see the module doc).
 
@@ -64,7 +76,11 @@ class FlatAdam(torch.optim.Adam):
         """torch's, while building; afterwards an error (the flat buffer holds one module's parameters)."""
         if hasattr(self, "_flat"):
             raise ValueError("FlatAdam has one parameter group (its module's); build another optimiser for more")
-        super().add_param_group(param_group)
+        _ADD_PARAM_GROUP(self, param_group)
+
+    def state_dict(self) -> dict[str, Any]:
+        """torch's Adam ``state_dict`` (without importing ``torch._dynamo``)."""
+        return dict(_STATE_DICT(self))
 
     def _view(self, buf: torch.Tensor, i: int) -> torch.Tensor:
         o, k = self._spans[i]
@@ -176,7 +192,7 @@ class FlatAdam(torch.optim.Adam):
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Adam's ``load_state_dict``, then the loaded moments copied into the flat buffers."""
-        super().load_state_dict(state_dict)
+        _LOAD_STATE_DICT(self, state_dict)
         if self.state:
             self._adopt_state()
         else:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from cea_ros.core.agent import Agent
-from cea_ros.core.algos import ALGOS, parse_algo
+from cea_ros.core.algos import ALGOS, parse_algo, uses_torch_adam
 from cea_ros.core.buffers import PrioritizedReplayBuffer
 from cea_ros.core.ddpg import DDPGAgent
 from cea_ros.core.factory import build_agent
@@ -114,3 +114,48 @@ def test_cea_agent_state_round_trips_through_weights_only_load(algo, space):
     np.testing.assert_array_equal(other.buffer.is_cf, agent.buffer.is_cf)
     obs = np.zeros(space.obs_size)
     np.testing.assert_array_equal(other.act(obs, explore=False), agent.act(obs, explore=False))
+
+
+_DYNAMO_PROBE = """
+import sys
+import numpy as np
+from cea_ros.core.agent import Transition
+from cea_ros.core.algos import ALGOS, uses_torch_adam
+from cea_ros.core.factory import build_agent
+from cea_ros.core.spaces import SpaceSpec
+
+small = {"rdqn": {"warmup": 8, "batch_size": 8}, "ddpg": {"warmup": 8, "batch_size": 8},
+         "ppo": {"rollout_steps": 16, "minibatch_size": 8}}
+order = sorted(ALGOS, key=uses_torch_adam)  # those without torch's Adam first: nothing imported yet
+for algo in order:
+    box = algo.startswith("ddpg")
+    space = SpaceSpec(3, "box", action_low=(-1.0,), action_high=(1.0,)) if box else SpaceSpec(3, "discrete", action_n=2)
+    agent = build_agent(algo, space, seed=0, overrides=small.get(algo.split("-")[0], {}))
+    rng = np.random.default_rng(0)
+    for i in range(40):
+        a = np.array([0.5]) if box else np.array([float(i % 2)])
+        o, o2 = rng.random(3, dtype=np.float32), rng.random(3, dtype=np.float32)
+        agent.observe(Transition(o, a, -1.0, o2, False, i % 20 == 19))
+        agent.update()
+    agent.load_state_dict(agent.state_dict())
+    print(algo, uses_torch_adam(algo), "torch._dynamo" in sys.modules, getattr(agent, "grad_steps", 0), flush=True)
+"""
+
+
+def test_only_the_algos_said_to_use_torch_adam_import_torch_dynamo() -> None:
+    """FlatAdam's learners build, learn and round-trip their state without importing torch._dynamo
+    (1-2 s in a run's clock); the agent node imports it ahead only where uses_torch_adam says so."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _DYNAMO_PROBE], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line.split() for line in out.stdout.splitlines()]
+    assert [r[0] for r in rows] == sorted(ALGOS, key=uses_torch_adam)
+    for algo, says, imported, steps in rows:
+        if says == "False":
+            assert imported == "False", f"{algo} imported torch._dynamo"
+            assert int(steps) > 0, f"{algo} took no gradient step"
+    first = next(r for r in rows if r[1] == "True")
+    assert first[2] == "True", f"{first[0]} is said to use torch's Adam but did not import torch._dynamo"
+    assert [r[0] for r in rows if r[1] == "False"] == ["rdqn", "rdqn-per", "ddpg", "ddpg-per", "ppo"]
