@@ -100,7 +100,7 @@ def curve_with_wall(run: Path) -> list[tuple[int, float, float]]:
 
 def report(groups: str, quality: str) -> int:
     """Print each group's final delay and, per threshold, the wall time until a checkpoint first
-    reaches it (mean over the runs that did; how many did)."""
+    reaches it (mean over the runs that did, each run's, how many did)."""
     import statistics as st
 
     try:
@@ -121,7 +121,9 @@ def report(groups: str, quality: str) -> int:
             hits = [next((w for _, w, d in c if d <= delay), None) for c in curves]
             got = [h for h in hits if h is not None]
             line += f"; to {name} ({delay:g} s): " + (
-                f"{st.mean(got):.0f} s ({len(got)}/{len(hits)} runs)" if got else f"never (0/{len(hits)})"
+                f"{st.mean(got):.2f} s ({', '.join(f'{h:.2f}' for h in got)}; {len(got)}/{len(hits)} runs)"
+                if got
+                else f"never (0/{len(hits)})"
             )
         print(line)
     return 0

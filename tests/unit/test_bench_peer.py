@@ -9,7 +9,7 @@ from scripts.bench_peer import curve_with_wall
 
 
 def _run(tmp_path: Path, walls: dict[str, float] | None, sittings: tuple[str, str] = ("s1", "s1")) -> Path:
-    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints").mkdir(parents=True)
     (tmp_path / "eval_curve.csv").write_text(
         "checkpoint,step,trip_delay\nstep-000000004.ckpt,4,30.0\nstep-000000008.ckpt,8,20.0\n"
     )
@@ -41,3 +41,15 @@ def test_a_resumed_run_falls_back_to_the_episodes(tmp_path: Path) -> None:
     happen to increase, so the curve comes from the episodes."""
     got = curve_with_wall(_run(tmp_path, {"4": 3.0, "8": 5.0}, sittings=("s1", "s2")))
     assert [round(w, 6) for _, w, _ in got] == [0.8, 2.2]
+
+
+def test_the_report_gives_each_runs_time_to_the_first_checkpoint_at_or_below_a_level(tmp_path: Path, capsys) -> None:
+    a = _run(tmp_path / "a", {"4": 1.5, "8": 4.25})
+    b = _run(tmp_path / "b", {"4": 2.5, "8": 5.75})
+    from scripts.bench_peer import report
+
+    assert report(f"ours={a},{b}", "q25=25,q30=30,q10=10") == 0
+    out = capsys.readouterr().out
+    assert "to q25 (25 s): 5.00 s (4.25, 5.75; 2/2 runs)" in out  # 30 s at step 4 is not <= 25
+    assert "to q30 (30 s): 2.00 s (1.50, 2.50; 2/2 runs)" in out
+    assert "to q10 (10 s): never (0/2)" in out and "final 20.0 s (20.0, 20.0)" in out
