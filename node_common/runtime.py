@@ -43,11 +43,13 @@ SpinUntil = Callable[[Callable[[], bool], float], bool]
 
 
 def freeze_startup_objects() -> None:
-    """Exempt every object alive now (modules, nodes, networks: ~200k with torch) from the cyclic
-    garbage collector's later passes. Call once the nodes are built: a full collection otherwise
-    walks them all, tens of ms in the middle of a lockstep step (measured: 3 full passes, 156 ms,
-    in a 400-step SUMO stack run). No collection first: with torch loaded it takes 0.14 s, inside
-    a run's clock, and finds about 200 unreachable objects, which stay frozen."""
+    """Exempt every object alive now (modules, nodes: ~200k with torch; not what is built later,
+    such as the agent's networks once the spec comes) from the cyclic garbage collector's later
+    passes. Call once the nodes are built: a full collection otherwise walks them all, tens of ms
+    in the middle of a lockstep step (measured: 3 full passes, 156 ms, in a 400-step SUMO stack
+    run). The young generations are collected first (under 1 ms); a full collection would take
+    0.14 s inside a run's clock, for about 200 unreachable objects."""
+    gc.collect(1)
     gc.freeze()
 
 

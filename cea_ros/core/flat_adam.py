@@ -26,8 +26,11 @@ from torch import nn
 def _undecorated(method: Any) -> Any:
     """``method`` without torch's ``_disable_dynamo`` wrapper, whose first call imports
     ``torch._dynamo`` (1-2 s, in a run's clock). Outside ``torch.compile`` the wrapper changes
-    nothing else; a torch without ``__wrapped__`` gets the wrapped method."""
-    return getattr(method, "__wrapped__", method)
+    nothing else. Any other wrapper (another torch) is kept."""
+    code = getattr(method, "__code__", None)
+    if code is not None and code.co_qualname == "_disable_dynamo.<locals>.inner" and hasattr(method, "__wrapped__"):
+        return method.__wrapped__
+    return method
 
 
 _ADD_PARAM_GROUP = _undecorated(torch.optim.Optimizer.add_param_group)

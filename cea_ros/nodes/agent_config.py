@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cea_ros.core.agent import Agent
+from cea_ros.core.algos import uses_torch_adam
 from cea_ros.core.checkpoint import CheckpointError, Envelope
 from cea_ros.core.spaces import SpaceSpec
 from cea_ros.nodes.convert import resolve_algo, space_from_spec, spec_overrides
@@ -18,6 +19,13 @@ AgentFactory = Callable[[SpaceSpec, int], Agent]
 
 STAND_IN_ALGOS = ("random",)
 """Agents available without the learning core: the random stand-in (tests, foundation)."""
+
+
+def imports_torch_ahead(algo: str) -> bool:
+    """Whether the agent node imports ``torch._dynamo`` on a thread while the bridge starts: for
+    ``auto`` (a CEA algo) and the algos with torch's own Adam (:func:`uses_torch_adam`); never for
+    the stand-ins, nor for the learners with FlatAdam alone, which never import it."""
+    return algo == "auto" or (algo not in STAND_IN_ALGOS and uses_torch_adam(algo))
 
 
 @dataclass(frozen=True)

@@ -20,13 +20,12 @@ from std_msgs.msg import Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from cea_ros.agent_session import AgentSession
-from cea_ros.core.algos import uses_torch_adam
 from cea_ros.nodes.agent_config import (
-    STAND_IN_ALGOS,
     AgentFactory,
     AgentNodeConfig,
     check_algo,
     default_agent_factory,
+    imports_torch_ahead,
 )
 from msgs_py import codecs
 from msgs_py.codecs import Action
@@ -62,8 +61,7 @@ class AgentNode(Node):
 
             torch.set_num_threads(self.cfg.torch_threads)  # process-wide: this is the process's edge
         self._prewarm: threading.Thread | None = None
-        prewarm = self.cfg.algo == "auto" or (self.cfg.algo not in STAND_IN_ALGOS and uses_torch_adam(self.cfg.algo))
-        if prewarm and "torch._dynamo" not in sys.modules:
+        if imports_torch_ahead(self.cfg.algo) and "torch._dynamo" not in sys.modules:
             # torch's first optimiser imports torch._dynamo (1-2 s): do it now, while the bridge
             # starts its simulator, rather than once the spec has come
             self._prewarm = threading.Thread(target=_prewarm_torch_optim, name="torch-prewarm")

@@ -120,42 +120,52 @@ _DYNAMO_PROBE = """
 import sys
 import numpy as np
 from cea_ros.core.agent import Transition
-from cea_ros.core.algos import ALGOS, uses_torch_adam
+from cea_ros.core.checkpoint import pack_state, unpack_state
 from cea_ros.core.factory import build_agent
 from cea_ros.core.spaces import SpaceSpec
 
+algo = sys.argv[1]
 small = {"rdqn": {"warmup": 8, "batch_size": 8}, "ddpg": {"warmup": 8, "batch_size": 8},
          "ppo": {"rollout_steps": 16, "minibatch_size": 8}}
-order = sorted(ALGOS, key=uses_torch_adam)  # those without torch's Adam first: nothing imported yet
-for algo in order:
-    box = algo.startswith("ddpg")
-    space = SpaceSpec(3, "box", action_low=(-1.0,), action_high=(1.0,)) if box else SpaceSpec(3, "discrete", action_n=2)
-    agent = build_agent(algo, space, seed=0, overrides=small.get(algo.split("-")[0], {}))
-    rng = np.random.default_rng(0)
-    for i in range(40):
-        a = np.array([0.5]) if box else np.array([float(i % 2)])
-        o, o2 = rng.random(3, dtype=np.float32), rng.random(3, dtype=np.float32)
-        agent.observe(Transition(o, a, -1.0, o2, False, i % 20 == 19))
-        agent.update()
-    agent.load_state_dict(agent.state_dict())
-    print(algo, uses_torch_adam(algo), "torch._dynamo" in sys.modules, getattr(agent, "grad_steps", 0), flush=True)
+box = algo.startswith("ddpg")
+space = SpaceSpec(3, "box", action_low=(-1.0,), action_high=(1.0,)) if box else SpaceSpec(3, "discrete", action_n=2)
+agent = build_agent(algo, space, seed=0, overrides=small.get(algo.split("-")[0], {}))
+rng = np.random.default_rng(0)
+for i in range(40):
+    o, o2 = rng.random(3, dtype=np.float32), rng.random(3, dtype=np.float32)
+    agent.observe(Transition(o, agent.act(o), -1.0, o2, False, i % 20 == 19))
+    agent.update()
+again = build_agent(algo, space, seed=1, overrides=small.get(algo.split("-")[0], {}))
+again.load_state_dict(unpack_state(pack_state(agent.state_dict())))
+again.act(o, explore=False)
+print("torch._dynamo" in sys.modules, getattr(agent, "grad_steps", 0))
 """
 
 
-def test_only_the_algos_said_to_use_torch_adam_import_torch_dynamo() -> None:
-    """FlatAdam's learners build, learn and round-trip their state without importing torch._dynamo
-    (1-2 s in a run's clock); the agent node imports it ahead only where uses_torch_adam says so."""
+def test_the_algos_said_to_use_torch_adam_are_those_that_import_torch_dynamo() -> None:
+    """Each backbone (and CEA) in a fresh interpreter: built, acting, learning, its checkpoint packed, unpacked
+    and loaded into a second agent. Those without torch's own Adam (FlatAdam alone) never import
+    torch._dynamo (1-2 s in a run's clock); those said to use it (:func:`uses_torch_adam`) do."""
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", _DYNAMO_PROBE], capture_output=True, text=True, timeout=240)
-    assert out.returncode == 0, out.stderr[-2000:]
-    rows = [line.split() for line in out.stdout.splitlines()]
-    assert [r[0] for r in rows] == sorted(ALGOS, key=uses_torch_adam)
-    for algo, says, imported, steps in rows:
-        if says == "False":
-            assert imported == "False", f"{algo} imported torch._dynamo"
+    probed = ("rdqn", "rdqn-per", "ddpg", "ddpg-per", "ppo", "rdqn-cea", "sac", "mbpo")  # each backbone, CEA
+    procs = {
+        a: subprocess.Popen([sys.executable, "-c", _DYNAMO_PROBE, a], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        for a in probed
+    }
+    for algo, proc in procs.items():
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err.decode()[-2000:]
+        imported, steps = out.decode().split()
+        assert imported == str(uses_torch_adam(algo)), f"{algo}: imported torch._dynamo: {imported}"
+        if not uses_torch_adam(algo):
             assert int(steps) > 0, f"{algo} took no gradient step"
-    first = next(r for r in rows if r[1] == "True")
-    assert first[2] == "True", f"{first[0]} is said to use torch's Adam but did not import torch._dynamo"
-    assert [r[0] for r in rows if r[1] == "False"] == ["rdqn", "rdqn-per", "ddpg", "ddpg-per", "ppo"]
+    assert [a for a in ALGOS if not uses_torch_adam(a)] == ["rdqn", "rdqn-per", "ddpg", "ddpg-per", "ppo"]
+
+
+def test_the_agent_node_imports_torch_ahead_only_where_it_will_be_needed() -> None:
+    from cea_ros.nodes.agent_config import imports_torch_ahead
+
+    assert imports_torch_ahead("auto") and imports_torch_ahead("rdqn-cea") and imports_torch_ahead("sac")
+    assert not imports_torch_ahead("random") and not imports_torch_ahead("rdqn") and not imports_torch_ahead("ppo")
