@@ -6,7 +6,9 @@ errors with exit code 2.
 
 from __future__ import annotations
 
+import ctypes
 import gc
+import os
 import signal
 import sys
 import time
@@ -53,6 +55,26 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
+PARENT_PID_ENV = "CEA_ROS_PARENT_PID"
+"""Set by ``run_stack.py --processes`` for its node processes: the pid whose death stops them."""
+
+
+def stop_with_parent() -> bool:
+    """Under ``run_stack.py --processes`` (:data:`PARENT_PID_ENV` set), ask Linux to send this
+    process SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``), so that a ``kill -9`` of
+    run_stack leaves no node running on the domain; SIGTERM at once if the parent is gone already.
+    True when armed."""
+    want = os.environ.get(PARENT_PID_ENV, "")
+    if not want.isdigit() or not sys.platform.startswith("linux"):
+        return False
+    pr_set_pdeathsig = 1
+    if ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0) != 0:
+        return False
+    if os.getppid() != int(want):  # it died before the prctl
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
+
+
 def run_node_main(
     prog: str,
     build: Callable[[], N],
@@ -76,6 +98,7 @@ def run_node_main(
     argv = sys.argv if args is None else args
     stop: list[int] = []
     old = {sig: signal.signal(sig, lambda n, _f: stop.append(n)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop_with_parent()
     try:
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)  # Jazzy: no `with`
     except Exception as exc:  # rcl's RCLError: malformed --ros-args

@@ -58,8 +58,14 @@ def run_processes(cfg: StackConfig, progress: bool = True, ros_args: Sequence[st
         name: [sys.executable, "-m", module, "--ros-args", "--params-file", str(params), *ros_args]
         for name, module in modules.items()
     }
+    from node_common.runtime import PARENT_PID_ENV
+
     root = str(Path(__file__).resolve().parents[2])  # the repository (scripts/stack/processes.py)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p),
+        PARENT_PID_ENV: str(os.getpid()),  # a kill -9 of this process stops the nodes (stop_with_parent)
+    }
     procs: dict[str, subprocess.Popen[bytes]] = {}
     interrupted = ""
 

@@ -364,3 +364,63 @@ def test_a_second_bridge_and_a_forged_spec_are_not_heard(tmp_path: Path) -> None
     assert int(summary["node_stats"]["agent"]["dropped_foreign"]) >= 2  # and the other bridge's observations
     assert summary["node_stats"]["bridge"]["stream"] == summary["node_stats"]["agent"]["stream"] != ""
     assert "another publisher on this run's topics" in out.stderr and "publishers on /fake/spec" in out.stderr
+
+
+def _children(parent: int) -> dict[int, str]:
+    """pid -> command line of the processes whose parent is ``parent``."""
+    out: dict[int, str] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, IndexError):
+            continue
+        if int(stat[1]) == parent:
+            out[int(entry.name)] = cmd
+    return out
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an exited orphan waits for its new parent to reap it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG) is Linux's")
+def test_a_kill_9_of_run_stack_stops_its_node_processes(tmp_path: Path) -> None:
+    """The node processes of --processes get SIGTERM when run_stack dies (no orphan stays on the
+    domain, where it would take a later run's messages)."""
+    run_dir = tmp_path / "run"
+    args = ["--env", "fake", "--algo", "random", "--steps", "10000000", "--run-dir", str(run_dir)]
+    proc = subprocess.Popen(
+        SCRIPT + args + ["--processes", "--no-progress"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=os.environ.copy(),
+    )
+    nodes: dict[int, str] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (run_dir / "metrics.csv").exists():
+            time.sleep(0.2)
+        nodes = {p: c for p, c in _children(proc.pid).items() if "_node" in c or "sim_bridge.node" in c}
+        assert len(nodes) == 3, nodes
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(_running(p) for p in nodes):
+            time.sleep(0.2)
+        left = [c for p, c in nodes.items() if _running(p)]
+        assert not left, f"still running after run_stack's kill -9: {left}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in nodes:
+            try:
+                os.kill(p, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
