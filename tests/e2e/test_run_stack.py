@@ -351,7 +351,11 @@ def test_a_second_bridge_and_a_forged_spec_are_not_heard(tmp_path: Path) -> None
     )
     try:
         time.sleep(3.0)
-        out = subprocess.run(base + ["--run-dir", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+        try:
+            out = subprocess.run(base + ["--run-dir", str(tmp_path / "x")], capture_output=True, text=True, timeout=180)
+        except subprocess.TimeoutExpired as exc:  # once in CI (a clean run takes 8 s): say where it stood
+            err = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else str(exc.stderr)
+            pytest.fail(f"the run beside a second bridge did not end in 180 s; its stderr ends:\n{err[-3000:]}")
     finally:
         other.terminate()
         other.wait(timeout=15)
