@@ -64,7 +64,7 @@ def stop_with_parent() -> bool:
     process SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``), so that a ``kill -9`` of
     run_stack leaves no node running on the domain; SIGTERM at once if the parent is gone already.
     True when armed."""
-    want = os.environ.get(PARENT_PID_ENV, "")
+    want = os.environ.pop(PARENT_PID_ENV, "")  # not for this process's own children (SUMO's zygote)
     if not want.isdigit() or not sys.platform.startswith("linux"):
         return False
     pr_set_pdeathsig = 1

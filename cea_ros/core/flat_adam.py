@@ -83,7 +83,8 @@ class FlatAdam(torch.optim.Adam):
 
     def state_dict(self) -> dict[str, Any]:
         """torch's Adam ``state_dict`` (without importing ``torch._dynamo``)."""
-        return dict(_STATE_DICT(self))
+        state: dict[str, Any] = _STATE_DICT(self)
+        return state
 
     def _view(self, buf: torch.Tensor, i: int) -> torch.Tensor:
         o, k = self._spans[i]
