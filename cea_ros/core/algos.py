@@ -20,11 +20,17 @@ ALGOS: tuple[str, ...] = (
     "sac-cea-per",
     "ppo",
     "mbpo",
+    "rollout",
 )
 """Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or
-``-per``; ``ppo`` (on-policy: no replay, so neither) and ``mbpo`` (SAC on model rollouts)."""
+``-per``; ``ppo`` (on-policy: no replay, so neither), ``mbpo`` (SAC on model rollouts) and ``rollout``
+(a signal controller fitted offline to SUMO rollouts by ``scripts/train_rollout.py``; it does not
+learn online)."""
 
-DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac", "ppo", "mbpo")))
+OFFLINE_ALGOS = ("rollout",)
+"""Algos trained by a script of their own, not by the agent node: the node only runs their checkpoints."""
+
+DISCRETE_ALGOS = tuple(a for a in ALGOS if a.startswith(("rdqn", "sac", "ppo", "mbpo", "rollout")))
 BOX_ALGOS = tuple(a for a in ALGOS if a.startswith(("ddpg", "sac", "ppo", "mbpo")))
 
 
@@ -32,7 +38,7 @@ class AlgoParts(NamedTuple):
     """What an algo name means."""
 
     backbone: str
-    """``rdqn``, ``ddpg``, ``sac``, ``ppo`` or ``mbpo`` (the last three take either action kind)."""
+    """``rdqn``, ``ddpg``, ``sac``, ``ppo``, ``mbpo`` (these three take either action kind) or ``rollout``."""
     cea: bool
     """Counterfactual experience augmentation attached to the replay buffer."""
     per: bool

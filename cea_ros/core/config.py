@@ -339,7 +339,37 @@ class MBPOConfig(SACConfig):
             _positive_int(name, getattr(self, name))
 
 
-C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig, PPOConfig, MBPOConfig)
+@dataclass(frozen=True)
+class RolloutQConfig:
+    """The ``rollout`` controller (``cea_ros.core.rollout_q``): its cost network and its fit."""
+
+    hidden: int = 128
+    """Width of each of the two hidden layers."""
+    lr: float = 1e-3
+    """Adam's learning rate."""
+    weight_decay: float = 1e-5
+    """Adam's weight decay."""
+    epochs: int = 60
+    """Passes over the training share; the weights of the epoch with the lowest validation loss are kept."""
+    batch_size: int = 64
+    """Rows per gradient step."""
+    cost_scale: float = 100.0
+    """Vehicle-seconds per unit of the regression target."""
+    val_share: float = 0.2
+    """Share of the states held out for validation (and the choice of epoch)."""
+
+    def __post_init__(self) -> None:
+        if self.hidden < 1 or self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(
+                f"hidden, epochs and batch_size must be >= 1, got {self.hidden}, {self.epochs}, {self.batch_size}"
+            )
+        if not (self.lr > 0 and self.cost_scale > 0 and self.weight_decay >= 0):
+            raise ValueError("lr and cost_scale must be > 0 and weight_decay >= 0")
+        if not 0 < self.val_share < 1:
+            raise ValueError(f"val_share must lie in (0, 1), got {self.val_share}")
+
+
+C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig, PPOConfig, MBPOConfig, RolloutQConfig)
 
 
 def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:

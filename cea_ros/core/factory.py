@@ -10,11 +10,20 @@ import torch
 
 from cea_ros.core.agent import Agent
 from cea_ros.core.algos import BOX_ALGOS, DISCRETE_ALGOS, parse_algo
-from cea_ros.core.config import DDPGConfig, MBPOConfig, PPOConfig, RainbowConfig, SACConfig, config_with_overrides
+from cea_ros.core.config import (
+    DDPGConfig,
+    MBPOConfig,
+    PPOConfig,
+    RainbowConfig,
+    RolloutQConfig,
+    SACConfig,
+    config_with_overrides,
+)
 from cea_ros.core.ddpg import DDPGAgent
 from cea_ros.core.mbpo import MBPOAgent
 from cea_ros.core.ppo import PPOAgent
 from cea_ros.core.rainbow import RainbowAgent
+from cea_ros.core.rollout_q import RolloutQAgent
 from cea_ros.core.sac import SACAgent
 from cea_ros.core.spaces import SpaceSpec
 
@@ -43,7 +52,8 @@ def build_agent(
     """Build the agent for ``algo`` on ``space``.
 
     ``overrides`` holds fields of the backbone's config (:class:`RainbowConfig`,
-    :class:`DDPGConfig`, :class:`SACConfig`, :class:`PPOConfig` or :class:`MBPOConfig`) and, for the ``-cea`` algos, an
+    :class:`DDPGConfig`, :class:`SACConfig`, :class:`PPOConfig`, :class:`MBPOConfig` or
+    :class:`~cea_ros.core.rollout_q.RolloutQConfig`) and, for the ``-cea`` algos, an
     optional ``"cea"`` dict handed to ``build_augmenter``. ``per`` is chosen by the algo name and cannot be overridden.
     """
     parts = parse_algo(algo)
@@ -59,6 +69,8 @@ def build_agent(
         raise ValueError(f"'cea' options given but {algo} has no CEA; use {parts.backbone}-cea")
     if "per" in opts:
         raise ValueError("per is chosen by the algo name; use the -per variant instead of overriding it")
+    if parts.backbone == "rollout":
+        return RolloutQAgent(space, config_with_overrides(RolloutQConfig(), opts), seed)
     if parts.backbone == "ppo":
         return PPOAgent(space, config_with_overrides(PPOConfig(), opts), seed, device)
     opts["per"] = parts.per

@@ -85,6 +85,13 @@ class AgentNodeConfig:
         if self.torch_threads < 0:
             raise ValueError(f"torch_threads must be >= 0 (0 = torch's default), got {self.torch_threads}")
         check_algo(self.algo)
+        from cea_ros.core.algos import OFFLINE_ALGOS
+
+        if self.algo in OFFLINE_ALGOS and (self.learn or not self.wait_for_restore):
+            raise ValueError(
+                f"algo {self.algo} learns offline (scripts/train_rollout.py): run it with -p learn:=false "
+                "-p wait_for_restore:=true and send it its checkpoint (run_stack.py --live --checkpoint F does)"
+            )
         try:
             parsed = json.loads(self.overrides) if self.overrides else {}
         except json.JSONDecodeError as exc:

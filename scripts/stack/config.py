@@ -70,6 +70,13 @@ class StackConfig:
         if self.steps == 0 and self.episodes == 0:
             raise ValueError("give --steps N or --episodes N (both 0 would never stop)")
         options_for(self.env, self.backend)  # validates the names and values
+        from cea_ros.core.algos import OFFLINE_ALGOS
+
+        if self.algo in OFFLINE_ALGOS and not self.live_checkpoint:
+            raise ValueError(
+                f"--algo {self.algo} is trained offline by scripts/train_rollout.py, not by the stack; "
+                "run its checkpoint with --live --checkpoint F, or evaluate it with scripts/evaluate.py --checkpoint F"
+            )
         if self.live_checkpoint and (self.resume or self.processes):
             raise ValueError("--live runs in one process and starts from --checkpoint, not --resume")
         if self.resume and not self.run_dir:

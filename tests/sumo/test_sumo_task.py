@@ -140,6 +140,41 @@ def test_outcomes_simulate_each_action_from_a_saved_state(task: SumoBackend) -> 
     assert np.array_equal(live.observation, probe[2].observation) and live.reward == probe[2].reward
     while not live.truncated:
         live = task.step(np.array([2.0]))
-    assert np.isnan(live.metrics["trip_delay"])  # the probes' trips are in SUMO's tripinfo too
     with pytest.raises(BackendError, match="running episode"):
         task.outcomes(np.array([0]))
+    # the probes' trips went to /dev/null: the same actions without probes give the same trip delay
+    task.reset(3)
+    for t in range(20):
+        task.step(np.array([0.0 if t < 12 else 1.0]))
+    again = task.step(np.array([2.0]))
+    while not again.truncated:
+        again = task.step(np.array([2.0]))
+    assert again.metrics["trip_delay"] == live.metrics["trip_delay"] > 0
+
+
+def test_rollout_costs_are_repeatable_grow_with_the_horizon_and_leave_the_episode_alone(task: SumoBackend) -> None:
+    def episode(probe: bool) -> tuple[np.ndarray, float, list[list[float]]]:
+        task.reset(5)
+        costs: list[list[float]] = []
+        r = None
+        for t in range(SECONDS // 5):
+            if probe and t in (24, 40):
+                costs.append(task.rollout_costs(np.arange(4), 6, 15.0))
+                costs.append(task.rollout_costs(np.arange(4), 6, 15.0))
+                costs.append(task.rollout_costs(np.arange(4), 3, 15.0))
+            r = task.step(np.array([0.0 if t < 30 else 2.0]))
+        assert r is not None and r.truncated
+        return r.observation, float(r.metrics["trip_delay"]), costs
+
+    plain, probed = episode(False), episode(True)
+    assert np.array_equal(plain[0], probed[0]) and plain[1] == probed[1] > 0
+    for i in (0, 3):
+        six, six_again, three = probed[2][i : i + 3]
+        assert six == six_again  # forks of one state, one random state: the same rollout
+        assert all(c6 >= c3 >= 0 for c6, c3 in zip(six, three))
+        assert len(set(six)) > 1  # the phase asked for first matters
+    with pytest.raises(ValueError, match="must lie in"):
+        task.reset(5)
+        task.rollout_costs(np.array([4]), 3, 15.0)
+    with pytest.raises(ValueError, match="horizon must be >= 1"):
+        task.rollout_costs(np.array([0]), 0, 15.0)

@@ -22,8 +22,9 @@ HAVE_AUGMENTER = importlib.util.find_spec("cea_ros.core.augmenter") is not None
 
 def test_algo_names():
     assert ALGOS[:8] == ("rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per", "ddpg", "ddpg-per", "ddpg-cea", "ddpg-cea-per")
-    assert ALGOS[8:] == ("sac", "sac-per", "sac-cea", "sac-cea-per", "ppo", "mbpo")
+    assert ALGOS[8:] == ("sac", "sac-per", "sac-cea", "sac-cea-per", "ppo", "mbpo", "rollout")
     assert parse_algo("ppo") == ("ppo", False, False)
+    assert parse_algo("rollout") == ("rollout", False, False)
     assert parse_algo("sac-cea") == ("sac", True, False)
     assert parse_algo("rdqn-cea-per") == ("rdqn", True, True)
     assert parse_algo("ddpg-per") == ("ddpg", False, True)
@@ -161,7 +162,8 @@ def test_the_algos_said_to_use_torch_adam_are_those_that_import_torch_dynamo() -
         assert imported == str(uses_torch_adam(algo)), f"{algo}: imported torch._dynamo: {imported}"
         if not uses_torch_adam(algo):
             assert int(steps) > 0, f"{algo} took no gradient step"
-    assert [a for a in ALGOS if not uses_torch_adam(a)] == ["rdqn", "rdqn-per", "ddpg", "ddpg-per", "ppo"]
+    # rollout fits with torch's Adam offline (scripts/train_rollout.py), never in the agent node
+    assert [a for a in ALGOS if not uses_torch_adam(a)] == ["rdqn", "rdqn-per", "ddpg", "ddpg-per", "ppo", "rollout"]
 
 
 def test_the_agent_node_imports_torch_ahead_only_where_it_will_be_needed() -> None:

@@ -298,8 +298,7 @@ class SumoBackend:
     def outcomes(self, actions: np.ndarray) -> list[StepResult]:
         """Ground truth for counterfactuals: the result each action would have from the current
         state, each simulated in a forked copy of the worker (libsumo only), so the episode goes on
-        untouched. Between steps only. The episode's trip delay is then NaN (a probe may have
-        written trips into SUMO's tripinfo)."""
+        untouched, its trip delay included (a copy's trips go to /dev/null). Between steps only."""
         if self._current is None or self._done or self._result_due or self._metrics_due:
             raise BackendError("outcomes() needs a running episode between two steps")
         acts = [int(a) for a in np.asarray(actions).reshape(-1)]
@@ -326,6 +325,30 @@ class SumoBackend:
                 )
             )
         return results
+
+    def rollout_costs(self, actions: np.ndarray, horizon: int, min_phase_s: float) -> list[float]:
+        """For each action, the vehicle-seconds halted on the incoming lanes over ``horizon``
+        decisions that start with it and go on with longest-queue (``min_phase_s``), each in a
+        forked copy of the worker (libsumo only); the episode goes on untouched. The copies know
+        the demand to come (the route file): labels for fitting a controller
+        (``scripts/train_rollout.py``), or a clairvoyant planner. Between steps only."""
+        if self._current is None or self._done or self._result_due or self._metrics_due:
+            raise BackendError("rollout_costs() needs a running episode between two steps")
+        acts = [int(a) for a in np.asarray(actions).reshape(-1)]
+        if any(not 0 <= a < self._spec.action_n for a in acts):
+            raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        try:
+            reply = self._current.request(
+                ("rollouts", acts, int(horizon), float(min_phase_s)),
+                self.config.timeout_s * max(1, len(acts)) * max(1, horizon),
+                f"rolling out at t={self._time:.0f} s",
+            )
+        except BackendError:
+            self._lose_worker()
+            raise
+        return [float(c) for c in reply["costs"]]
 
     @property
     def safety_overrides(self) -> dict[str, int]:

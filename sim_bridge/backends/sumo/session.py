@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import json
-import math
 import os
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -61,10 +62,14 @@ class EpisodeSession:
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
         self.closed = False
         self._truncated = False
-        self.probed = False
-        """:meth:`outcomes` ran: SUMO's tripinfo may then hold trips of the probes too."""
+        self._halt_lanes: list[str] = []
+        self.halted_s = 0.0
+        """Vehicle-seconds halted on the signal's incoming lanes, counted only inside :meth:`rollout_costs`."""
 
     def _count_second(self) -> None:
+        if self._halt_lanes:
+            lane = self.env.sumo.lane
+            self.halted_s += sum(lane.getLastStepHaltingNumber(l) for l in self._halt_lanes)
         sim = self.env.sumo.simulation
         d, a = sim.getDepartedNumber(), sim.getArrivedNumber()
         self.departed += d
@@ -220,44 +225,93 @@ class EpisodeSession:
         metrics = self._metrics()
         if self._truncated:
             self.close()  # SUMO writes the tripinfo of unfinished/undeparted vehicles at close
-            metrics["trip_delay"] = math.nan if self.probed else trip_delay(self.tripinfo)[0]
+            metrics["trip_delay"] = trip_delay(self.tripinfo)[0]
             try:
                 os.unlink(self.tripinfo)
             except OSError:
                 pass
         return {"metrics": metrics}
 
-    def outcomes(self, actions: list[int]) -> list[dict[str, Any]]:
-        """What each action would give from now: the reply of :meth:`step` for each, computed in a
-        forked copy of this process (SUMO runs in-process with libsumo: the copy holds its whole
-        state, random state included), so the episode itself is untouched. (SUMO's own
-        saveState / loadState was tried first: each reload added vehicles, 348 -> 830 after 60.)"""
+    def _in_fork(self, work: Callable[[], Any], what: str) -> Any:
+        """``work()`` run in a forked copy of this process (SUMO runs in-process with libsumo: the
+        copy holds its whole state, random state included), its JSON result sent back down a pipe;
+        the episode itself is untouched. The copy's tripinfo output goes to /dev/null, so the
+        episode's trip delay stays its own."""
         if not self.cfg.use_libsumo:
-            raise ValueError("outcomes() needs libsumo (SUMO in this process); TraCI runs it apart")
-        out = []
-        for a in actions:
-            rfd, wfd = os.pipe()
-            pid = os.fork()
-            if pid == 0:  # the copy: one step, its reply down the pipe, then gone without cleanup
-                code = 1
-                try:
-                    os.close(rfd)
-                    reply = self.step(int(a))
-                    data = json.dumps({**reply, "obs": np.asarray(reply["obs"]).tolist()}).encode()
-                    with os.fdopen(wfd, "wb") as f:
-                        f.write(data)
-                    code = 0
-                finally:
-                    os._exit(code)
-            os.close(wfd)
-            with os.fdopen(rfd, "rb") as f:
-                data = f.read()
-            _, status = os.waitpid(pid, 0)
-            if status != 0 or not data:
-                raise RuntimeError(f"the probe of action {a} failed (exit status {status})")
-            out.append(json.loads(data))
-        self.probed = True
-        return out
+            raise ValueError(f"{what} needs libsumo (SUMO in this process); TraCI runs it apart")
+        rfd, wfd = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the copy: the work, its reply down the pipe, then gone without cleanup
+            code = 1
+            try:
+                os.close(rfd)
+                self._mute_outputs()
+                data = json.dumps(work()).encode()
+                with os.fdopen(wfd, "wb") as f:
+                    f.write(data)
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(wfd)
+        with os.fdopen(rfd, "rb") as f:
+            data = f.read()
+        _, status = os.waitpid(pid, 0)
+        if status != 0 or not data:
+            raise RuntimeError(f"{what} failed in its forked copy (exit status {status})")
+        return json.loads(data)
+
+    def _mute_outputs(self) -> None:
+        """In a forked copy: point the descriptors of SUMO's tripinfo file at /dev/null (after a
+        fork the copy shares the file and its offset with the episode)."""
+        target = os.path.realpath(self.tripinfo)
+        null = os.open(os.devnull, os.O_WRONLY)
+        for name in os.listdir("/proc/self/fd"):
+            try:
+                if os.path.realpath(f"/proc/self/fd/{name}") == target:
+                    os.dup2(null, int(name))
+            except OSError:
+                pass
+
+    def outcomes(self, actions: list[int]) -> list[dict[str, Any]]:
+        """What each action would give from now: the reply of :meth:`step` for each, each in a
+        forked copy (:meth:`_in_fork`). (SUMO's own saveState / loadState was tried first: each
+        reload added vehicles, 348 -> 830 after 60.)"""
+
+        def probe(a: int) -> dict[str, Any]:
+            reply = self.step(a)
+            return {**reply, "obs": np.asarray(reply["obs"]).tolist()}
+
+        return [self._in_fork(functools.partial(probe, a), f"the probe of action {a}") for a in actions]
+
+    def _longest_queue(self, min_phase_s: float) -> int:
+        """Longest-queue's phase for now (the rollouts' continuation)."""
+        ts = self.ts
+        current = int(ts.green_phase)
+        if ts.time_since_last_phase_change < max(min_phase_s, self.cfg.yellow_time + self.cfg.sumo_rl_min_green):
+            return current
+        lane = self.env.sumo.lane
+        queues = [sum(lane.getLastStepHaltingNumber(l) for l in ins) for ins, _ in self.phase_lanes]
+        return current if queues[current] >= max(queues) else int(np.argmax(queues))
+
+    def rollout_costs(self, actions: list[int], horizon: int, min_phase_s: float) -> list[float]:
+        """For each action: the vehicle-seconds halted on the incoming lanes over ``horizon``
+        decisions that start with it and go on with longest-queue (``min_phase_s``), each in a
+        forked copy (:meth:`_in_fork`). The copies know the demand to come."""
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        end = self.cfg.begin + self.cfg.seconds
+
+        def rollout(a: int) -> float:
+            self._halt_lanes = list(self.ts.lanes)
+            self.halted_s = 0.0
+            self.env.step(a)
+            for _ in range(horizon - 1):
+                if self.env.sim_step >= end:
+                    break
+                self.env.step(self._longest_queue(min_phase_s))
+            return self.halted_s
+
+        return [float(self._in_fork(functools.partial(rollout, a), f"the rollout of action {a}")) for a in actions]
 
     def close(self) -> None:
         if not self.closed:

@@ -47,6 +47,8 @@ def _worker_main(conn: Connection, payload: dict[str, Any]) -> None:
                 elif request[0] == "step":  # two replies: the observation first, then the metrics
                     conn.send(("ok", session.step(request[1])))
                     reply = session.step_metrics()
+                elif request[0] == "rollouts":
+                    reply = {"costs": session.rollout_costs(list(request[1]), int(request[2]), float(request[3]))}
                 elif request[0] == "outcomes":
                     reply = {"outcomes": session.outcomes(list(request[1]))}
                 else:

@@ -1,0 +1,275 @@
+"""Fit the ``rollout`` signal controller to SUMO rollouts (approximate policy iteration).
+
+    python scripts/train_rollout.py --out runs/rollout-s0 --seed 0 --jobs 2 --observation traffic \
+        --action-mask --reward halting --demand-per-episode --min-phase-s 20 --detection-m 300
+    python scripts/evaluate.py --checkpoint runs/rollout-s0 --observation traffic --action-mask \
+        --reward halting --demand-per-episode --min-phase-s 20 --detection-m 300
+
+Each round drives training episodes (demand seeds ``--seeds``, split evenly over ``--rounds``; none
+of them an evaluation seed). At every decision where all phases are feasible, the backend runs each
+phase in a forked copy of the simulation and longest-queue after it for ``--horizon`` decisions, and
+returns the vehicle-seconds halted on the incoming lanes (``SumoBackend.rollout_costs``); the state
+and those costs are one labelled row. The episode then goes on with the least-cost phase (share
+``--p-plan``), a random phase (``--p-random``), or, from the second round on, the controller fitted
+so far (the rest), so that later rounds label the states the controller itself reaches. After each
+round the controller is fitted afresh on every row so far and written as
+``checkpoints/step-<rows>.ckpt``, which ``evaluate.py`` and the agent node (``run_stack.py --live``)
+read like any checkpoint.
+
+Rows are kept per episode in ``labels/seed-<S>.jsonl`` (written whole, then renamed): an interrupted
+run started again with the same arguments labels only the episodes it lacks. ``summary.json`` holds
+each round's fit figures. Bad arguments: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cea_ros.core.controllers import DEFAULT_MIN_PHASE_S
+from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
+
+DEFAULT_SEEDS = "30000-30023"
+"""Training demand seeds: apart from the evaluation seeds (10000-10004), the fidelity probes'
+(20000+) and the seeds a training run gives its episodes (its seed + k)."""
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``A-B`` (inclusive) or comma-separated integers; ValueError otherwise."""
+    try:
+        if "-" in text and "," not in text:
+            a, b = (int(x) for x in text.split("-", 1))
+            seeds = list(range(a, b + 1))
+        else:
+            seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds wants A-B or comma-separated integers, got {text!r}") from None
+    if not seeds:
+        raise ValueError(f"--seeds {text!r} names no seed")
+    return seeds
+
+
+def label_episode(job: dict[str, Any]) -> dict[str, Any]:
+    """One training episode with a rollout label at every decision where all phases are feasible;
+    runs in a worker process of its own. Writes ``labels/seed-<S>.jsonl`` and returns its figures."""
+    import torch
+
+    from cea_ros.core.checkpoint import Envelope
+    from cea_ros.core.factory import build_agent
+    from cea_ros.nodes.convert import space_from_spec
+    from sim_bridge.backends import make_backend
+    from sim_bridge.backends.sumo import SumoBackend
+
+    torch.set_num_threads(1)
+    seed = int(job["seed"])
+    backend = make_backend("sumo", job["options"])
+    assert isinstance(backend, SumoBackend)
+    try:
+        spec = backend.spec
+        space = space_from_spec(spec)
+        policy = None
+        if job["policy"]:
+            state = Envelope.unpack(job["policy"])
+            policy = build_agent("rollout", space, 0, job["config"])
+            policy.load_state_dict(state.agent)
+        rng = np.random.default_rng([int(job["explore_seed"]), seed])
+        n = spec.action_n
+        rows: list[str] = []
+        t0 = time.monotonic()
+        obs = backend.reset(seed)
+        done, metrics = False, {}
+        while not done:
+            current = int(np.argmax(obs[:n]))
+            if space.feasible(obs).all():
+                costs = backend.rollout_costs(np.arange(n), job["horizon"], job["min_phase_s"])
+                rows.append(json.dumps({"obs": obs.tolist(), "costs": costs}))
+                u = rng.random()
+                if u < job["p_plan"] or policy is None and u >= job["p_plan"] + job["p_random"]:
+                    best = int(np.argmin(costs))
+                    action = current if costs[current] <= costs[best] else best
+                elif u < job["p_plan"] + job["p_random"]:
+                    action = int(rng.integers(n))
+                else:
+                    assert policy is not None
+                    action = int(policy.act(obs, explore=False)[0])
+            else:
+                action = current
+            r = backend.step(np.array([float(action)]))
+            obs, done, metrics = r.observation, r.terminated or r.truncated, r.metrics
+    finally:
+        backend.close()
+    out = Path(job["labels"]) / f"seed-{seed}.jsonl"
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text("".join(line + "\n" for line in rows))
+    os.replace(tmp, out)
+    return {
+        "seed": seed,
+        "rows": len(rows),
+        "wall_s": round(time.monotonic() - t0, 1),
+        "arrived": metrics.get("arrived_total", 0.0),
+    }
+
+
+def read_rows(files: list[Path], obs_size: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The states and rollout costs of label files; ValueError naming a file of another task."""
+    obs, costs = [], []
+    for f in files:
+        for i, line in enumerate(f.read_text().splitlines()):
+            row = json.loads(line)
+            if len(row["obs"]) != obs_size or len(row["costs"]) != n:
+                raise ValueError(f"{f}:{i + 1} is of another task (obs {len(row['obs'])}, actions {len(row['costs'])})")
+            obs.append(row["obs"])
+            costs.append(row["costs"])
+    return np.asarray(obs, dtype=np.float64), np.asarray(costs, dtype=np.float64)
+
+
+def build_parser() -> OneLineParser:
+    """The command line."""
+    p = OneLineParser(prog="train_rollout.py", description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--out", required=True, help="run folder (labels/, checkpoints/, summary.json)")
+    p.add_argument(
+        "--seeds", default=DEFAULT_SEEDS, help=f"training demand seeds, A-B or a,b,c (default {DEFAULT_SEEDS})"
+    )
+    p.add_argument("--rounds", type=int, default=2, help="label-and-fit rounds (default 2)")
+    p.add_argument("--horizon", type=int, default=48, help="decisions per rollout (default 48: 240 s at 5 s)")
+    p.add_argument(
+        "--p-plan",
+        type=float,
+        default=0.3,
+        help="from the second round: share of labelled decisions that take the least-cost phase "
+        "(default 0.3; the first round takes it wherever it does not explore)",
+    )
+    p.add_argument("--p-random", type=float, default=0.2, help="share that take a random phase (default 0.2)")
+    p.add_argument("--jobs", type=int, default=1, help="episodes labelled at once, each in its own process (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the exploration and of the fit (default 0)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="a RolloutQConfig field (repeatable)"
+    )
+    add_sumo_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: 0 on success, 1 when no row was labelled, 2 on bad arguments."""
+    args = build_parser().parse_args(argv)
+
+    def fail(message: str) -> int:
+        print(f"train_rollout.py: error: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        seeds = parse_seeds(args.seeds)
+        overrides = parse_set(args.set)
+    except ValueError as exc:
+        return fail(str(exc))
+    if args.rounds < 1 or args.rounds > len(seeds):
+        return fail(f"--rounds must lie in [1, {len(seeds)}] (one seed per round at least), got {args.rounds}")
+    if args.horizon < 1 or args.jobs < 1:
+        return fail("--horizon and --jobs must be >= 1")
+    if not (0 <= args.p_plan and 0 <= args.p_random and args.p_plan + args.p_random <= 1):
+        return fail("--p-plan and --p-random must be >= 0 with a sum <= 1")
+    if not args.use_libsumo:
+        return fail("rollouts fork the simulation in-process: they need libsumo (drop --traci)")
+    import torch
+
+    from cea_ros.core.checkpoint import Envelope
+    from cea_ros.core.factory import build_agent
+    from cea_ros.core.rollout_q import RolloutQAgent
+    from cea_ros.nodes.convert import space_from_spec
+    from sim_bridge.backends import make_backend
+
+    options = sumo_backend_options(args)
+    try:
+        probe = make_backend("sumo", options)
+    except ValueError as exc:
+        return fail(str(exc))
+    spec = probe.spec
+    probe.close()
+    space = space_from_spec(spec)
+    try:
+        agent = build_agent("rollout", space, args.seed, overrides)
+    except ValueError as exc:
+        return fail(str(exc))
+    assert isinstance(agent, RolloutQAgent)
+    if not space.action_mask:
+        return fail("the controller needs the phases' feasibility in the observation: add --action-mask")
+    min_phase_s = float(args.min_phase) if args.min_phase else DEFAULT_MIN_PHASE_S
+    run = Path(args.out)
+    labels = run / "labels"
+    labels.mkdir(parents=True, exist_ok=True)
+    (run / "checkpoints").mkdir(exist_ok=True)
+    task = {
+        "obs_labels": list(spec.obs_labels),
+        "horizon": args.horizon,
+        "min_phase_s": min_phase_s,
+        "options": options,
+    }
+    task_file = run / "task.json"
+    if task_file.exists() and json.loads(task_file.read_text()) != json.loads(json.dumps(task)):
+        return fail(f"{run} holds labels of another task or horizon ({task_file}); give a new --out")
+    task_file.write_text(json.dumps(task, indent=1))
+    torch.set_num_threads(1)
+    per_round = np.array_split(np.asarray(seeds), args.rounds)
+    summary: dict[str, Any] = {"rounds": [], "seeds": seeds, "horizon": args.horizon}
+    policy_bytes = b""
+    ctx = multiprocessing.get_context("spawn")  # each job starts its own SUMO zygote
+    for k, round_seeds in enumerate(per_round):
+        todo = [int(s) for s in round_seeds if not (labels / f"seed-{int(s)}.jsonl").exists()]
+        base = {
+            "options": options,
+            "labels": str(labels),
+            "horizon": args.horizon,
+            "min_phase_s": min_phase_s,
+            "p_plan": args.p_plan if k else 1.0 - args.p_random,
+            "p_random": args.p_random,
+            "explore_seed": args.seed,
+            "policy": policy_bytes if k else b"",
+            "config": overrides,
+        }
+        t0 = time.monotonic()
+        jobs = [{**base, "seed": s} for s in todo]
+        if args.jobs > 1 and len(jobs) > 1:
+            with ctx.Pool(min(args.jobs, len(jobs))) as pool:
+                done = pool.map(label_episode, jobs, chunksize=1)
+        else:
+            done = [label_episode(j) for j in jobs]
+        for d in done:
+            print(json.dumps({"round": k, **d}), flush=True)
+        files = sorted(labels.glob("seed-*.jsonl"), key=lambda f: int(f.stem.split("-")[1]))
+        files = [f for f in files if int(f.stem.split("-")[1]) in {int(s) for r in per_round[: k + 1] for s in r}]
+        obs, costs = read_rows(files, spec.obs_size, spec.action_n)
+        if len(obs) == 0:
+            print("train_rollout.py: no decision was labelled (no state with every phase feasible)", file=sys.stderr)
+            return 1
+        fit = agent.fit(obs, costs)
+        envelope = Envelope(
+            algo="rollout", spec_json=spec.to_json(), agent=agent.state_dict(), trainer={"steps": len(obs)}
+        )
+        path = run / "checkpoints" / f"step-{len(obs):09d}.ckpt"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(envelope.pack())
+        os.replace(tmp, path)
+        policy_bytes = envelope.pack()
+        entry = {
+            "round": k,
+            "rows": len(obs),
+            "episodes": len(files),
+            "label_wall_s": round(time.monotonic() - t0, 1),
+            **fit,
+        }
+        summary["rounds"].append(entry)
+        print(json.dumps(entry), flush=True)
+        (run / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"train_rollout.py: {summary['rounds'][-1]['rows']} labelled states, checkpoint {path}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
