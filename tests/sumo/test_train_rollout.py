@@ -1,0 +1,54 @@
+"""scripts/train_rollout.py end to end on short episodes: labels, rounds, checkpoints that
+evaluate.py reads, a resume that labels nothing twice, and a folder of another task refused."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+TASK = (
+    "--seconds", "200", "--observation", "traffic", "--action-mask", "--reward", "halting",
+    "--demand-per-episode", "--min-phase-s", "20", "--detection-m", "300",
+)  # fmt: skip
+
+
+def _run(script: str, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, f"scripts/{script}", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_two_rounds_resume_and_evaluate(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    fit = ("--seeds", "30100-30102", "--rounds", "2", "--horizon", "3", "--set", "batch_size=4", "--set", "epochs=2")
+    r = _run("train_rollout.py", "--out", str(out), *fit, "--scenario-dir", str(tmp_path), *TASK)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+    episodes = [x for x in lines if "seed" in x]
+    assert sorted(x["seed"] for x in episodes) == [30100, 30101, 30102]
+    assert [x["round"] for x in episodes] == [0, 0, 1]  # seeds split evenly over the rounds
+    rows = sum(x["rows"] for x in episodes)
+    assert rows > 0 and all(x["rows"] > 0 for x in episodes)
+    for f in sorted((out / "labels").glob("seed-*.jsonl")):
+        first = json.loads(f.read_text().splitlines()[0])
+        assert len(first["costs"]) == 4 and min(first["costs"]) >= 0
+    ckpts = sorted((out / "checkpoints").glob("step-*.ckpt"))
+    assert len(ckpts) == 2 and ckpts[-1].name == f"step-{rows:09d}.ckpt"
+    summary = json.loads((out / "summary.json").read_text())
+    assert [x["rows"] for x in summary["rounds"]][-1] == rows
+
+    again = _run("train_rollout.py", "--out", str(out), *fit, "--scenario-dir", str(tmp_path), *TASK)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert not [x for x in again.stdout.splitlines() if '"seed"' in x]  # every episode was labelled already
+
+    ev = _run("evaluate.py", "--checkpoint", str(ckpts[-1]), "--seeds", "10000", "--json",
+              "--scenario-dir", str(tmp_path), *TASK)  # fmt: skip
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    summary_row = json.loads(ev.stdout.splitlines()[-1])
+    assert summary_row["trip_delay"] > 0 and summary_row["arrived_total"] > 0
+
+    other = _run("train_rollout.py", "--out", str(out), *fit, "--scenario-dir", str(tmp_path),
+                 *TASK[:-2], "--detection-m", "200")  # fmt: skip
+    assert other.returncode == 2 and "another task" in other.stderr
