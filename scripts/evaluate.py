@@ -2,9 +2,11 @@
 
     python scripts/evaluate.py --controller max-pressure --json
     python scripts/evaluate.py --checkpoint runs/rdqn-s0 --observation traffic --action-mask --json
+    python scripts/evaluate.py --lookahead 48 --action-mask --min-phase-s 20 --demand-per-episode
 
-Each controller (a classical one, a checkpoint file, or every ``checkpoints/step-*.ckpt`` of a run
-folder) drives the SUMO backend in a plain loop (no ROS; in lockstep the stack gives the same
+Each controller (a classical one, a checkpoint file, every ``checkpoints/step-*.ckpt`` of a run
+folder, or the clairvoyant ``--lookahead`` reference, which plans on forked copies of the simulation
+and is not deployable) drives the SUMO backend in a plain loop (no ROS; in lockstep the stack gives the same
 actions) for one episode per evaluation seed: the same demand and SUMO seed for every controller,
 so any two are compared on identical traffic. Learning agents act greedily (no exploration, no
 learning). Per episode: ``trip_delay`` (s), ``mean_waiting_time`` (s, per-step mean),
@@ -180,12 +182,40 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
     ]
 
 
+def lookahead_policy(backend: Any, horizon: int, args: argparse.Namespace) -> Callable[[np.ndarray], np.ndarray]:
+    """The clairvoyant reference of ``--lookahead``: where every phase is feasible, the phase of
+    least rollout cost (``SumoBackend.rollout_costs``; the current one on ties), else hold."""
+    from cea_ros.nodes.convert import space_from_spec
+
+    space = space_from_spec(backend.spec)
+    n = space.action_n
+    min_phase_s = float(args.min_phase) if args.min_phase else DEFAULT_MIN_PHASE_S
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        current = int(np.argmax(obs[:n]))
+        if not space.feasible(obs).all():
+            return np.array([float(current)])
+        costs = backend.rollout_costs(np.arange(n), horizon, min_phase_s)
+        best = int(np.argmin(costs))
+        return np.array([float(current if costs[current] <= costs[best] else best)])
+
+    return act
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     p = OneLineParser(prog="evaluate.py", description=__doc__.splitlines()[0] if __doc__ else None)
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--controller", choices=CONTROLLER_NAMES, help="a classical controller")
     who.add_argument("--checkpoint", help="a checkpoint file, or a run folder (every step checkpoint)")
+    who.add_argument(
+        "--lookahead",
+        type=int,
+        metavar="H",
+        help="the clairvoyant reference: at each decision where every phase is feasible, the phase "
+        "whose rollout of H decisions (then longest-queue) halts the fewest vehicle-seconds; it "
+        "knows the demand to come, so it bounds what a deployable controller of this kind reaches",
+    )
     p.add_argument(
         "--controller-min-phase-s",
         type=float,
@@ -223,13 +253,17 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)  # one decision at a time: more threads only spin beside the SUMO worker
     try:
         options = sumo_backend_options(args, controller_obs=args.controller is not None)
+        if args.lookahead is not None and not (args.lookahead >= 1 and args.action_mask and args.use_libsumo):
+            raise ValueError("--lookahead H needs H >= 1, --action-mask (where a change is allowed) and libsumo")
         backend = make_backend("sumo", options)
     except ValueError as exc:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
         return 2
     summaries: list[tuple[Path | None, dict[str, Any]]] = []
     try:
-        if args.controller:
+        if args.lookahead is not None:
+            policies = [(f"lookahead-{args.lookahead}", None, lookahead_policy(backend, args.lookahead, args))]
+        elif args.controller:
             agent = build_controller(
                 args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s
             )

@@ -130,12 +130,16 @@ class RolloutQAgent:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore from :meth:`state_dict` (the config must match this agent's)."""
-        if dict(state["config"]) != dataclasses.asdict(self.config):
+        """Restore from :meth:`state_dict`; the fit settings are taken from the state, the network's
+        width must match this agent's."""
+        config = RolloutQConfig(**dict(state["config"]))
+        if config.hidden != self.config.hidden:
             raise ValueError(
-                f"the state's config {state['config']} differs from this agent's {dataclasses.asdict(self.config)}"
+                f"the state's network has hidden {config.hidden}, this agent's {self.config.hidden}: "
+                f"build it with --set hidden={config.hidden}"
             )
         self.net.load_state_dict(state["net"])
+        self.config = config
         self.mean = state["mean"].clone()
         self.std = state["std"].clone()
         self.fitted_states = int(state["fitted_states"])

@@ -15,9 +15,7 @@ TASK = (
 
 
 def _run(script: str, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, f"scripts/{script}", *args], capture_output=True, text=True, timeout=300
-    )
+    return subprocess.run([sys.executable, f"scripts/{script}", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_two_rounds_resume_and_evaluate(tmp_path: Path) -> None:
@@ -52,3 +50,14 @@ def test_two_rounds_resume_and_evaluate(tmp_path: Path) -> None:
     other = _run("train_rollout.py", "--out", str(out), *fit, "--scenario-dir", str(tmp_path),
                  *TASK[:-2], "--detection-m", "200")  # fmt: skip
     assert other.returncode == 2 and "another task" in other.stderr
+
+
+def test_the_lookahead_reference_runs_and_names_what_it_needs(tmp_path: Path) -> None:
+    ev = _run("evaluate.py", "--lookahead", "2", "--seeds", "10000", "--json", "--scenario-dir", str(tmp_path), *TASK)
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    row = json.loads(ev.stdout.splitlines()[-1])
+    assert row["controller"] == "lookahead-2" and row["trip_delay"] > 0 and row["switches_per_hour"] > 0
+    bad = _run(
+        "evaluate.py", "--lookahead", "2", "--seeds", "10000", "--scenario-dir", str(tmp_path), "--seconds", "200"
+    )
+    assert bad.returncode == 2 and "--action-mask" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -56,13 +56,14 @@ def test_checkpoint_round_trip_through_the_envelope_and_the_factory() -> None:
     agent.fit(*_data(400, 0))
     data = Envelope(algo="rollout", spec_json="{}", agent=agent.state_dict()).pack()
     state = Envelope.unpack(data)
-    other = build_agent("rollout", SPACE, 9, {k: v for k, v in state.agent["config"].items()})
+    other = build_agent("rollout", SPACE, 9, {"hidden": 16})  # the fit settings come from the state
     other.load_state_dict(state.agent)
+    assert isinstance(other, RolloutQAgent) and other.config.epochs == 5
     obs = _data(50, 2)[0]
     assert np.array_equal(agent.costs(obs), other.costs(obs))
     assert other.fitted_states == 400
     wrong = build_agent("rollout", SPACE, 0, {"hidden": 32})
-    with pytest.raises(ValueError, match="config"):
+    with pytest.raises(ValueError, match="set hidden=16"):
         wrong.load_state_dict(state.agent)
 
 
