@@ -84,12 +84,11 @@ def label_episode(job: dict[str, Any]) -> dict[str, Any]:
         rows: list[str] = []
         t0 = time.monotonic()
         obs = backend.reset(seed)
-        done, metrics = False, {}
+        done, metrics, step = False, {}, 0
         while not done:
             current = int(np.argmax(obs[:n]))
             if space.feasible(obs).all():
                 costs = backend.rollout_costs(np.arange(n), job["horizon"], job["min_phase_s"])
-                rows.append(json.dumps({"obs": obs.tolist(), "costs": costs}))
                 u = rng.random()
                 if u < job["p_plan"] or policy is None and u >= job["p_plan"] + job["p_random"]:
                     best = int(np.argmin(costs))
@@ -99,9 +98,11 @@ def label_episode(job: dict[str, Any]) -> dict[str, Any]:
                 else:
                     assert policy is not None
                     action = int(policy.act(obs, explore=False)[0])
+                rows.append(json.dumps({"step": step, "obs": obs.tolist(), "costs": costs, "action": action}))
             else:
                 action = current
             r = backend.step(np.array([float(action)]))
+            step += 1
             obs, done, metrics = r.observation, r.terminated or r.truncated, r.metrics
     finally:
         backend.close()
@@ -114,6 +115,7 @@ def label_episode(job: dict[str, Any]) -> dict[str, Any]:
         "rows": len(rows),
         "wall_s": round(time.monotonic() - t0, 1),
         "arrived": metrics.get("arrived_total", 0.0),
+        "trip_delay": metrics.get("trip_delay", float("nan")),
     }
 
 
