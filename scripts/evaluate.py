@@ -260,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
         return 2
     summaries: list[tuple[Path | None, dict[str, Any]]] = []
+    policies: list[tuple[str, Path | None, Callable[[np.ndarray], np.ndarray]]]
     try:
         if args.lookahead is not None:
             policies = [(f"lookahead-{args.lookahead}", None, lookahead_policy(backend, args.lookahead, args))]
@@ -267,9 +268,7 @@ def main(argv: list[str] | None = None) -> int:
             agent = build_controller(
                 args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s
             )
-            policies: list[tuple[str, Path | None, Callable[[np.ndarray], np.ndarray]]] = [
-                (args.controller, None, lambda o: agent.act(o, explore=False))
-            ]
+            policies = [(args.controller, None, lambda o: agent.act(o, explore=False))]
         else:
             files = checkpoints_of(Path(args.checkpoint))
             policies = [(str(f), f, load_checkpoint_policy(f, backend.spec)) for f in files]
