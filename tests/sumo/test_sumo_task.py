@@ -178,3 +178,16 @@ def test_rollout_costs_are_repeatable_grow_with_the_horizon_and_leave_the_episod
         task.rollout_costs(np.array([4]), 3, 15.0)
     with pytest.raises(ValueError, match="horizon must be >= 1"):
         task.rollout_costs(np.array([0]), 0, 15.0)
+
+
+def test_rollouts_refuse_a_safety_layer_they_do_not_model(scenario_dir: str) -> None:
+    b = make_backend(
+        "sumo",
+        SumoOptions(scenario_dir=scenario_dir, seconds=60, action_mask=True, min_phase=20, max_green_s=90),
+    )
+    try:
+        b.reset(1)
+        with pytest.raises(ValueError, match="safety layer"):
+            b.rollout_costs(np.arange(4), 2, 20.0)
+    finally:
+        b.close()

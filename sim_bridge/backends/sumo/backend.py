@@ -334,6 +334,8 @@ class SumoBackend:
         (``scripts/train_rollout.py``), or a clairvoyant planner. Between steps only."""
         if self._current is None or self._done or self._result_due or self._metrics_due:
             raise BackendError("rollout_costs() needs a running episode between two steps")
+        if self._safety is not None:
+            raise ValueError("rollouts do not model the safety layer: drop --max-green-s / --max-red-s for them")
         acts = [int(a) for a in np.asarray(actions).reshape(-1)]
         if any(not 0 <= a < self._spec.action_n for a in acts):
             raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
