@@ -359,10 +359,8 @@ class RolloutQConfig:
     """Share of the states held out for validation (and the choice of epoch)."""
 
     def __post_init__(self) -> None:
-        if self.hidden < 1 or self.epochs < 1 or self.batch_size < 1:
-            raise ValueError(
-                f"hidden, epochs and batch_size must be >= 1, got {self.hidden}, {self.epochs}, {self.batch_size}"
-            )
+        for name in ("hidden", "epochs", "batch_size"):
+            _positive_int(name, getattr(self, name))
         if not (self.lr > 0 and self.cost_scale > 0 and self.weight_decay >= 0):
             raise ValueError("lr and cost_scale must be > 0 and weight_decay >= 0")
         if not 0 < self.val_share < 1:

@@ -113,3 +113,8 @@ def test_train_rollout_refuses_bad_arguments_in_one_line() -> None:
         assert r.returncode == 2, (args, r.stderr)
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], (args, r.stderr)
+
+
+def test_config_names_a_bad_size() -> None:
+    with pytest.raises(ValueError, match="epochs must be an integer >= 1"):
+        RolloutQConfig(epochs=0)
