@@ -108,6 +108,32 @@ def backend_overrides(args: argparse.Namespace, controller_obs: bool = False) ->
     return opts
 
 
+def add_continuation_arg(p: argparse.ArgumentParser) -> None:
+    """``--continuation-min-phase-s``: the minimum phase of the longest-queue continuation of
+    SUMO rollouts (``SumoBackend.rollout_costs``)."""
+    p.add_argument(
+        "--continuation-min-phase-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="rollouts: seconds the longest-queue continuation keeps a phase (default --min-phase-s, "
+        "else longest-queue's own 20)",
+    )
+
+
+def continuation_min_phase_s(args: argparse.Namespace) -> float:
+    """The rollouts' continuation minimum phase for the flags of :func:`add_continuation_arg` and
+    :func:`add_sumo_args`; ValueError when it is not positive."""
+    from cea_ros.core.controllers import DEFAULT_MIN_PHASE_S
+
+    value = args.continuation_min_phase_s
+    if value is None:
+        value = float(args.min_phase) if args.min_phase else DEFAULT_MIN_PHASE_S
+    if not value > 0:
+        raise ValueError(f"--continuation-min-phase-s must be > 0 s, got {value}")
+    return float(value)
+
+
 def parse_set(items: Sequence[str]) -> dict[str, Any]:
     """``--set KEY=VALUE`` items -> config overrides (values parsed as JSON where they can be;
     ``cea.KEY`` goes to the nested ``cea`` dict). ValueError on a malformed item."""

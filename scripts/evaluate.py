@@ -31,7 +31,13 @@ from typing import Any
 import numpy as np
 
 from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S
-from scripts.common import OneLineParser, add_sumo_args, sumo_backend_options
+from scripts.common import (
+    OneLineParser,
+    add_continuation_arg,
+    add_sumo_args,
+    continuation_min_phase_s,
+    sumo_backend_options,
+)
 
 EVAL_SEEDS = tuple(range(10_000, 10_005))
 """Evaluation demand seeds: training runs seed episode k with ``seed + k`` for small seeds, so
@@ -182,20 +188,22 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
     ]
 
 
-def lookahead_policy(backend: Any, horizon: int, args: argparse.Namespace) -> Callable[[np.ndarray], np.ndarray]:
+def lookahead_policy(
+    backend: Any, horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None
+) -> Callable[[np.ndarray], np.ndarray]:
     """The clairvoyant reference of ``--lookahead``: where every phase is feasible, the phase of
-    least rollout cost (``SumoBackend.rollout_costs``; the current one on ties), else hold."""
+    least rollout cost (``SumoBackend.rollout_costs``, its longest-queue continuation keeping a
+    phase ``min_phase_s``, or the network ``continuation``; the current one on ties), else hold."""
     from cea_ros.nodes.convert import space_from_spec
 
     space = space_from_spec(backend.spec)
     n = space.action_n
-    min_phase_s = float(args.min_phase) if args.min_phase else DEFAULT_MIN_PHASE_S
 
     def act(obs: np.ndarray) -> np.ndarray:
         current = int(np.argmax(obs[:n]))
         if not space.feasible(obs).all():
             return np.array([float(current)])
-        costs = backend.rollout_costs(np.arange(n), horizon, min_phase_s)
+        costs = backend.rollout_costs(np.arange(n), horizon, min_phase_s, continuation)
         best = int(np.argmin(costs))
         return np.array([float(current if costs[current] <= costs[best] else best)])
 
@@ -213,8 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="H",
         help="the clairvoyant reference: at each decision where every phase is feasible, the phase "
-        "whose rollout of H decisions (then longest-queue) halts the fewest vehicle-seconds; it "
-        "knows the demand to come, so it bounds what a deployable controller of this kind reaches",
+        "whose rollout of H decisions (then longest-queue, see --continuation-min-phase-s) halts "
+        "the fewest vehicle-seconds; it knows the demand to come, so it bounds "
+        "what a deployable controller of this kind reaches",
     )
     p.add_argument(
         "--controller-min-phase-s",
@@ -227,6 +236,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--seeds",
         default=",".join(map(str, EVAL_SEEDS)),
         help="comma-separated evaluation seeds (default the fixed evaluation seeds 10000-10004)",
+    )
+    add_continuation_arg(p)
+    p.add_argument(
+        "--continuation",
+        metavar="CKPT",
+        help="--lookahead: continue the rollouts with this rollout checkpoint's controller instead of "
+        "longest-queue (one step of policy iteration over it)",
     )
     add_sumo_args(p)
     p.add_argument("--json", action="store_true", help="JSON lines: every episode, then the summary")
@@ -253,8 +269,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)  # one decision at a time: more threads only spin beside the SUMO worker
     try:
         options = sumo_backend_options(args, controller_obs=args.controller is not None)
+        continuation_s = continuation_min_phase_s(args)
         if args.lookahead is not None and not (args.lookahead >= 1 and args.action_mask and args.use_libsumo):
             raise ValueError("--lookahead H needs H >= 1, --action-mask (where a change is allowed) and libsumo")
+        if args.continuation and args.lookahead is None:
+            raise ValueError("--continuation goes with --lookahead H")
         backend = make_backend("sumo", options)
     except ValueError as exc:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
@@ -263,7 +282,14 @@ def main(argv: list[str] | None = None) -> int:
     policies: list[tuple[str, Path | None, Callable[[np.ndarray], np.ndarray]]]
     try:
         if args.lookahead is not None:
-            policies = [(f"lookahead-{args.lookahead}", None, lookahead_policy(backend, args.lookahead, args))]
+            net = None
+            if args.continuation:
+                cont = load_checkpoint_agent(Path(args.continuation), backend.spec)
+                if not hasattr(cont, "continuation"):
+                    raise ValueError(f"--continuation {args.continuation} is not a rollout checkpoint")
+                net = cont.continuation()
+            act = lookahead_policy(backend, args.lookahead, continuation_s, net)
+            policies = [(f"lookahead-{args.lookahead}", None, act)]
         elif args.controller:
             agent = build_controller(
                 args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s

@@ -33,8 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from cea_ros.core.controllers import DEFAULT_MIN_PHASE_S
-from scripts.common import OneLineParser, add_sumo_args, parse_set, sumo_backend_options
+from scripts.common import (
+    OneLineParser,
+    add_continuation_arg,
+    add_sumo_args,
+    continuation_min_phase_s,
+    parse_set,
+    sumo_backend_options,
+)
 
 DEFAULT_SEEDS = "30000-30023"
 """Training demand seeds: apart from the evaluation seeds (10000-10004), the fidelity probes'
@@ -154,6 +160,7 @@ def build_parser() -> OneLineParser:
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="a RolloutQConfig field (repeatable)"
     )
+    add_continuation_arg(p)
     add_sumo_args(p)
     return p
 
@@ -169,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         seeds = parse_seeds(args.seeds)
         overrides = parse_set(args.set)
+        min_phase_s = continuation_min_phase_s(args)
     except ValueError as exc:
         return fail(str(exc))
     if args.rounds < 1 or args.rounds > len(seeds):
@@ -202,7 +210,6 @@ def main(argv: list[str] | None = None) -> int:
     assert isinstance(agent, RolloutQAgent)
     if not space.action_mask:
         return fail("the controller needs the phases' feasibility in the observation: add --action-mask")
-    min_phase_s = float(args.min_phase) if args.min_phase else DEFAULT_MIN_PHASE_S
     run = Path(args.out)
     labels = run / "labels"
     labels.mkdir(parents=True, exist_ok=True)

@@ -55,6 +55,19 @@ class RolloutQAgent:
         c[~self.space.feasible(obs)] = np.inf
         return np.array([float(int(np.argmin(c)))])
 
+    def continuation(self) -> dict[str, Any]:
+        """This controller as numpy arrays for ``SumoBackend.rollout_costs(continuation=...)``:
+        ``layers`` [(W, b), ...] (ReLU between), input ``mean`` and ``std``."""
+        linear = [m for m in self.net if isinstance(m, nn.Linear)]
+        return {
+            "layers": [
+                (m.weight.detach().numpy().astype(np.float64), m.bias.detach().numpy().astype(np.float64))
+                for m in linear
+            ],
+            "mean": self.mean.numpy().astype(np.float64),
+            "std": self.std.numpy().astype(np.float64),
+        }
+
     def observe(self, transition: Transition) -> None:
         """Nothing: it learns offline from rollouts (``fit``)."""
 

@@ -180,6 +180,25 @@ def test_rollout_costs_are_repeatable_grow_with_the_horizon_and_leave_the_episod
         task.rollout_costs(np.array([0]), 0, 15.0)
 
 
+def test_a_network_continuation_replaces_longest_queue_after_the_first_decision(task: SumoBackend) -> None:
+    n, size = task.spec.action_n, task.spec.obs_size
+    # a network that asks for phase 0 wherever it may: it starves the other approaches
+    phase_0 = {
+        "layers": [(np.zeros((n, size)), np.array([0.0] + [1.0] * (n - 1)))],
+        "mean": np.zeros(size),
+        "std": np.ones(size),
+    }
+    task.reset(5)
+    for _ in range(20):
+        task.step(np.array([1.0]))
+    assert task.rollout_costs(np.arange(n), 1, 15.0, phase_0) == task.rollout_costs(np.arange(n), 1, 15.0)
+    starved = task.rollout_costs(np.arange(n), 24, 15.0, phase_0)
+    served = task.rollout_costs(np.arange(n), 24, 15.0)
+    assert all(s > q for s, q in zip(starved, served)), (starved, served)
+    with pytest.raises(ValueError, match="does not take"):
+        task.rollout_costs(np.arange(n), 2, 15.0, {**phase_0, "layers": [(np.zeros((n, 3)), np.zeros(n))]})
+
+
 def test_rollouts_refuse_a_safety_layer_they_do_not_model(scenario_dir: str) -> None:
     b = make_backend(
         "sumo",

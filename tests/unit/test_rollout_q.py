@@ -50,6 +50,20 @@ def test_an_infeasible_action_is_never_chosen() -> None:
     assert agent.act(np.array([0.9, 0.1, 0.0, 0.0, 1.0]))[0] == 2.0  # the only feasible one
 
 
+def test_its_continuation_arrays_give_the_rollouts_the_same_costs() -> None:
+    from sim_bridge.backends.sumo.session import network_costs
+
+    agent = RolloutQAgent(SPACE, RolloutQConfig(epochs=5), seed=0)
+    agent.fit(*_data(400, 0))
+    net = agent.continuation()
+    assert [w.shape for w, _ in net["layers"]] == [(128, 5), (128, 128), (3, 128)]
+    for obs in _data(50, 2)[0]:
+        # the network is fitted on costs / cost_scale: the rollouts need only its argmin
+        np.testing.assert_allclose(
+            network_costs(net, obs) * agent.config.cost_scale, agent.costs(obs), rtol=1e-4, atol=1e-3
+        )
+
+
 def test_checkpoint_round_trip_through_the_envelope_and_the_factory() -> None:
     agent = build_agent("rollout", SPACE, 3, {"hidden": 16, "epochs": 5})
     assert isinstance(agent, RolloutQAgent)

@@ -326,10 +326,13 @@ class SumoBackend:
             )
         return results
 
-    def rollout_costs(self, actions: np.ndarray, horizon: int, min_phase_s: float) -> list[float]:
+    def rollout_costs(
+        self, actions: np.ndarray, horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None
+    ) -> list[float]:
         """For each action, the vehicle-seconds halted on the incoming lanes over ``horizon``
-        decisions that start with it and go on with longest-queue (``min_phase_s``), each in a
-        forked copy of the worker (libsumo only); the episode goes on untouched. The copies know
+        decisions that start with it and go on with longest-queue (``min_phase_s``), or with the
+        greedy policy of ``continuation`` (a cost network, ``RolloutQAgent.continuation()``), each
+        in a forked copy of the worker (libsumo only); the episode goes on untouched. The copies know
         the demand to come (the route file): labels for fitting a controller
         (``scripts/train_rollout.py``), or a clairvoyant planner. Between steps only."""
         if self._current is None or self._done or self._result_due or self._metrics_due:
@@ -341,9 +344,11 @@ class SumoBackend:
             raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        if continuation is not None:
+            continuation = _continuation_arrays(continuation, self._spec.obs_size, self._spec.action_n)
         try:
             reply = self._current.request(
-                ("rollouts", acts, int(horizon), float(min_phase_s)),
+                ("rollouts", acts, int(horizon), float(min_phase_s), continuation),
                 self.config.timeout_s * max(1, len(acts)) * max(1, horizon),
                 f"rolling out at t={self._time:.0f} s",
             )
@@ -376,3 +381,23 @@ class SumoBackend:
             self._zygote = None
         if self._own_work_dir and self._work_dir.exists():
             shutil.rmtree(self._work_dir, ignore_errors=True)
+
+
+def _continuation_arrays(net: dict[str, Any], obs_size: int, action_n: int) -> dict[str, Any]:
+    """``net`` as float64 arrays, checked against the task: ValueError naming what does not fit."""
+    try:
+        layers = [(np.asarray(w, dtype=np.float64), np.asarray(b, dtype=np.float64)) for w, b in net["layers"]]
+        mean = np.asarray(net["mean"], dtype=np.float64)
+        std = np.asarray(net["std"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"a rollout continuation is a dict of layers [(W, b), ...], mean and std: {exc}") from None
+    width = obs_size
+    for w, b in layers:
+        if w.ndim != 2 or w.shape[1] != width or b.shape != (w.shape[0],):
+            raise ValueError(f"the continuation's layer of shape {w.shape} does not take {width} inputs")
+        width = w.shape[0]
+    if not layers or width != action_n or mean.shape != (obs_size,) or std.shape != (obs_size,):
+        raise ValueError(f"the continuation must map this task's {obs_size} observations to its {action_n} phases")
+    if not (np.all(np.isfinite(std)) and np.all(std > 0)):
+        raise ValueError("the continuation's input std must be finite and > 0")
+    return {"layers": layers, "mean": mean, "std": std}

@@ -16,6 +16,18 @@ from sim_bridge.backends.sumo.program import program_action, program_slots
 from sim_bridge.backends.sumo.scenario import read_program, trip_delay
 
 
+def network_costs(net: dict[str, Any], obs: np.ndarray) -> np.ndarray:
+    """The per-phase costs a rollout continuation network (see :meth:`EpisodeSession.rollout_costs`)
+    predicts for ``obs``: ``layers`` [(W, b), ...] with ReLU between, on ``(obs - mean) / std``."""
+    x = (np.asarray(obs, dtype=np.float64) - net["mean"]) / net["std"]
+    layers = net["layers"]
+    for i, (w, b) in enumerate(layers):
+        x = x @ np.asarray(w).T + b
+        if i < len(layers) - 1:
+            x = np.maximum(x, 0.0)
+    return np.asarray(x)
+
+
 class EpisodeSession:
     """One episode of sumo-rl inside the worker process."""
 
@@ -293,22 +305,40 @@ class EpisodeSession:
         queues = [sum(lane.getLastStepHaltingNumber(l) for l in ins) for ins, _ in self.phase_lanes]
         return current if queues[current] >= max(queues) else int(np.argmax(queues))
 
-    def rollout_costs(self, actions: list[int], horizon: int, min_phase_s: float) -> list[float]:
+    def _network_phase(self, obs: np.ndarray, net: dict[str, Any]) -> int:
+        """The continuation network's phase for ``obs`` (see :meth:`rollout_costs`): where every
+        phase is feasible, the least predicted cost; else the current phase."""
+        current = int(self.ts.green_phase)
+        if not self._feasible().all():
+            return current
+        return int(np.argmin(network_costs(net, obs)))
+
+    def rollout_costs(
+        self, actions: list[int], horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None
+    ) -> list[float]:
         """For each action: the vehicle-seconds halted on the incoming lanes over ``horizon``
-        decisions that start with it and go on with longest-queue (``min_phase_s``), each in a
-        forked copy (:meth:`_in_fork`). The copies know the demand to come."""
+        decisions that start with it and go on with longest-queue (``min_phase_s``), or with
+        ``continuation`` where given (a ReLU network of per-phase costs on this task's
+        observation: ``layers`` [(W, b), ...], input ``mean`` and ``std``), each in a forked
+        copy (:meth:`_in_fork`). The copies know the demand to come."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        if continuation is not None and not self.cfg.action_mask:
+            raise ValueError("a network continuation reads the phases' feasibility: the task needs --action-mask")
         end = self.cfg.begin + self.cfg.seconds
 
         def rollout(a: int) -> float:
             self._halt_lanes = list(self.ts.lanes)
             self.halted_s = 0.0
-            self.env.step(a)
+            raw = self.env.step(a)[0]
             for _ in range(horizon - 1):
                 if self.env.sim_step >= end:
                     break
-                self.env.step(self._longest_queue(min_phase_s))
+                if continuation is None:
+                    phase = self._longest_queue(min_phase_s)
+                else:
+                    phase = self._network_phase(self._observation(raw), continuation)
+                raw = self.env.step(phase)[0]
             return self.halted_s
 
         return [float(self._in_fork(functools.partial(rollout, a), f"the rollout of action {a}")) for a in actions]

@@ -48,7 +48,8 @@ def _worker_main(conn: Connection, payload: dict[str, Any]) -> None:
                     conn.send(("ok", session.step(request[1])))
                     reply = session.step_metrics()
                 elif request[0] == "rollouts":
-                    reply = {"costs": session.rollout_costs(list(request[1]), int(request[2]), float(request[3]))}
+                    acts, horizon, min_phase_s, continuation = request[1:5]
+                    reply = {"costs": session.rollout_costs(list(acts), int(horizon), float(min_phase_s), continuation)}
                 elif request[0] == "outcomes":
                     reply = {"outcomes": session.outcomes(list(request[1]))}
                 else:
