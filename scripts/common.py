@@ -108,9 +108,18 @@ def backend_overrides(args: argparse.Namespace, controller_obs: bool = False) ->
     return opts
 
 
-def add_continuation_arg(p: argparse.ArgumentParser) -> None:
-    """``--continuation-min-phase-s``: the minimum phase of the longest-queue continuation of
-    SUMO rollouts (``SumoBackend.rollout_costs``)."""
+def add_rollout_args(p: argparse.ArgumentParser) -> None:
+    """What SUMO rollouts (``SumoBackend.rollout_costs``) count (``--rollout-cost``) and how long
+    their longest-queue continuation keeps a phase (``--continuation-min-phase-s``)."""
+    from sim_bridge.backends.sumo import ROLLOUT_COSTS
+
+    p.add_argument(
+        "--rollout-cost",
+        choices=ROLLOUT_COSTS,
+        default=ROLLOUT_COSTS[0],
+        help="rollouts count vehicle-seconds halted on the incoming lanes (halted), or lost against the "
+        f"speed limit on the incoming and outgoing lanes (delay); default {ROLLOUT_COSTS[0]}",
+    )
     p.add_argument(
         "--continuation-min-phase-s",
         type=float,
@@ -122,7 +131,7 @@ def add_continuation_arg(p: argparse.ArgumentParser) -> None:
 
 
 def continuation_min_phase_s(args: argparse.Namespace) -> float:
-    """The rollouts' continuation minimum phase for the flags of :func:`add_continuation_arg` and
+    """The rollouts' continuation minimum phase for the flags of :func:`add_rollout_args` and
     :func:`add_sumo_args`; ValueError when it is not positive."""
     from cea_ros.core.controllers import DEFAULT_MIN_PHASE_S
 

@@ -33,7 +33,7 @@ import numpy as np
 from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S
 from scripts.common import (
     OneLineParser,
-    add_continuation_arg,
+    add_rollout_args,
     add_sumo_args,
     continuation_min_phase_s,
     sumo_backend_options,
@@ -189,10 +189,10 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
 
 
 def lookahead_policy(
-    backend: Any, horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None
+    backend: Any, horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None, cost: str = "halted"
 ) -> Callable[[np.ndarray], np.ndarray]:
     """The clairvoyant reference of ``--lookahead``: where every phase is feasible, the phase of
-    least rollout cost (``SumoBackend.rollout_costs``, its longest-queue continuation keeping a
+    least rollout ``cost`` (``SumoBackend.rollout_costs``, its longest-queue continuation keeping a
     phase ``min_phase_s``, or the network ``continuation``; the current one on ties), else hold."""
     from cea_ros.nodes.convert import space_from_spec
 
@@ -203,7 +203,7 @@ def lookahead_policy(
         current = int(np.argmax(obs[:n]))
         if not space.feasible(obs).all():
             return np.array([float(current)])
-        costs = backend.rollout_costs(np.arange(n), horizon, min_phase_s, continuation)
+        costs = backend.rollout_costs(np.arange(n), horizon, min_phase_s, continuation, cost)
         best = int(np.argmin(costs))
         return np.array([float(current if costs[current] <= costs[best] else best)])
 
@@ -221,8 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="H",
         help="the clairvoyant reference: at each decision where every phase is feasible, the phase "
-        "whose rollout of H decisions (then longest-queue, see --continuation-min-phase-s) halts "
-        "the fewest vehicle-seconds; it knows the demand to come, so it bounds "
+        "whose rollout of H decisions (then longest-queue, see --continuation-min-phase-s) costs "
+        "the fewest vehicle-seconds (--rollout-cost); it knows the demand to come, so it bounds "
         "what a deployable controller of this kind reaches",
     )
     p.add_argument(
@@ -237,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=",".join(map(str, EVAL_SEEDS)),
         help="comma-separated evaluation seeds (default the fixed evaluation seeds 10000-10004)",
     )
-    add_continuation_arg(p)
+    add_rollout_args(p)
     p.add_argument(
         "--continuation",
         metavar="CKPT",
@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not hasattr(cont, "continuation"):
                     raise ValueError(f"--continuation {args.continuation} is not a rollout checkpoint")
                 net = cont.continuation()
-            act = lookahead_policy(backend, args.lookahead, continuation_s, net)
+            act = lookahead_policy(backend, args.lookahead, continuation_s, net, args.rollout_cost)
             policies = [(f"lookahead-{args.lookahead}", None, act)]
         elif args.controller:
             agent = build_controller(

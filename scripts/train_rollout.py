@@ -16,6 +16,11 @@ round the controller is fitted afresh on every row so far and written as
 ``checkpoints/step-<rows>.ckpt``, which ``evaluate.py`` and the agent node (``run_stack.py --live``)
 read like any checkpoint.
 
+With ``--continuation policy`` the rollouts of later rounds go on with the controller fitted in the
+round before instead of longest-queue: each round is then one step of policy iteration over the
+last. ``--rollout-cost delay`` counts the time lost against the speed limit (what trip delay
+measures) instead of the vehicle-seconds halted.
+
 Rows are kept per episode in ``labels/seed-<S>.jsonl`` (written whole, then renamed): an interrupted
 run started again with the same arguments labels only the episodes it lacks. ``summary.json`` holds
 each round's fit figures. Bad arguments: one line, exit 2.
@@ -35,7 +40,7 @@ import numpy as np
 
 from scripts.common import (
     OneLineParser,
-    add_continuation_arg,
+    add_rollout_args,
     add_sumo_args,
     continuation_min_phase_s,
     parse_set,
@@ -69,6 +74,7 @@ def label_episode(job: dict[str, Any]) -> dict[str, Any]:
 
     from cea_ros.core.checkpoint import Envelope
     from cea_ros.core.factory import build_agent
+    from cea_ros.core.rollout_q import RolloutQAgent
     from cea_ros.nodes.convert import space_from_spec
     from sim_bridge.backends import make_backend
     from sim_bridge.backends.sumo import SumoBackend
@@ -80,11 +86,14 @@ def label_episode(job: dict[str, Any]) -> dict[str, Any]:
     try:
         spec = backend.spec
         space = space_from_spec(spec)
-        policy = None
+        policy: RolloutQAgent | None = None
         if job["policy"]:
             state = Envelope.unpack(job["policy"])
-            policy = build_agent("rollout", space, 0, job["config"])
-            policy.load_state_dict(state.agent)
+            built = build_agent("rollout", space, 0, job["config"])
+            assert isinstance(built, RolloutQAgent)
+            built.load_state_dict(state.agent)
+            policy = built
+        network = policy.continuation() if policy is not None and job["continuation"] == "policy" else None
         rng = np.random.default_rng([int(job["explore_seed"]), seed])
         n = spec.action_n
         rows: list[str] = []
@@ -94,7 +103,9 @@ def label_episode(job: dict[str, Any]) -> dict[str, Any]:
         while not done:
             current = int(np.argmax(obs[:n]))
             if space.feasible(obs).all():
-                costs = backend.rollout_costs(np.arange(n), job["horizon"], job["min_phase_s"])
+                costs = backend.rollout_costs(
+                    np.arange(n), job["horizon"], job["min_phase_s"], network, job["rollout_cost"]
+                )
                 u = rng.random()
                 if u < job["p_plan"] or policy is None and u >= job["p_plan"] + job["p_random"]:
                     best = int(np.argmin(costs))
@@ -154,13 +165,21 @@ def build_parser() -> OneLineParser:
         help="from the second round: share of labelled decisions that take the least-cost phase "
         "(default 0.3; the first round takes it wherever it does not explore)",
     )
+    p.add_argument(
+        "--continuation",
+        choices=("longest-queue", "policy"),
+        default="longest-queue",
+        help="what the rollouts go on with after their first decision: longest-queue, or from the "
+        "second round on the controller fitted in the round before (policy iteration); default "
+        "longest-queue",
+    )
     p.add_argument("--p-random", type=float, default=0.2, help="share that take a random phase (default 0.2)")
     p.add_argument("--jobs", type=int, default=1, help="episodes labelled at once, each in its own process (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the exploration and of the fit (default 0)")
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="a RolloutQConfig field (repeatable)"
     )
-    add_continuation_arg(p)
+    add_rollout_args(p)
     add_sumo_args(p)
     return p
 
@@ -214,12 +233,17 @@ def main(argv: list[str] | None = None) -> int:
     labels = run / "labels"
     labels.mkdir(parents=True, exist_ok=True)
     (run / "checkpoints").mkdir(exist_ok=True)
-    task = {
+    task: dict[str, Any] = {
         "obs_labels": list(spec.obs_labels),
         "horizon": args.horizon,
         "min_phase_s": min_phase_s,
         "options": options,
     }
+    # written only where not the default, so that folders labelled before these flags still match
+    if args.rollout_cost != "halted":
+        task["rollout_cost"] = args.rollout_cost
+    if args.continuation != "longest-queue":
+        task["continuation"] = args.continuation
     task_file = run / "task.json"
     if task_file.exists() and json.loads(task_file.read_text()) != json.loads(json.dumps(task)):
         return fail(f"{run} holds labels of another task or horizon ({task_file}); give a new --out")
@@ -236,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
             "labels": str(labels),
             "horizon": args.horizon,
             "min_phase_s": min_phase_s,
+            "rollout_cost": args.rollout_cost,
+            "continuation": args.continuation,
             "p_plan": args.p_plan if k else 1.0 - args.p_random,
             "p_random": args.p_random,
             "explore_seed": args.seed,

@@ -83,6 +83,19 @@ def traffic_features(sumo: Any, lanes: Sequence[str], lengths: Sequence[float], 
     return out
 
 
+def speed_deficit(sumo: Any, lanes: Sequence[str]) -> float:
+    """Over ``lanes`` now: the sum per vehicle of 1 - speed / the lane's speed limit (the rate at
+    which they lose time, in vehicle-seconds per second), from each lane's count and mean speed."""
+    lane_api = sumo.lane
+    deficit = 0.0
+    for lane in lanes:
+        count = lane_api.getLastStepVehicleNumber(lane)
+        if count:
+            limit = max(0.1, float(lane_api.getMaxSpeed(lane)))
+            deficit += count * max(0.0, 1.0 - float(lane_api.getLastStepMeanSpeed(lane)) / limit)
+    return deficit
+
+
 def level_reward(name: str, sumo: Any, lanes: Sequence[str]) -> float:
     """The :data:`LEVEL_REWARDS` reward ``name`` now (see there)."""
     n = max(1, len(lanes))
@@ -91,14 +104,7 @@ def level_reward(name: str, sumo: Any, lanes: Sequence[str]) -> float:
     if name == "wait":
         return -float(sum(sumo.lane.getWaitingTime(lane) for lane in lanes)) / n / WAIT_SCALE_S
     if name == "delay":
-        lane_api = sumo.lane
-        deficit = 0.0
-        for lane in lanes:
-            count = lane_api.getLastStepVehicleNumber(lane)
-            if count:
-                limit = max(0.1, float(lane_api.getMaxSpeed(lane)))
-                deficit += count * max(0.0, 1.0 - float(lane_api.getLastStepMeanSpeed(lane)) / limit)
-        return -deficit / n / HALTING_SCALE
+        return -speed_deficit(sumo, lanes) / n / HALTING_SCALE
     raise ValueError(f"unknown level reward {name!r}; valid: {', '.join(LEVEL_REWARDS)}")
 
 

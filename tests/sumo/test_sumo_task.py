@@ -180,7 +180,7 @@ def test_rollout_costs_are_repeatable_grow_with_the_horizon_and_leave_the_episod
         task.rollout_costs(np.array([0]), 0, 15.0)
 
 
-def test_a_network_continuation_replaces_longest_queue_after_the_first_decision(task: SumoBackend) -> None:
+def test_a_network_continuation_replaces_longest_queue_and_the_cost_can_be_time_lost(task: SumoBackend) -> None:
     n, size = task.spec.action_n, task.spec.obs_size
     # a network that asks for phase 0 wherever it may: it starves the other approaches
     phase_0 = {
@@ -197,6 +197,11 @@ def test_a_network_continuation_replaces_longest_queue_after_the_first_decision(
     assert all(s > q for s, q in zip(starved, served)), (starved, served)
     with pytest.raises(ValueError, match="does not take"):
         task.rollout_costs(np.arange(n), 2, 15.0, {**phase_0, "layers": [(np.zeros((n, 3)), np.zeros(n))]})
+    # time lost counts slowed vehicles too, on the outgoing lanes as well: more than the halted
+    lost = task.rollout_costs(np.arange(n), 24, 15.0, cost="delay")
+    assert all(d > h for d, h in zip(lost, served)), (lost, served)
+    with pytest.raises(ValueError, match="unknown rollout cost 'wait'; valid: halted, delay"):
+        task.rollout_costs(np.arange(n), 2, 15.0, cost="wait")
 
 
 def test_rollouts_refuse_a_safety_layer_they_do_not_model(scenario_dir: str) -> None:

@@ -50,6 +50,26 @@ def test_two_rounds_resume_and_evaluate(tmp_path: Path) -> None:
     other = _run("train_rollout.py", "--out", str(out), *fit, "--scenario-dir", str(tmp_path),
                  *TASK[:-2], "--detection-m", "200")  # fmt: skip
     assert other.returncode == 2 and "another task" in other.stderr
+    policy = _run("train_rollout.py", "--out", str(out), *fit, "--continuation", "policy",
+                  "--scenario-dir", str(tmp_path), *TASK)  # fmt: skip
+    assert policy.returncode == 2 and "another task" in policy.stderr
+
+    # one step of policy iteration over the fitted controller, counting time lost
+    look = _run("evaluate.py", "--lookahead", "2", "--continuation", str(ckpts[-1]), "--rollout-cost", "delay",
+                "--seeds", "10000", "--json", "--scenario-dir", str(tmp_path), *TASK)  # fmt: skip
+    assert look.returncode == 0, look.stderr[-2000:]
+    assert json.loads(look.stdout.splitlines()[-1])["trip_delay"] > 0
+
+
+def test_policy_iteration_rounds_record_their_task(tmp_path: Path) -> None:
+    out = tmp_path / "pi"
+    r = _run("train_rollout.py", "--out", str(out), "--seeds", "30200-30201", "--rounds", "2", "--horizon", "3",
+             "--continuation", "policy", "--rollout-cost", "delay", "--set", "batch_size=4", "--set", "epochs=2",
+             "--scenario-dir", str(tmp_path), *TASK)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    task = json.loads((out / "task.json").read_text())
+    assert task["continuation"] == "policy" and task["rollout_cost"] == "delay"
+    assert len(list((out / "checkpoints").glob("step-*.ckpt"))) == 2
 
 
 def test_the_lookahead_reference_runs_and_names_what_it_needs(tmp_path: Path) -> None:
@@ -61,3 +81,5 @@ def test_the_lookahead_reference_runs_and_names_what_it_needs(tmp_path: Path) ->
         "evaluate.py", "--lookahead", "2", "--seeds", "10000", "--scenario-dir", str(tmp_path), "--seconds", "200"
     )
     assert bad.returncode == 2 and "--action-mask" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    alone = _run("evaluate.py", "--controller", "longest-queue", "--continuation", "x.ckpt", "--seconds", "200")
+    assert alone.returncode == 2 and "--continuation goes with --lookahead" in alone.stderr

@@ -25,6 +25,7 @@ from sim_bridge.backends.sumo.config import (
 )
 from sim_bridge.backends.sumo.program import is_green, program_action, program_slots
 from sim_bridge.backends.sumo.scenario import check_scenario_files, read_program, traffic_lights, trip_delay
+from sim_bridge.backends.sumo.session import ROLLOUT_COSTS
 
 __all__ = [
     "CONTROLLER_LABELS",
@@ -32,6 +33,7 @@ __all__ = [
     "HALTING_SPEED",
     "METRIC_NAMES",
     "REWARDS",
+    "ROLLOUT_COSTS",
     "SUMO_RL_REWARDS",
     "VALUE_RANGES",
     "SumoBackend",

@@ -17,6 +17,7 @@ from sim_bridge.backends import sumo_features as features
 from sim_bridge.backends.base import BackendError, StepResult
 from sim_bridge.backends.sumo.config import EPISODE_METRICS, METRIC_NAMES, VALUE_RANGES, SumoConfig, resolve_sumo_home
 from sim_bridge.backends.sumo.scenario import check_scenario_files
+from sim_bridge.backends.sumo.session import ROLLOUT_COSTS
 from sim_bridge.backends.sumo.worker import Worker, Zygote
 from sim_bridge.safety import SignalSafety
 
@@ -327,10 +328,16 @@ class SumoBackend:
         return results
 
     def rollout_costs(
-        self, actions: np.ndarray, horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None
+        self,
+        actions: np.ndarray,
+        horizon: int,
+        min_phase_s: float,
+        continuation: dict[str, Any] | None = None,
+        cost: str = "halted",
     ) -> list[float]:
-        """For each action, the vehicle-seconds halted on the incoming lanes over ``horizon``
-        decisions that start with it and go on with longest-queue (``min_phase_s``), or with the
+        """For each action, the ``cost`` over ``horizon`` decisions (vehicle-seconds: ``halted`` on
+        the incoming lanes, or ``delay`` lost against the speed limit on the incoming and outgoing
+        lanes, ``ROLLOUT_COSTS``) that start with it and go on with longest-queue (``min_phase_s``), or with the
         greedy policy of ``continuation`` (a cost network, ``RolloutQAgent.continuation()``), each
         in a forked copy of the worker (libsumo only); the episode goes on untouched. The copies know
         the demand to come (the route file): labels for fitting a controller
@@ -344,11 +351,13 @@ class SumoBackend:
             raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        if cost not in ROLLOUT_COSTS:
+            raise ValueError(f"unknown rollout cost {cost!r}; valid: {', '.join(ROLLOUT_COSTS)}")
         if continuation is not None:
             continuation = _continuation_arrays(continuation, self._spec.obs_size, self._spec.action_n)
         try:
             reply = self._current.request(
-                ("rollouts", acts, int(horizon), float(min_phase_s), continuation),
+                ("rollouts", acts, int(horizon), float(min_phase_s), continuation, cost),
                 self.config.timeout_s * max(1, len(acts)) * max(1, horizon),
                 f"rolling out at t={self._time:.0f} s",
             )

@@ -15,6 +15,11 @@ from sim_bridge.backends.sumo.config import HALTING_SPEED, SUMO_RL_REWARDS, Sumo
 from sim_bridge.backends.sumo.program import program_action, program_slots
 from sim_bridge.backends.sumo.scenario import read_program, trip_delay
 
+ROLLOUT_COSTS = ("halted", "delay")
+"""What a rollout counts, every simulated second: ``halted``, the vehicles halted on the signal's
+incoming lanes; ``delay``, the time the vehicles on its incoming and outgoing lanes lose against
+the speed limit (:func:`sumo_features.speed_deficit`; stops, slow starts and yellow included)."""
+
 
 def network_costs(net: dict[str, Any], obs: np.ndarray) -> np.ndarray:
     """The per-phase costs a rollout continuation network (see :meth:`EpisodeSession.rollout_costs`)
@@ -75,13 +80,17 @@ class EpisodeSession:
         self.closed = False
         self._truncated = False
         self._halt_lanes: list[str] = []
+        self._cost = "halted"
         self.halted_s = 0.0
-        """Vehicle-seconds halted on the signal's incoming lanes, counted only inside :meth:`rollout_costs`."""
+        """The rollout cost (:data:`ROLLOUT_COSTS`) so far, counted only inside :meth:`rollout_costs`."""
 
     def _count_second(self) -> None:
         if self._halt_lanes:
-            lane = self.env.sumo.lane
-            self.halted_s += sum(lane.getLastStepHaltingNumber(l) for l in self._halt_lanes)
+            if self._cost == "delay":
+                self.halted_s += features.speed_deficit(self.env.sumo, self._halt_lanes)
+            else:
+                lane = self.env.sumo.lane
+                self.halted_s += sum(lane.getLastStepHaltingNumber(l) for l in self._halt_lanes)
         sim = self.env.sumo.simulation
         d, a = sim.getDepartedNumber(), sim.getArrivedNumber()
         self.departed += d
@@ -314,21 +323,29 @@ class EpisodeSession:
         return int(np.argmin(network_costs(net, obs)))
 
     def rollout_costs(
-        self, actions: list[int], horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None
+        self,
+        actions: list[int],
+        horizon: int,
+        min_phase_s: float,
+        continuation: dict[str, Any] | None = None,
+        cost: str = "halted",
     ) -> list[float]:
-        """For each action: the vehicle-seconds halted on the incoming lanes over ``horizon``
+        """For each action: the ``cost`` (:data:`ROLLOUT_COSTS`, vehicle-seconds) over ``horizon``
         decisions that start with it and go on with longest-queue (``min_phase_s``), or with
         ``continuation`` where given (a ReLU network of per-phase costs on this task's
         observation: ``layers`` [(W, b), ...], input ``mean`` and ``std``), each in a forked
         copy (:meth:`_in_fork`). The copies know the demand to come."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        if cost not in ROLLOUT_COSTS:
+            raise ValueError(f"unknown rollout cost {cost!r}; valid: {', '.join(ROLLOUT_COSTS)}")
         if continuation is not None and not self.cfg.action_mask:
             raise ValueError("a network continuation reads the phases' feasibility: the task needs --action-mask")
         end = self.cfg.begin + self.cfg.seconds
 
         def rollout(a: int) -> float:
-            self._halt_lanes = list(self.ts.lanes)
+            self._cost = cost
+            self._halt_lanes = list(self.ts.lanes) + (list(self.ts.out_lanes) if cost == "delay" else [])
             self.halted_s = 0.0
             raw = self.env.step(a)[0]
             for _ in range(horizon - 1):
