@@ -189,11 +189,17 @@ def evaluate_run_beside_program(run_dir: Path, options: dict[str, Any], seeds: S
 
 
 def lookahead_policy(
-    backend: Any, horizon: int, min_phase_s: float, continuation: dict[str, Any] | None = None, cost: str = "halted"
+    backend: Any,
+    horizon: int,
+    min_phase_s: float,
+    continuation: dict[str, Any] | None = None,
+    cost: str = "halted",
+    depth: int = 1,
 ) -> Callable[[np.ndarray], np.ndarray]:
     """The clairvoyant reference of ``--lookahead``: where every phase is feasible, the phase of
     least rollout ``cost`` (``SumoBackend.rollout_costs``, its longest-queue continuation keeping a
-    phase ``min_phase_s``, or the network ``continuation``; the current one on ties), else hold."""
+    phase ``min_phase_s``, or the network ``continuation``; a search ``depth`` choices deep; the
+    current one on ties), else hold."""
     from cea_ros.nodes.convert import space_from_spec
 
     space = space_from_spec(backend.spec)
@@ -203,7 +209,7 @@ def lookahead_policy(
         current = int(np.argmax(obs[:n]))
         if not space.feasible(obs).all():
             return np.array([float(current)])
-        costs = backend.rollout_costs(np.arange(n), horizon, min_phase_s, continuation, cost)
+        costs = backend.rollout_costs(np.arange(n), horizon, min_phase_s, continuation, cost, depth)
         best = int(np.argmin(costs))
         return np.array([float(current if costs[current] <= costs[best] else best)])
 
@@ -238,6 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated evaluation seeds (default the fixed evaluation seeds 10000-10004)",
     )
     add_rollout_args(p)
+    p.add_argument(
+        "--lookahead-depth",
+        type=int,
+        default=1,
+        metavar="D",
+        help="--lookahead: choose again at each of the rollout's next D-1 decisions where every phase "
+        "is feasible, keeping the least cost (a search of 4**D rollouts per decision; default 1)",
+    )
     p.add_argument(
         "--continuation",
         metavar="CKPT",
@@ -274,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--lookahead H needs H >= 1, --action-mask (where a change is allowed) and libsumo")
         if args.continuation and args.lookahead is None:
             raise ValueError("--continuation goes with --lookahead H")
+        if args.lookahead_depth < 1:
+            raise ValueError(f"--lookahead-depth must be >= 1, got {args.lookahead_depth}")
         backend = make_backend("sumo", options)
     except ValueError as exc:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
@@ -288,8 +304,11 @@ def main(argv: list[str] | None = None) -> int:
                 if not hasattr(cont, "continuation"):
                     raise ValueError(f"--continuation {args.continuation} is not a rollout checkpoint")
                 net = cont.continuation()
-            act = lookahead_policy(backend, args.lookahead, continuation_s, net, args.rollout_cost)
-            policies = [(f"lookahead-{args.lookahead}", None, act)]
+            act = lookahead_policy(
+                backend, args.lookahead, continuation_s, net, args.rollout_cost, args.lookahead_depth
+            )
+            depth = f"x{args.lookahead_depth}" if args.lookahead_depth > 1 else ""
+            policies = [(f"lookahead-{args.lookahead}{depth}", None, act)]
         elif args.controller:
             agent = build_controller(
                 args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s

@@ -202,6 +202,9 @@ def test_a_network_continuation_replaces_longest_queue_and_the_cost_can_be_time_
     assert all(d > h for d, h in zip(lost, served)), (lost, served)
     with pytest.raises(ValueError, match="unknown rollout cost 'wait'; valid: halted, delay"):
         task.rollout_costs(np.arange(n), 2, 15.0, cost="wait")
+    # a search of two choices holds longest-queue's second choice among its branches: never worse
+    searched = task.rollout_costs(np.arange(n), 24, 15.0, depth=2)
+    assert all(d <= q for d, q in zip(searched, served)) and searched != served, (searched, served)
 
 
 def test_rollouts_refuse_a_safety_layer_they_do_not_model(scenario_dir: str) -> None:

@@ -334,14 +334,17 @@ class SumoBackend:
         min_phase_s: float,
         continuation: dict[str, Any] | None = None,
         cost: str = "halted",
+        depth: int = 1,
     ) -> list[float]:
         """For each action, the ``cost`` over ``horizon`` decisions (vehicle-seconds: ``halted`` on
         the incoming lanes, or ``delay`` lost against the speed limit on the incoming and outgoing
-        lanes, ``ROLLOUT_COSTS``) that start with it and go on with longest-queue (``min_phase_s``), or with the
-        greedy policy of ``continuation`` (a cost network, ``RolloutQAgent.continuation()``), each
-        in a forked copy of the worker (libsumo only); the episode goes on untouched. The copies know
-        the demand to come (the route file): labels for fitting a controller
-        (``scripts/train_rollout.py``), or a clairvoyant planner. Between steps only."""
+        lanes, ``ROLLOUT_COSTS``) that start with it and go on with longest-queue
+        (``min_phase_s``), or with the greedy policy of ``continuation`` (a cost network,
+        ``RolloutQAgent.continuation()``); with ``depth`` > 1 a search over that many choices
+        (``EpisodeSession.rollout_costs``). Each runs in a forked copy of the worker (libsumo
+        only); the episode goes on untouched. The copies know the demand to come (the route file):
+        labels for fitting a controller (``scripts/train_rollout.py``), or a clairvoyant planner.
+        Between steps only."""
         if self._current is None or self._done or self._result_due or self._metrics_due:
             raise BackendError("rollout_costs() needs a running episode between two steps")
         if self._safety is not None:
@@ -349,16 +352,16 @@ class SumoBackend:
         acts = [int(a) for a in np.asarray(actions).reshape(-1)]
         if any(not 0 <= a < self._spec.action_n for a in acts):
             raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        if horizon < 1 or depth < 1:
+            raise ValueError(f"horizon and depth must be >= 1 decision, got {horizon} and {depth}")
         if cost not in ROLLOUT_COSTS:
             raise ValueError(f"unknown rollout cost {cost!r}; valid: {', '.join(ROLLOUT_COSTS)}")
         if continuation is not None:
             continuation = _continuation_arrays(continuation, self._spec.obs_size, self._spec.action_n)
         try:
             reply = self._current.request(
-                ("rollouts", acts, int(horizon), float(min_phase_s), continuation, cost),
-                self.config.timeout_s * max(1, len(acts)) * max(1, horizon),
+                ("rollouts", acts, int(horizon), float(min_phase_s), continuation, cost, int(depth)),
+                self.config.timeout_s * max(1, len(acts)) * max(1, horizon) * self._spec.action_n ** (depth - 1),
                 f"rolling out at t={self._time:.0f} s",
             )
         except BackendError:

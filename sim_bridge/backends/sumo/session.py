@@ -329,28 +329,35 @@ class EpisodeSession:
         min_phase_s: float,
         continuation: dict[str, Any] | None = None,
         cost: str = "halted",
+        depth: int = 1,
     ) -> list[float]:
         """For each action: the ``cost`` (:data:`ROLLOUT_COSTS`, vehicle-seconds) over ``horizon``
         decisions that start with it and go on with longest-queue (``min_phase_s``), or with
         ``continuation`` where given (a ReLU network of per-phase costs on this task's
         observation: ``layers`` [(W, b), ...], input ``mean`` and ``std``), each in a forked
-        copy (:meth:`_in_fork`). The copies know the demand to come."""
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        copy (:meth:`_in_fork`). With ``depth`` > 1 the rollout searches: at the next decision
+        where every phase is feasible it forks again for each phase and keeps the least cost
+        (a tree of ``depth`` choices, ``action_n ** depth`` rollouts). The copies know the demand
+        to come."""
+        if horizon < 1 or depth < 1:
+            raise ValueError(f"horizon and depth must be >= 1 decision, got {horizon} and {depth}")
         if cost not in ROLLOUT_COSTS:
             raise ValueError(f"unknown rollout cost {cost!r}; valid: {', '.join(ROLLOUT_COSTS)}")
         if continuation is not None and not self.cfg.action_mask:
             raise ValueError("a network continuation reads the phases' feasibility: the task needs --action-mask")
         end = self.cfg.begin + self.cfg.seconds
 
-        def rollout(a: int) -> float:
+        def rollout(a: int, steps: int, depth: int) -> float:
             self._cost = cost
             self._halt_lanes = list(self.ts.lanes) + (list(self.ts.out_lanes) if cost == "delay" else [])
             self.halted_s = 0.0
             raw = self.env.step(a)[0]
-            for _ in range(horizon - 1):
+            for left in range(steps - 1, 0, -1):
                 if self.env.sim_step >= end:
                     break
+                if depth > 1 and self._feasible().all():
+                    rest = [branch(b, left, depth - 1) for b in range(self.ts.num_green_phases)]
+                    return self.halted_s + min(rest)
                 if continuation is None:
                     phase = self._longest_queue(min_phase_s)
                 else:
@@ -358,7 +365,10 @@ class EpisodeSession:
                 raw = self.env.step(phase)[0]
             return self.halted_s
 
-        return [float(self._in_fork(functools.partial(rollout, a), f"the rollout of action {a}")) for a in actions]
+        def branch(a: int, left: int, depth: int) -> float:
+            return float(self._in_fork(functools.partial(rollout, a, left, depth), f"the rollout of action {a}"))
+
+        return [branch(a, horizon, depth) for a in actions]
 
     def close(self) -> None:
         if not self.closed:

@@ -48,8 +48,10 @@ def _worker_main(conn: Connection, payload: dict[str, Any]) -> None:
                     conn.send(("ok", session.step(request[1])))
                     reply = session.step_metrics()
                 elif request[0] == "rollouts":
-                    acts, horizon, min_phase_s, continuation, cost = request[1:6]
-                    costs = session.rollout_costs(list(acts), int(horizon), float(min_phase_s), continuation, cost)
+                    acts, horizon, min_phase_s, continuation, cost, depth = request[1:7]
+                    costs = session.rollout_costs(
+                        list(acts), int(horizon), float(min_phase_s), continuation, cost, int(depth)
+                    )
                     reply = {"costs": costs}
                 elif request[0] == "outcomes":
                     reply = {"outcomes": session.outcomes(list(request[1]))}
