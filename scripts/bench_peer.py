@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from scripts.common import OneLineParser
+from scripts.common import OneLineParser, parse_seeds
 
 
 def build_parser() -> OneLineParser:
@@ -304,9 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     from scripts.evaluate import EVAL_SEEDS
 
     try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()] or list(EVAL_SEEDS)
-    except ValueError:
-        print(f"bench_peer.py: error: --seeds wants comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+        seeds = parse_seeds(args.seeds) if args.seeds.strip() else list(EVAL_SEEDS)
+    except ValueError as exc:
+        print(f"bench_peer.py: error: {exc}", file=sys.stderr)
         return 2
     if not args.out:
         print("bench_peer.py: error: --out DIR is required", file=sys.stderr)

@@ -143,6 +143,20 @@ def continuation_min_phase_s(args: argparse.Namespace) -> float:
     return float(value)
 
 
+def parse_seeds(text: str) -> list[int]:
+    """``--seeds``: ``1-7`` or ``42,43`` or both, comma-separated (``30000-30023,30100-30123``)
+    -> the seeds in that order; ValueError on anything else."""
+    seeds: list[int] = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        lo, sep, hi = part.partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise ValueError(f"--seeds must look like 1-7, 42,43 or both, got {text!r}")
+        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    if not seeds:
+        raise ValueError(f"--seeds must look like 1-7, 42,43 or both, got {text!r}")
+    return seeds
+
+
 def parse_set(items: Sequence[str]) -> dict[str, Any]:
     """``--set KEY=VALUE`` items -> config overrides (values parsed as JSON where they can be;
     ``cea.KEY`` goes to the nested ``cea`` dict). ValueError on a malformed item."""

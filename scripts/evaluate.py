@@ -36,6 +36,7 @@ from scripts.common import (
     add_rollout_args,
     add_sumo_args,
     continuation_min_phase_s,
+    parse_seeds,
     sumo_backend_options,
 )
 
@@ -241,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--seeds",
         default=",".join(map(str, EVAL_SEEDS)),
-        help="comma-separated evaluation seeds (default the fixed evaluation seeds 10000-10004)",
+        help="evaluation seeds, 1-7, 42,43 or both (default the fixed evaluation seeds 10000-10004)",
     )
     add_rollout_args(p)
     p.add_argument(
@@ -267,12 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: 0 on success, 2 on bad arguments."""
     args = build_parser().parse_args(argv)
     try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        print(f"evaluate.py: error: --seeds wants comma-separated integers, got {args.seeds!r}", file=sys.stderr)
-        return 2
-    if not seeds:
-        print("evaluate.py: error: --seeds is empty", file=sys.stderr)
+        seeds = parse_seeds(args.seeds)
+    except ValueError as exc:
+        print(f"evaluate.py: error: {exc}", file=sys.stderr)
         return 2
     import torch
 

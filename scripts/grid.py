@@ -29,7 +29,7 @@ from typing import Any
 
 from cea_ros.core.algos import ALGOS, BOX_ALGOS, DISCRETE_ALGOS
 from cea_ros.recording import write_json_atomic
-from scripts.common import OneLineParser
+from scripts.common import OneLineParser, parse_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = {"highway": "discrete", "sumo": "discrete", "cartpole": "discrete", "pendulum": "box", "lunar": "box"}
@@ -69,19 +69,6 @@ class Cell:
     def name(self) -> str:
         """``task/algo/seed-S``: the cell's folder under the grid's."""
         return f"{self.task}/{self.algo}/seed-{self.seed}"
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``1-7`` or ``42,43`` (or both, comma-separated) -> seeds; ValueError on anything else."""
-    seeds: list[int] = []
-    for part in filter(None, text.split(",")):
-        lo, sep, hi = part.partition("-")
-        if not lo.isdigit() or (sep and not hi.isdigit()):
-            raise ValueError(f"seeds must look like 1-7 or 42,43, got {text!r}")
-        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
-    if not seeds:
-        raise ValueError(f"seeds must look like 1-7 or 42,43, got {text!r}")
-    return seeds
 
 
 def expand(grid: list[dict[str, Any]], steps_cap: int = 0) -> list[Cell]:

@@ -43,6 +43,7 @@ from scripts.common import (
     add_rollout_args,
     add_sumo_args,
     continuation_min_phase_s,
+    parse_seeds,
     parse_set,
     sumo_backend_options,
 )
@@ -50,21 +51,6 @@ from scripts.common import (
 DEFAULT_SEEDS = "30000-30023"
 """Training demand seeds: apart from the evaluation seeds (10000-10004), the fidelity probes'
 (20000+) and the seeds a training run gives its episodes (its seed + k)."""
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``A-B`` (inclusive) or comma-separated integers; ValueError otherwise."""
-    try:
-        if "-" in text and "," not in text:
-            a, b = (int(x) for x in text.split("-", 1))
-            seeds = list(range(a, b + 1))
-        else:
-            seeds = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds wants A-B or comma-separated integers, got {text!r}") from None
-    if not seeds:
-        raise ValueError(f"--seeds {text!r} names no seed")
-    return seeds
 
 
 def label_episode(job: dict[str, Any]) -> dict[str, Any]:
@@ -154,7 +140,7 @@ def build_parser() -> OneLineParser:
     p = OneLineParser(prog="train_rollout.py", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--out", required=True, help="run folder (labels/, checkpoints/, summary.json)")
     p.add_argument(
-        "--seeds", default=DEFAULT_SEEDS, help=f"training demand seeds, A-B or a,b,c (default {DEFAULT_SEEDS})"
+        "--seeds", default=DEFAULT_SEEDS, help=f"training demand seeds, A-B, a,b,c or both (default {DEFAULT_SEEDS})"
     )
     p.add_argument("--rounds", type=int, default=2, help="label-and-fit rounds (default 2)")
     p.add_argument("--horizon", type=int, default=48, help="decisions per rollout (default 48: 240 s at 5 s)")

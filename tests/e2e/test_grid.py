@@ -90,7 +90,7 @@ def test_an_interrupted_stack_cell_resumes_from_its_checkpoint(tmp_path: Path) -
     [
         (["--tasks", "mars"], "valid: highway, sumo"),
         (["--algos", "dqn"], "valid: rdqn"),
-        (["--seeds", "x"], "1-7 or 42,43"),
+        (["--seeds", "x"], "1-7, 42,43 or both"),
         (["--tasks", "pendulum", "--algos", "rdqn"], "no cell"),
     ],
 )

@@ -6,7 +6,7 @@ import argparse
 
 import pytest
 
-from scripts.common import SUMO_FLAGS, add_sumo_args, backend_overrides
+from scripts.common import SUMO_FLAGS, add_sumo_args, backend_overrides, continuation_min_phase_s, parse_seeds
 from sim_bridge.backends import (
     ENV_NAMES,
     OPTIONS,
@@ -83,3 +83,23 @@ def test_a_sumo_flag_for_another_env_is_an_error() -> None:
     with pytest.raises(ValueError, match="--reward is a SUMO flag; --env highway takes --episode-steps only"):
         backend_overrides(_args("--env", "highway", "--reward", "halting"))
     assert backend_overrides(_args("--env", "highway", "--episode-steps", "5")) == {"episode_steps": 5}
+
+
+def test_seeds_are_ranges_lists_or_both_in_order() -> None:
+    assert parse_seeds("3-5") == [3, 4, 5]
+    assert parse_seeds("42, 43") == [42, 43]
+    assert parse_seeds("30000-30001,30100-30101,7") == [30000, 30001, 30100, 30101, 7]
+    for bad in ("", "a-b", "1-", "-3", "1;2"):
+        with pytest.raises(ValueError, match="--seeds must look like 1-7, 42,43 or both"):
+            parse_seeds(bad)
+
+
+def test_the_rollouts_continuation_keeps_the_tasks_minimum_phase_unless_told() -> None:
+    def ns(**kw: float | None) -> argparse.Namespace:
+        return argparse.Namespace(**{"continuation_min_phase_s": None, "min_phase": None, **kw})
+
+    assert continuation_min_phase_s(ns()) == 20.0  # longest-queue's own
+    assert continuation_min_phase_s(ns(min_phase=15)) == 15.0
+    assert continuation_min_phase_s(ns(min_phase=15, continuation_min_phase_s=25.0)) == 25.0
+    with pytest.raises(ValueError, match="must be > 0 s"):
+        continuation_min_phase_s(ns(continuation_min_phase_s=-1.0))

@@ -118,7 +118,7 @@ def test_train_rollout_refuses_bad_arguments_in_one_line() -> None:
 
     for args, message in (
         (("--rounds", "0"), "--rounds must lie in"),
-        (("--seeds", "a-b"), "--seeds wants"),
+        (("--seeds", "a-b"), "--seeds must look like 1-7, 42,43 or both"),
         (("--p-plan", "0.9", "--p-random", "0.2"), "sum <= 1"),
         (("--traci",), "need libsumo"),
         (("--set", "width=3"), "unknown RolloutQConfig option"),

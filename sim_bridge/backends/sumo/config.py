@@ -59,11 +59,14 @@ def resolve_sumo_home() -> str:
     """
     try:
         import sumo  # the eclipse-sumo wheel
-    except ImportError:
+    except ImportError as exc:
         current = os.environ.get("SUMO_HOME", "")
         if current and (Path(current) / "bin").is_dir():
             return current
-        raise RuntimeError("SUMO is not installed: pip install eclipse-sumo libsumo sumo-rl") from None
+        # the import's own words too: once, with the wheel installed, this fired for a reason unknown
+        raise RuntimeError(
+            f"SUMO is not installed ({type(exc).__name__}: {exc}): pip install eclipse-sumo libsumo sumo-rl"
+        ) from None
     os.environ["SUMO_HOME"] = str(sumo.SUMO_HOME)
     return os.environ["SUMO_HOME"]
 
