@@ -286,6 +286,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--lookahead H needs H >= 1, --action-mask (where a change is allowed) and libsumo")
         if args.continuation and args.lookahead is None:
             raise ValueError("--continuation goes with --lookahead H")
+        if args.continuation and not Path(args.continuation).is_file():
+            raise ValueError(f"--continuation {args.continuation}: no such checkpoint file")
         if args.lookahead_depth < 1:
             raise ValueError(f"--lookahead-depth must be >= 1, got {args.lookahead_depth}")
         backend = make_backend("sumo", options)

@@ -83,5 +83,7 @@ def test_the_lookahead_reference_runs_and_names_what_it_needs(tmp_path: Path) ->
     assert bad.returncode == 2 and "--action-mask" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     alone = _run("evaluate.py", "--controller", "longest-queue", "--continuation", "x.ckpt", "--seconds", "200")
     assert alone.returncode == 2 and "--continuation goes with --lookahead" in alone.stderr
+    missing = _run("evaluate.py", "--lookahead", "2", "--continuation", "no.ckpt", "--seconds", "200", "--action-mask")
+    assert missing.returncode == 2 and "no such checkpoint file" in missing.stderr
     flat = _run("evaluate.py", "--lookahead", "2", "--lookahead-depth", "0", "--seconds", "200", "--action-mask")
     assert flat.returncode == 2 and "--lookahead-depth must be >= 1" in flat.stderr

@@ -79,18 +79,18 @@ class EpisodeSession:
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
         self.closed = False
         self._truncated = False
-        self._halt_lanes: list[str] = []
+        self._cost_lanes: list[str] = []
         self._cost = "halted"
-        self.halted_s = 0.0
+        self.cost_s = 0.0
         """The rollout cost (:data:`ROLLOUT_COSTS`) so far, counted only inside :meth:`rollout_costs`."""
 
     def _count_second(self) -> None:
-        if self._halt_lanes:
+        if self._cost_lanes:
             if self._cost == "delay":
-                self.halted_s += features.speed_deficit(self.env.sumo, self._halt_lanes)
+                self.cost_s += features.speed_deficit(self.env.sumo, self._cost_lanes)
             else:
                 lane = self.env.sumo.lane
-                self.halted_s += sum(lane.getLastStepHaltingNumber(l) for l in self._halt_lanes)
+                self.cost_s += sum(lane.getLastStepHaltingNumber(l) for l in self._cost_lanes)
         sim = self.env.sumo.simulation
         d, a = sim.getDepartedNumber(), sim.getArrivedNumber()
         self.departed += d
@@ -349,21 +349,21 @@ class EpisodeSession:
 
         def rollout(a: int, steps: int, depth: int) -> float:
             self._cost = cost
-            self._halt_lanes = list(self.ts.lanes) + (list(self.ts.out_lanes) if cost == "delay" else [])
-            self.halted_s = 0.0
+            self._cost_lanes = list(self.ts.lanes) + (list(self.ts.out_lanes) if cost == "delay" else [])
+            self.cost_s = 0.0
             raw = self.env.step(a)[0]
             for left in range(steps - 1, 0, -1):
                 if self.env.sim_step >= end:
                     break
                 if depth > 1 and self._feasible().all():
                     rest = [branch(b, left, depth - 1) for b in range(self.ts.num_green_phases)]
-                    return self.halted_s + min(rest)
+                    return self.cost_s + min(rest)
                 if continuation is None:
                     phase = self._longest_queue(min_phase_s)
                 else:
                     phase = self._network_phase(self._observation(raw), continuation)
                 raw = self.env.step(phase)[0]
-            return self.halted_s
+            return self.cost_s
 
         def branch(a: int, left: int, depth: int) -> float:
             return float(self._in_fork(functools.partial(rollout, a, left, depth), f"the rollout of action {a}"))
