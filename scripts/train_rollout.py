@@ -17,9 +17,10 @@ round the controller is fitted afresh on every row so far and written as
 read like any checkpoint.
 
 With ``--continuation policy`` the rollouts of later rounds go on with the controller fitted in the
-round before instead of longest-queue: each round is then one step of policy iteration over the
-last. ``--rollout-cost delay`` counts the time lost against the speed limit (what trip delay
-measures) instead of the vehicle-seconds halted.
+round before instead of longest-queue, and each such round is fitted on its own rows: one step of
+policy iteration over the last. ``--start-from CKPT`` gives the first round such a controller.
+``--rollout-cost delay`` counts the time lost against the speed limit (what trip delay measures)
+instead of the vehicle-seconds halted.
 
 Rows are kept per episode in ``labels/seed-<S>.jsonl`` (written whole, then renamed): an interrupted
 run started again with the same arguments labels only the episodes it lacks. ``summary.json`` holds
@@ -159,6 +160,13 @@ def build_parser() -> OneLineParser:
         "second round on the controller fitted in the round before (policy iteration); default "
         "longest-queue",
     )
+    p.add_argument(
+        "--start-from",
+        metavar="CKPT",
+        help="a rollout checkpoint of this task that acts as the controller fitted before the first "
+        "round: the first round then mixes as later rounds do and, with --continuation policy, "
+        "continues its rollouts with it",
+    )
     p.add_argument("--p-random", type=float, default=0.2, help="share that take a random phase (default 0.2)")
     p.add_argument("--jobs", type=int, default=1, help="episodes labelled at once, each in its own process (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the exploration and of the fit (default 0)")
@@ -198,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     from cea_ros.core.factory import build_agent
     from cea_ros.core.rollout_q import RolloutQAgent
     from cea_ros.nodes.convert import space_from_spec
+    from msgs_py.spec import EnvSpec
     from sim_bridge.backends import make_backend
 
     options = sumo_backend_options(args)
@@ -230,6 +239,16 @@ def main(argv: list[str] | None = None) -> int:
         task["rollout_cost"] = args.rollout_cost
     if args.continuation != "longest-queue":
         task["continuation"] = args.continuation
+    policy_bytes = b""
+    if args.start_from:
+        try:
+            policy_bytes = Path(args.start_from).read_bytes()
+            start = Envelope.unpack(policy_bytes)
+        except (OSError, ValueError) as exc:
+            return fail(f"--start-from {args.start_from}: {exc}")
+        if start.algo != "rollout" or EnvSpec.from_json(start.spec_json).obs_labels != spec.obs_labels:
+            return fail(f"--start-from {args.start_from} is not a rollout checkpoint of this task")
+        task["start_from"] = str(Path(args.start_from).resolve())
     task_file = run / "task.json"
     if task_file.exists() and json.loads(task_file.read_text()) != json.loads(json.dumps(task)):
         return fail(f"{run} holds labels of another task or horizon ({task_file}); give a new --out")
@@ -237,7 +256,6 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     per_round = np.array_split(np.asarray(seeds), args.rounds)
     summary: dict[str, Any] = {"rounds": [], "seeds": seeds, "horizon": args.horizon}
-    policy_bytes = b""
     ctx = multiprocessing.get_context("spawn")  # each job starts its own SUMO zygote
     for k, round_seeds in enumerate(per_round):
         todo = [int(s) for s in round_seeds if not (labels / f"seed-{int(s)}.jsonl").exists()]
@@ -248,10 +266,10 @@ def main(argv: list[str] | None = None) -> int:
             "min_phase_s": min_phase_s,
             "rollout_cost": args.rollout_cost,
             "continuation": args.continuation,
-            "p_plan": args.p_plan if k else 1.0 - args.p_random,
+            "p_plan": args.p_plan if policy_bytes else 1.0 - args.p_random,
             "p_random": args.p_random,
             "explore_seed": args.seed,
-            "policy": policy_bytes if k else b"",
+            "policy": policy_bytes,
             "config": overrides,
         }
         t0 = time.monotonic()
@@ -264,7 +282,10 @@ def main(argv: list[str] | None = None) -> int:
         for d in done:
             print(json.dumps({"round": k, **d}), flush=True)
         files = sorted(labels.glob("seed-*.jsonl"), key=lambda f: int(f.stem.split("-")[1]))
-        files = [f for f in files if int(f.stem.split("-")[1]) in {int(s) for r in per_round[: k + 1] for s in r}]
+        # policy iteration fits each round on its own rows (the value of the controller before);
+        # with longest-queue's one continuation every row so far estimates the same thing
+        pooled = per_round[k : k + 1] if args.continuation == "policy" and policy_bytes else per_round[: k + 1]
+        files = [f for f in files if int(f.stem.split("-")[1]) in {int(s) for r in pooled for s in r}]
         obs, costs = read_rows(files, spec.obs_size, spec.action_n)
         if len(obs) == 0:
             print("train_rollout.py: no decision was labelled (no state with every phase feasible)", file=sys.stderr)
