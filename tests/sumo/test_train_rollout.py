@@ -69,7 +69,21 @@ def test_policy_iteration_rounds_record_their_task(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr[-2000:]
     task = json.loads((out / "task.json").read_text())
     assert task["continuation"] == "policy" and task["rollout_cost"] == "delay"
-    assert len(list((out / "checkpoints").glob("step-*.ckpt"))) == 2
+    ckpts = sorted((out / "checkpoints").glob("step-*.ckpt"))
+    lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+    episodes = {x["round"]: x["rows"] for x in lines if "seed" in x}
+    fits = [x for x in lines if "val_loss" in x]
+    # round 0 continues with longest-queue; round 1 with round 0's fit, and is fitted on its own rows
+    assert len(ckpts) == 2 and [f["rows"] for f in fits] == [episodes[0], episodes[1]]
+
+    more = _run("train_rollout.py", "--out", str(tmp_path / "pi2"), "--seeds", "30202", "--rounds", "1",
+                "--horizon", "3", "--continuation", "policy", "--start-from", str(ckpts[-1]), "--set",
+                "batch_size=4", "--set", "epochs=2", "--scenario-dir", str(tmp_path), *TASK)  # fmt: skip
+    assert more.returncode == 0, more.stderr[-2000:]
+    assert json.loads((tmp_path / "pi2" / "task.json").read_text())["start_from"] == str(ckpts[-1].resolve())
+    bad = _run("train_rollout.py", "--out", str(tmp_path / "pi3"), "--start-from", str(out / "task.json"),
+               "--scenario-dir", str(tmp_path), *TASK)  # fmt: skip
+    assert bad.returncode == 2 and "--start-from" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
 def test_the_lookahead_reference_runs_and_names_what_it_needs(tmp_path: Path) -> None:
