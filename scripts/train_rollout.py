@@ -157,8 +157,8 @@ def build_parser() -> OneLineParser:
         choices=("longest-queue", "policy"),
         default="longest-queue",
         help="what the rollouts go on with after their first decision: longest-queue, or from the "
-        "second round on the controller fitted in the round before (policy iteration); default "
-        "longest-queue",
+        "second round on (from the first with --start-from) the controller fitted before, each such "
+        "round then fitted on its own rows (policy iteration); default longest-queue",
     )
     p.add_argument(
         "--start-from",
