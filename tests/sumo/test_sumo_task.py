@@ -205,6 +205,8 @@ def test_a_network_continuation_replaces_longest_queue_and_the_cost_can_be_time_
     # a search of two choices holds longest-queue's second choice among its branches: never worse
     searched = task.rollout_costs(np.arange(n), 24, 15.0, depth=2)
     assert all(d <= q for d, q in zip(searched, served)) and searched != served, (searched, served)
+    with pytest.raises(ValueError, match="depth must be >= 1 choice, got 0"):
+        task.rollout_costs(np.arange(n), 2, 15.0, depth=0)
 
 
 def test_rollouts_refuse_a_safety_layer_they_do_not_model(scenario_dir: str) -> None:

@@ -352,8 +352,10 @@ class SumoBackend:
         acts = [int(a) for a in np.asarray(actions).reshape(-1)]
         if any(not 0 <= a < self._spec.action_n for a in acts):
             raise ValueError(f"actions {acts} must lie in [0, {self._spec.action_n})")
-        if horizon < 1 or depth < 1:
-            raise ValueError(f"horizon and depth must be >= 1 decision, got {horizon} and {depth}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1 choice, got {depth}")
         if cost not in ROLLOUT_COSTS:
             raise ValueError(f"unknown rollout cost {cost!r}; valid: {', '.join(ROLLOUT_COSTS)}")
         if continuation is not None:

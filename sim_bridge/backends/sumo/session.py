@@ -339,8 +339,10 @@ class EpisodeSession:
         where every phase is feasible it forks again for each phase and keeps the least cost
         (a tree of ``depth`` choices, ``action_n ** depth`` rollouts). The copies know the demand
         to come."""
-        if horizon < 1 or depth < 1:
-            raise ValueError(f"horizon and depth must be >= 1 decision, got {horizon} and {depth}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1 choice, got {depth}")
         if cost not in ROLLOUT_COSTS:
             raise ValueError(f"unknown rollout cost {cost!r}; valid: {', '.join(ROLLOUT_COSTS)}")
         if continuation is not None and not self.cfg.action_mask:
