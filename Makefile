@@ -1,4 +1,4 @@
-# Two commands: `make run` (train on SUMO through the ROS 2 stack) and `make test`.
+# Two commands: `make run` (train the recommended SUMO task through the ROS 2 stack) and `make test`.
 # Both create .venv on first use and install the project with real rclpy from PyPI wheels.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV ?= .venv
@@ -37,8 +37,12 @@ $(NATIVE): cea_ros/core/_native/nn_amx.c scripts/build_native.py | $(VENV)/.inst
 
 install: $(VENV)/.installed $(NATIVE)
 
+# `make run`: the recommended task (the traffic preset) with Rainbow DQN for 12 000 decisions (about
+# five minutes here), then the learned controller beside the signal's program and max-pressure on
+# unseen demand. ARGS go after these and win (`make run ARGS="--steps 20000 --seed 1"`).
+RUN_ARGS ?= $(if $(filter sumo,$(ENV)),--preset traffic --algo rdqn --steps 12000 --checkpoint-every 2000,)
 run: install
-	$(PY) scripts/run_stack.py --env $(ENV) $(ARGS)
+	$(PY) -m cea_app.train --env $(ENV) $(RUN_ARGS) $(ARGS)
 
 # pytest's own exit code is kept in $(VENV)/.pytest-rc (make itself exits 2 on any failure).
 test: install

@@ -24,7 +24,7 @@ ALGOS: tuple[str, ...] = (
 )
 """Valid algo names: backbone (``rdqn`` = Rainbow DQN, ``ddpg``, ``sac``), then ``-cea`` and/or
 ``-per``; ``ppo`` (on-policy: no replay, so neither), ``mbpo`` (SAC on model rollouts) and ``rollout``
-(a signal controller fitted offline to SUMO rollouts by ``scripts/train_rollout.py``; it does not
+(a signal controller fitted offline to SUMO rollouts by ``cea-train-rollout``; it does not
 learn online)."""
 
 OFFLINE_ALGOS = ("rollout",)

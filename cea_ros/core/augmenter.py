@@ -479,12 +479,11 @@ def read_sta_file(path: str) -> dict[str, Any]:
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except FileNotFoundError:
-        raise ValueError(f"sta_file {path!r} does not exist; write one with scripts/train_sta.py") from None
+        raise ValueError(f"sta_file {path!r} does not exist; write one with cea-train-sta") from None
     except Exception as exc:  # a truncated file, another format, a pickle that needs code
         raise ValueError(
-            f"sta_file {path!r} is not a readable STA file ({type(exc).__name__}: {exc}); "
-            "write one with scripts/train_sta.py"
+            f"sta_file {path!r} is not a readable STA file ({type(exc).__name__}: {exc}); write one with cea-train-sta"
         ) from None
     if not isinstance(payload, dict) or "weights" not in payload:
-        raise ValueError(f"sta_file {path!r} holds no STA weights; write one with scripts/train_sta.py")
+        raise ValueError(f"sta_file {path!r} holds no STA weights; write one with cea-train-sta")
     return payload

@@ -122,7 +122,7 @@ class CEAConfig:
     finetune_updates: int = 1
     """Gradient steps per fine-tuning burst."""
     sta_file: str = ""
-    """A pre-trained STA (the file ``scripts/train_sta.py`` writes, e.g. on random-policy data as
+    """A pre-trained STA (the file ``cea-train-sta`` writes, e.g. on random-policy data as
     the paper does): loaded when the augmenter is built, instead of pre-training on the first
     transitions; "" = pre-train online. Its options must match ``sta``."""
     augment_when_full: bool = False
@@ -137,7 +137,7 @@ class CEAConfig:
     """Reward of a kept counterfactual row: ``ctp`` copies the matched real transition's (the
     paper); ``linear`` computes it from ``ŝ'`` with a least-squares fit of reward on next state over
     the buffer's real rows, refitted each round (for rewards that are a function of the next
-    state; ``scripts/cf_fidelity.py`` measures both)."""
+    state; ``cea-cf-fidelity`` measures both)."""
     sta: STAConfig = field(default_factory=STAConfig)
     """The state transition autoencoder."""
 

@@ -4,7 +4,7 @@ Written from the method's description (not from the authors' code): per-row Pyth
 Gaussian built per kernel over a 100-points-per-dimension grid, 20 Adam steps at lr 0.08 with the
 bandwidth used as the kernel *variance* 0.2; a full ``cdist`` against every real next state (all
 ``Q x N`` distances at once), a full sort of the nearest distances to pick the closest ratio, and a
-Python loop storing each transition. ``scripts/bench_cea.py``
+Python loop storing each transition. ``benchmarks/bench_cea.py``
 times it against :mod:`cea_ros.core.augmenter` in the same process. Never used for training.
 """
 

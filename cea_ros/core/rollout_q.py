@@ -7,7 +7,7 @@ regresses those costs, centred per state, on the observation; it acts by the sma
 cost among the feasible actions. The rollouts know the demand to come; the fitted network sees only
 the observation, so it learns what each phase costs on average given what the detectors see.
 
-It learns offline (``scripts/train_rollout.py`` collects, fits and writes the checkpoint): its
+It learns offline (``cea-train-rollout`` collects, fits and writes the checkpoint): its
 ``observe`` and ``update`` do nothing, and it does not explore. Pure torch, no ROS, no files.
 """
 

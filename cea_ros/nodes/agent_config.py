@@ -52,7 +52,7 @@ class AgentNodeConfig:
     right after publishing the action. Either way the order is fixed: act(t), then learn from
     transition t-1, then act(t+1). Off by default: on 2 cores the thread's GIL hand-offs made
     acting slower (SUMO act latency p99 22.7 ms threaded vs 1.6 ms inline, Pendulum stack/direct
-    1.55 vs 0.96; scripts/bench_stack.py)."""
+    1.55 vs 0.96; benchmarks/bench_stack.py)."""
     stats_period_s: float = 1.0
     """Period of the stats topic (wall clock)."""
     eval_every: int = 0
@@ -89,7 +89,7 @@ class AgentNodeConfig:
 
         if self.algo in OFFLINE_ALGOS and (self.learn or not self.wait_for_restore):
             raise ValueError(
-                f"algo {self.algo} learns offline (scripts/train_rollout.py): run it with -p learn:=false "
+                f"algo {self.algo} learns offline (cea-train-rollout): run it with -p learn:=false "
                 "-p wait_for_restore:=true and send it its checkpoint (run_stack.py --live --checkpoint F does)"
             )
         try:

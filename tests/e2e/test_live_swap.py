@@ -49,7 +49,7 @@ def _last_json(text: str) -> dict[str, Any]:
 def scenario() -> dict[str, Any]:
     """The project's default intersection (net/route paths), as make_scenario.py prints them."""
     r = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "make_scenario.py"), "--json"],
+        [sys.executable, "-m", "cea_app.make_scenario", "--json"],
         capture_output=True,
         text=True,
         timeout=60,

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scripts.report import ema
+from cea_app.report import ema
 
 ROOT = Path(__file__).resolve().parents[2]
 

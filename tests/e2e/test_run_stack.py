@@ -1,4 +1,4 @@
-"""End-to-end runs of scripts/run_stack.py as a user starts it (separate OS processes)."""
+"""End-to-end runs of cea-train (through scripts/run_stack.py) as a user starts it (separate OS processes)."""
 
 from __future__ import annotations
 
@@ -237,7 +237,7 @@ def test_eval_every_runs_greedy_episodes_logged_apart(tmp_path: Path) -> None:
 
 
 def test_an_incomplete_record_is_named() -> None:
-    from scripts.stack import RECORD_TAIL, recording_problem
+    from cea_app.stack import RECORD_TAIL, recording_problem
 
     assert recording_problem({"bridge": {"steps": 200}, "run_steps": 200}) == ""
     assert recording_problem({"bridge": {"steps": 200}, "run_steps": 200 - RECORD_TAIL}) == ""
@@ -274,7 +274,7 @@ def test_a_second_bridge_on_the_namespace_stops_an_exclusive_run(tmp_path: Path)
     assert summary["steps"] < 200000
     # Without the flag the run only warns (how soon DDS discovery shows the other bridge varies,
     # so a short run may end first: the naming is checked in tests/ros, the wording here).
-    from scripts.stack import role_conflicts
+    from cea_app.stack import role_conflicts
 
     assert role_conflicts({"bridge": {}, "agent": {"role_conflict": "2 publishers on /fake/spec: /bridge, /bridge"}})
     assert role_conflicts({"node_stats": {"bridge": {"role_conflict": ""}}, "role_conflict": ""}) == ""

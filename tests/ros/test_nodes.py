@@ -475,6 +475,29 @@ def test_final_checkpoint_asked_while_a_periodic_one_is_in_flight_is_still_writt
     assert (tmp_path / "checkpoints" / "step-000000040.ckpt").exists()
 
 
+@pytest.mark.parametrize("name", ["traffic", "congested", "paper"])
+def test_a_task_preset_is_a_ros_parameters_file_for_the_bridge(name: str) -> None:
+    """``cea-bridge --ros-args --params-file <preset>.yaml`` gives the bridge the preset's task."""
+    import rclpy
+    from rclpy.context import Context
+
+    from cea_app.presets import PRESET_DIR, load_preset
+    from sim_bridge.backends import options_for
+
+    ctx = Context()
+    path = PRESET_DIR / "tasks" / f"{name}.yaml"
+    rclpy.init(args=["--ros-args", "--params-file", str(path)], context=ctx)
+    try:
+        bridge = BridgeNode(None, {"ns": NS, "autostart": False}, context=ctx)  # nothing starts before configure
+        try:
+            assert bridge.cfg.env == "sumo"
+            assert bridge._options == options_for("sumo", load_preset(name).options)
+        finally:
+            bridge.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
 def test_every_node_parameter_is_described_by_its_field_docstring(ros_context) -> None:
     from node_common.params import field_docs
     from sim_bridge.config import BridgeConfig

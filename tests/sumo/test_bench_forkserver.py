@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from scripts import bench_forkserver
+from benchmarks import bench_forkserver
 
 
 def test_both_launchers_give_the_same_repeatable_episode(capsys: pytest.CaptureFixture[str]) -> None:

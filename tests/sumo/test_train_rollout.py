@@ -1,4 +1,4 @@
-"""scripts/train_rollout.py end to end on short episodes: labels, rounds, checkpoints that
+"""cea-train-rollout end to end on short episodes: labels, rounds, checkpoints that
 evaluate.py reads, a resume that labels nothing twice, and a folder of another task refused."""
 
 from __future__ import annotations
@@ -15,7 +15,12 @@ TASK = (
 
 
 def _run(script: str, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, f"scripts/{script}", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", f"cea_app.{script.removesuffix('.py')}", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_two_rounds_resume_and_evaluate(tmp_path: Path) -> None:

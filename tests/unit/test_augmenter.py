@@ -641,7 +641,7 @@ def test_a_pretrained_sta_file_is_loaded_and_bad_files_are_named(tmp_path: Path)
         build_augmenter(
             GRID, chest_buffer(), seed=2, overrides={"sta_file": str(path), "sta": {**sta_opts, "standardize": False}}
         )
-    with pytest.raises(ValueError, match="does not exist.*train_sta.py"):
+    with pytest.raises(ValueError, match="does not exist.*cea-train-sta"):
         build_augmenter(GRID, chest_buffer(), seed=2, overrides={"sta_file": str(tmp_path / "none.pt")})
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match="not a readable STA file"):

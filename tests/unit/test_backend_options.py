@@ -6,7 +6,7 @@ import argparse
 
 import pytest
 
-from scripts.common import SUMO_FLAGS, add_sumo_args, backend_overrides, continuation_min_phase_s, parse_seeds
+from cea_app.cli import SUMO_FLAGS, add_sumo_args, backend_overrides, continuation_min_phase_s, parse_seeds
 from sim_bridge.backends import (
     ENV_NAMES,
     OPTIONS,
@@ -66,9 +66,8 @@ def test_none_in_overrides_means_the_default() -> None:
 
 
 def test_sumo_flags_come_from_the_dataclass() -> None:
-    args = _args()
-    assert backend_overrides(args) == {}  # every default is SumoOptions'
-    args = _args("--min-phase-s", "20", "--traci", "--begin", "0", "--episode-steps", "40")
+    assert backend_overrides(_args("--preset", "paper")) == {}  # the paper's task: every default is SumoOptions'
+    args = _args("--preset", "paper", "--min-phase-s", "20", "--traci", "--begin", "0", "--episode-steps", "40")
     assert backend_overrides(args) == {"min_phase": 20, "use_libsumo": False, "begin": 0, "episode_steps": 40}
     assert options_for("sumo", backend_overrides(args)).begin == 0  # type: ignore[union-attr]
     help_text = argparse.ArgumentParser()
@@ -95,11 +94,11 @@ def test_seeds_are_ranges_lists_or_both_in_order() -> None:
 
 
 def test_the_rollouts_continuation_keeps_the_tasks_minimum_phase_unless_told() -> None:
-    def ns(**kw: float | None) -> argparse.Namespace:
-        return argparse.Namespace(**{"continuation_min_phase_s": None, "min_phase": None, **kw})
+    def ns(value: float | None = None) -> argparse.Namespace:
+        return argparse.Namespace(continuation_min_phase_s=value)
 
-    assert continuation_min_phase_s(ns()) == 20.0  # longest-queue's own
-    assert continuation_min_phase_s(ns(min_phase=15)) == 15.0
-    assert continuation_min_phase_s(ns(min_phase=15, continuation_min_phase_s=25.0)) == 25.0
+    assert continuation_min_phase_s(ns(), {}) == 20.0  # longest-queue's own
+    assert continuation_min_phase_s(ns(), {"min_phase": 15}) == 15.0
+    assert continuation_min_phase_s(ns(25.0), {"min_phase": 15}) == 25.0
     with pytest.raises(ValueError, match="must be > 0 s"):
-        continuation_min_phase_s(ns(continuation_min_phase_s=-1.0))
+        continuation_min_phase_s(ns(-1.0), {})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from scripts.bench_peer import curve_with_wall
+from benchmarks.bench_peer import curve_with_wall
 
 
 def _run(tmp_path: Path, walls: dict[str, float] | None, sittings: tuple[str, str] = ("s1", "s1")) -> Path:
@@ -46,7 +46,7 @@ def test_a_resumed_run_falls_back_to_the_episodes(tmp_path: Path) -> None:
 def test_the_report_gives_each_runs_time_to_the_first_checkpoint_at_or_below_a_level(tmp_path: Path, capsys) -> None:
     a = _run(tmp_path / "a", {"4": 1.5, "8": 4.25})
     b = _run(tmp_path / "b", {"4": 2.5, "8": 5.75})
-    from scripts.bench_peer import report
+    from benchmarks.bench_peer import report
 
     assert report(f"ours={a},{b}", "q25=25,q30=30,q10=10") == 0
     out = capsys.readouterr().out

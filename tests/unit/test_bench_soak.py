@@ -1,6 +1,6 @@
 """bench_soak's memory figures: growth over the training steps after warm-up only."""
 
-from scripts.bench_soak import summarise
+from benchmarks.bench_soak import summarise
 
 
 def test_growth_is_read_after_warm_up_and_before_the_end() -> None:

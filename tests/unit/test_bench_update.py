@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from scripts.bench_update import main
+from benchmarks.bench_update import main
 
 
 @pytest.mark.parametrize("argv", [["--algo", "rdqn"], ["--algo", "ddpg", "--obs", "3", "--box", "1"]])

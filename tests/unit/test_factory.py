@@ -162,7 +162,7 @@ def test_the_algos_said_to_use_torch_adam_are_those_that_import_torch_dynamo() -
         assert imported == str(uses_torch_adam(algo)), f"{algo}: imported torch._dynamo: {imported}"
         if not uses_torch_adam(algo):
             assert int(steps) > 0, f"{algo} took no gradient step"
-    # rollout fits with torch's Adam offline (scripts/train_rollout.py), never in the agent node
+    # rollout fits with torch's Adam offline (cea-train-rollout), never in the agent node
     assert [a for a in ALGOS if not uses_torch_adam(a)] == ["rdqn", "rdqn-per", "ddpg", "ddpg-per", "ppo", "rollout"]
 
 

@@ -119,7 +119,7 @@ def test_seeded_runs_repeat_and_seeds_differ(algo, box):
 
 
 def test_train_direct_writes_metrics_and_summary(tmp_path, capsys):
-    from scripts.train_direct import main
+    from cea_app.train_direct import main
 
     rc = main(
         [
@@ -164,7 +164,7 @@ def test_train_direct_writes_metrics_and_summary(tmp_path, capsys):
     ],
 )
 def test_train_direct_bad_values_exit_2(tmp_path, capsys, args, match):
-    from scripts.train_direct import main
+    from cea_app.train_direct import main
 
     argv = args + (["--steps", "5"] if "--steps" not in args else []) + ["--run-dir", str(tmp_path)]
     with pytest.raises(SystemExit) as exc:
@@ -175,7 +175,7 @@ def test_train_direct_bad_values_exit_2(tmp_path, capsys, args, match):
 
 
 def test_train_direct_that_finished_no_episode_exits_1(tmp_path, capsys):
-    from scripts.train_direct import main
+    from cea_app.train_direct import main
 
     assert main(["--env", "cartpole", "--algo", "ppo", "--steps", "3", "--run-dir", str(tmp_path)]) == 1
     assert "no episode finished in 3 steps" in capsys.readouterr().err

@@ -97,10 +97,10 @@ def test_bad_inputs_name_the_fix() -> None:
 
 
 def test_the_stack_and_the_agent_node_refuse_to_train_it_online() -> None:
+    from cea_app.stack.config import StackConfig
     from cea_ros.nodes.agent_config import AgentNodeConfig
-    from scripts.stack.config import StackConfig
 
-    with pytest.raises(ValueError, match="train_rollout.py"):
+    with pytest.raises(ValueError, match="cea-train-rollout"):
         StackConfig(env="sumo", algo="rollout")
     with pytest.raises(ValueError, match="learns offline"):
         AgentNodeConfig(ns="tl", algo="rollout")
@@ -110,7 +110,7 @@ def test_the_stack_and_the_agent_node_refuse_to_train_it_online() -> None:
 def test_train_rollout_refuses_bad_arguments_in_one_line() -> None:
     def run(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
-            [sys.executable, "scripts/train_rollout.py", "--out", "/nonexistent/x", *args],
+            [sys.executable, "-m", "cea_app.train_rollout", "--out", "/nonexistent/x", *args],
             capture_output=True,
             text=True,
             timeout=120,

@@ -56,8 +56,8 @@ def test_the_token_file_is_private_and_not_empty(tmp_path: Path) -> None:
 
 def test_a_sitting_stream_never_reads_as_a_number_in_a_parameters_file() -> None:
     # rcl's YAML parser read an unquoted 1e5-like id as a double and the node refused its type
+    from cea_app.stack.config import new_stream
     from msgs_py.spec import check_stream
-    from scripts.stack.config import new_stream
 
     for _ in range(200):
         s = new_stream()

@@ -167,7 +167,7 @@ def test_payload_round_trip_with_weights_only(tmp_path: Path) -> None:
 
 
 def test_train_sta_script_writes_a_loadable_payload(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from scripts.train_sta import main
+    from cea_app.train_sta import main
 
     out = tmp_path / "sta.pt"
     assert main(["--env", "fake", "--steps", "200", "--updates", "200", "--out", str(out)]) == 0
@@ -179,4 +179,4 @@ def test_train_sta_script_writes_a_loadable_payload(tmp_path: Path, capsys: pyte
         main(["--env", "fake", "--steps", "x", "--out", str(out)])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert all(line.startswith("train_sta: error:") for line in err)
+    assert all(line.startswith("cea-train-sta: error:") for line in err)

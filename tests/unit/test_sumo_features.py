@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from scripts.evaluate import traffic_summary
+from cea_app.evaluate import traffic_summary
 from sim_bridge.backends import sumo_features as f
 
 # lane "a" (200 m): vehicles at 10 m (moving), 120 m (halting 30 s), 190 m (halting 12 s)

@@ -343,7 +343,7 @@ class SumoBackend:
         ``RolloutQAgent.continuation()``); with ``depth`` > 1 a search over that many choices
         (``EpisodeSession.rollout_costs``). Each runs in a forked copy of the worker (libsumo
         only); the episode goes on untouched. The copies know the demand to come (the route file):
-        labels for fitting a controller (``scripts/train_rollout.py``), or a clairvoyant planner.
+        labels for fitting a controller (``cea-train-rollout``), or a clairvoyant planner.
         Between steps only."""
         if self._current is None or self._done or self._result_due or self._metrics_due:
             raise BackendError("rollout_costs() needs a running episode between two steps")

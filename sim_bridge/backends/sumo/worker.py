@@ -2,7 +2,7 @@
 episode, and the parent's handles to both. The zygote runs ``python -m sim_bridge.backends.sumo
 --zygote FD libsumo|traci`` (``__main__.py``).
 
-Kept by hand rather than multiprocessing's forkserver (tried, ``scripts/bench_forkserver.py``):
+Kept by hand rather than multiprocessing's forkserver (tried, ``benchmarks/bench_forkserver.py``):
 that server is one per interpreter, with the parent's environment, so libsumo or TraCI would be
 fixed for every backend of a process; its workers also started 2x slower (docs/benchmarks.md)."""
 

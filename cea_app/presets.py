@@ -1,0 +1,256 @@
+"""Task and hyperparameter presets: YAML files in the package, and the user's own ``--config`` files.
+
+A **task preset** (``presets/tasks/<name>.yaml``) is a ROS 2 parameters file for the bridge: its
+``bridge: ros__parameters:`` holds ``env`` and options of that env (the fields of
+:mod:`sim_bridge.backends.options`), so ``cea-bridge --ros-args --params-file traffic.yaml`` runs
+the same task the commands run with ``--preset traffic``. A **hyperparameter preset**
+(``presets/algos/<backbone>.yaml``, as RL Zoo keeps them) has one entry per task preset: fields of
+the backbone's config, and under ``cea`` the augmenter's (used by the ``-cea`` algos only).
+
+A ``--config FILE`` has the task preset's form and may add ``agent: ros__parameters:`` with
+``algo`` and ``overrides`` (a mapping, or its JSON as a ROS parameter takes it). Every training
+run writes its resolved configuration in that form to ``RUN_DIR/config.yaml``.
+
+Precedence, lowest first: the dataclasses' defaults, the task preset, its hyperparameter preset,
+the ``--config`` file, the command's flags and ``--set``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+PRESET_DIR = Path(__file__).parent / "presets"
+"""Where the package keeps its preset files."""
+
+DEFAULT_PRESET: dict[str, str] = {"sumo": "traffic"}
+"""The task preset an env runs when the command names none (the recommended one)."""
+
+INTERSECTION_ONLY = ("demand_per_episode", "demand_scale")
+"""SUMO options that apply to the project's intersection only: a preset's values of these are left
+out when the scenario is a net given by path (``--net``)."""
+
+RUN_CONFIG = "config.yaml"
+"""The file in a run folder that holds the run's resolved configuration."""
+
+AGENT_KEYS = ("algo", "overrides")
+"""What a ``--config`` file's ``agent`` section may set."""
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """A task, and optionally an agent, read from a preset or a ``--config`` file."""
+
+    name: str
+    """The preset's name, or the file's path."""
+    env: str
+    """The simulator (one of sim_bridge.backends.ENV_NAMES)."""
+    options: dict[str, Any] = field(default_factory=dict)
+    """Options of ``env`` (its options dataclass's fields) the file sets."""
+    algo: str = ""
+    """The ``agent`` section's algo; empty when the file sets none."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """The ``agent`` section's algorithm overrides."""
+    preset: str = ""
+    """The preset's name ("" for a file of the user's)."""
+
+
+def task_names() -> tuple[str, ...]:
+    """The task presets the package ships."""
+    return tuple(sorted(p.stem for p in (PRESET_DIR / "tasks").glob("*.yaml")))
+
+
+def _read_yaml(path: Path) -> Any:
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read the config file {path}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise ValueError(f"{path} is not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+
+
+def _section(doc: dict[str, Any], node: str, path: Path) -> dict[str, Any]:
+    """``doc[node]["ros__parameters"]`` (ValueError naming the file when it has another shape)."""
+    part = doc.get(node)
+    if part is None:
+        return {}
+    if not isinstance(part, dict) or set(part) != {"ros__parameters"} or not isinstance(part["ros__parameters"], dict):
+        raise ValueError(f"{path}: {node} must hold one key, ros__parameters, with a mapping under it")
+    return dict(part["ros__parameters"])
+
+
+def _type_ok(value: Any, hint: Any) -> bool:
+    """Whether ``value`` fits a field annotated ``hint`` (bool, int, float, str, or X | None)."""
+    kinds = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
+    for kind in kinds:
+        if kind is bool and isinstance(value, bool):
+            return True
+        if kind is int and isinstance(value, int) and not isinstance(value, bool):
+            return True
+        if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return True
+        if kind is str and isinstance(value, str):
+            return True
+    return False
+
+
+def check_options(env: str, options: dict[str, Any], where: str) -> dict[str, Any]:
+    """``options`` checked against ``env``'s options dataclass: ValueError, one line naming the key
+    and ``where``, for an unknown key or a value of the wrong type; ints given for float fields
+    become floats."""
+    from sim_bridge.backends import options_class
+
+    cls = options_class(env)
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    out: dict[str, Any] = {}
+    for key, value in options.items():
+        if key not in hints:
+            raise ValueError(f"{where}: unknown key {key!r} for env {env}; valid: env, {', '.join(names)}")
+        if not _type_ok(value, hints[key]):
+            wanted = " or ".join(a.__name__ for a in typing.get_args(hints[key]) or [hints[key]] if a is not type(None))
+            raise ValueError(f"{where}: key {key!r} wants {wanted}, got {value!r} ({type(value).__name__})")
+        floats = float in (typing.get_args(hints[key]) or (hints[key],))
+        out[key] = float(value) if floats and isinstance(value, int) and not isinstance(value, bool) else value
+    return out
+
+
+def read_config_file(path: Path, name: str = "", preset: str = "") -> TaskConfig:
+    """A task preset or ``--config`` file (ValueError, one line naming the file and the key, for
+    anything it may not hold)."""
+    from sim_bridge.backends import ENV_NAMES
+
+    doc = _read_yaml(path)
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: want a mapping with bridge: ros__parameters: (and optionally agent:)")
+    extra = sorted(set(doc) - {"bridge", "agent"})
+    if extra:
+        raise ValueError(f"{path}: unknown key {extra[0]!r} at the top; valid: bridge, agent")
+    bridge = _section(doc, "bridge", path)
+    env = bridge.pop("env", None)
+    if env not in ENV_NAMES:
+        raise ValueError(f"{path}: bridge.ros__parameters.env must be one of {', '.join(ENV_NAMES)}, got {env!r}")
+    options = check_options(env, bridge, str(path))
+    agent = _section(doc, "agent", path)
+    bad = sorted(set(agent) - set(AGENT_KEYS))
+    if bad:
+        raise ValueError(f"{path}: unknown key {bad[0]!r} in agent.ros__parameters; valid: {', '.join(AGENT_KEYS)}")
+    algo = agent.get("algo", "")
+    if not isinstance(algo, str):
+        raise ValueError(f"{path}: key 'algo' wants str, got {algo!r}")
+    overrides = agent.get("overrides", {})
+    if isinstance(overrides, str):
+        try:
+            overrides = json.loads(overrides) if overrides else {}
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: key 'overrides' is not valid JSON ({exc.msg})") from None
+    if not isinstance(overrides, dict):
+        raise ValueError(f"{path}: key 'overrides' wants a mapping (or its JSON), got {overrides!r}")
+    return TaskConfig(name=name or str(path), env=env, options=options, algo=algo, overrides=overrides, preset=preset)
+
+
+def load_preset(name: str) -> TaskConfig:
+    """The task preset ``name`` (ValueError listing the presets for an unknown one)."""
+    names = task_names()
+    if name not in names:
+        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(names)}")
+    return read_config_file(PRESET_DIR / "tasks" / f"{name}.yaml", name=name, preset=name)
+
+
+def hyperparameters(algo: str, task: str) -> dict[str, Any]:
+    """The tuned overrides of ``algo`` on the task preset ``task`` (``cea`` kept for the -cea algos
+    only); empty when its backbone has no file or the file no entry for the task. ValueError, one
+    line naming the file and the key, when an entry holds what the config does not take."""
+    from cea_ros.core.algos import parse_algo
+
+    parts = parse_algo(algo)
+    path = PRESET_DIR / "algos" / f"{parts.backbone}.yaml"
+    if not path.exists():
+        return {}
+    doc = _read_yaml(path) or {}
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: want one entry per task preset")
+    entry = doc.get(task) or {}
+    if not isinstance(entry, dict):
+        raise ValueError(f"{path}: the entry {task!r} must be a mapping of config fields")
+    out = dict(entry)
+    if not parts.cea:
+        out.pop("cea", None)
+    check_overrides(algo, out, f"{path} ({task})")
+    return out
+
+
+def check_overrides(algo: str, overrides: dict[str, Any], where: str) -> None:
+    """ValueError, one line naming ``where``, unless ``overrides`` are fields of ``algo``'s configs."""
+    from cea_ros.core import config as cfgs
+    from cea_ros.core.algos import parse_algo
+    from cea_ros.core.cea_config import cea_config_from_overrides
+
+    parts = parse_algo(algo)
+    classes: dict[str, Any] = {
+        "rdqn": cfgs.RainbowConfig,
+        "ddpg": cfgs.DDPGConfig,
+        "sac": cfgs.SACConfig,
+        "ppo": cfgs.PPOConfig,
+        "mbpo": cfgs.MBPOConfig,
+        "rollout": cfgs.RolloutQConfig,
+    }
+    opts = dict(overrides)
+    cea = opts.pop("cea", None)
+    try:
+        if cea is not None:
+            if not parts.cea:
+                raise ValueError(f"'cea' options given but {algo} has no CEA")
+            cea_config_from_overrides(cea)
+        cfgs.config_with_overrides(classes[parts.backbone](), opts)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def resolve_auto(algo: str, env: str) -> str:
+    """``auto`` as the agent will resolve it for ``env`` (rdqn-cea for discrete actions, ddpg-cea for
+    box actions); any other name unchanged."""
+    if algo != "auto":
+        return algo
+    return "ddpg-cea" if env in ("pendulum", "lunar") else "rdqn-cea"
+
+
+def merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``top`` on it, nested mappings merged key by key (``cea.sta`` and the like)."""
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def non_default(env: str, options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` without those equal to ``env``'s dataclass defaults (ValueError for a bad one)."""
+    from sim_bridge.backends import options_for
+
+    full = dataclasses.asdict(options_for(env, options))
+    defaults = dataclasses.asdict(options_for(env))
+    return {k: v for k, v in full.items() if k in options and v != defaults[k]}
+
+
+def config_yaml(env: str, options: dict[str, Any], algo: str, overrides: dict[str, Any], header: str) -> str:
+    """The resolved configuration in the ``--config`` form, which is also a ROS 2 parameters file:
+    every option of ``env`` (those left at None, "the scenario's own", left out)."""
+    from sim_bridge.backends import options_for
+
+    full = dataclasses.asdict(options_for(env, options))
+    bridge = {"env": env, **{k: v for k, v in full.items() if v is not None}}
+    agent = {"algo": algo, "overrides": json.dumps(overrides, sort_keys=True)}
+    doc = {"bridge": {"ros__parameters": bridge}, "agent": {"ros__parameters": agent}}
+    lines = "".join(f"# {line}\n" for line in header.splitlines())
+    return lines + yaml.safe_dump(doc, sort_keys=False)

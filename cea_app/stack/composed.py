@@ -1,0 +1,203 @@
+"""The stack in one process: the three nodes composed in one executor (the bridge on its own
+thread when its simulator computes out of process)."""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from cea_app.stack.config import (
+    SWITCH_INTERVAL_S,
+    StackConfig,
+    agent_params,
+    bridge_params,
+    issue_run_token,
+    new_stream,
+    trainer_params,
+)
+from cea_app.stack.progress import Progress
+from node_common.runtime import freeze_startup_objects, make_executor
+
+
+def run_in_process(
+    cfg: StackConfig,
+    agent_factory: Callable[..., Any] | None = None,
+    progress: bool = True,
+    ros_args: Sequence[str] = (),
+) -> dict[str, Any]:
+    """Run the three nodes in one process and executor; returns the summary (also in summary.json).
+
+    ``agent_factory(space, seed) -> Agent`` replaces the algorithm named by ``cfg.algo``
+    (baselines and tests use it). The summary's ``episodes_rows`` lists every finished episode.
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    from cea_ros.nodes.agent_node import AgentNode
+    from cea_ros.nodes.trainer_node import TrainerNode
+    from sim_bridge.node import BridgeNode
+
+    run_dir = cfg.resolved_run_dir()
+    sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, cfg.sim_time)]
+    bar = Progress(cfg.steps, progress)
+    # Our own signal handling: the loop stops between two callbacks (rclpy's handler would shut
+    # the context down under a running callback, whose next publish then raises).
+    stop: list[str] = []
+    old = {
+        s: signal.signal(s, lambda n, _f: stop.append(signal.Signals(n).name)) for s in (signal.SIGINT, signal.SIGTERM)
+    }
+    rclpy.init(
+        args=["run_stack", "--ros-args", *ros_args] if ros_args else None,
+        signal_handler_options=SignalHandlerOptions.NO,
+    )  # Jazzy: init() is no context manager
+    try:
+        token, stream = issue_run_token(run_dir), new_stream()
+        trainer = TrainerNode(trainer_params(cfg, run_dir, token, stream), parameter_overrides=sim_time)
+        agent = AgentNode(agent_factory, agent_params(cfg, token, stream), parameter_overrides=sim_time)
+        if cfg.live_checkpoint:
+            return run_live(cfg, trainer, agent, bar, stop, run_dir)
+        bridge = BridgeNode(
+            config=bridge_params(cfg, trainer.session.next_episode, stream), backend_options=cfg.backend
+        )
+        ex = make_executor(cfg.executor)
+        for n in (trainer, agent):
+            ex.add_node(n)
+        # A simulator in another process (SUMO): the bridge spins on a thread of its own, so that
+        # while it waits for the simulator (the GIL is released then) the agent learns and the
+        # trainer records on this one. An in-process simulator would only contend for the GIL
+        # (measured: pendulum 1.39x slower threaded), so it shares this thread's executor.
+        threaded = bool(getattr(bridge.backend, "steps_out_of_process", False))
+        bridge_ex = make_executor(cfg.executor) if threaded else ex
+        bridge_ex.add_node(bridge)
+        halt = threading.Event()
+        bridge_errors: list[BaseException] = []
+
+        def spin_bridge() -> None:
+            try:
+                while not halt.is_set() and not bridge.finished:
+                    bridge_ex.spin_once(timeout_sec=0.05)
+            except BaseException as exc:  # re-raised on the main thread
+                bridge_errors.append(exc)
+
+        freeze_startup_objects()
+        switch = sys.getswitchinterval()
+        bridge_thread = threading.Thread(target=spin_bridge, name="bridge", daemon=True)
+        if threaded:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+            bridge_thread.start()
+        try:
+            while (
+                not bridge.finished
+                and not bridge.role_failure
+                and not agent.role_failure
+                and not trainer.role_failure
+                and not stop
+                and (bridge_thread.is_alive() or not threaded)
+            ):
+                ex.spin_once(timeout_sec=0.05)
+                bar.update(
+                    bridge.stepper.total_steps,
+                    bridge.stepper.episodes,
+                    trainer.returns[-1] if trainer.returns else None,
+                    progress_tail(trainer, agent),
+                )
+            halt.set()
+            if threaded:
+                bridge_thread.join()
+            else:
+                ex.remove_node(bridge)
+            bridge.halt()  # no more steps (the executor may still hold an action for it)
+            if bridge_errors:
+                raise bridge_errors[0]
+            bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
+            deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
+            while trainer.run_steps < bridge.stepper.total_steps and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.02)
+            if not bridge.finished:
+                bridge.stepper.stopped = True
+            bridge.publish_stats()  # "finished" / "stopped": the trainer asks for its final checkpoint
+            deadline = time.monotonic() + 60.0
+            while not trainer.done and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.02)
+        finally:
+            interrupted = stop[0] if stop else ""
+            bar.close()
+            # The latest counters, in the same shape as the stats topic gives them.
+            trainer.session.node_stats.update(
+                {n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, agent)}
+            )
+            summary = trainer.finalize(
+                {
+                    "interrupted": interrupted,
+                    "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                    "bridge": bridge.stats(),
+                    "agent": agent.stats(),
+                    "episodes_rows": trainer.rows,
+                }
+            )
+            halt.set()
+            if threaded:
+                bridge_thread.join()
+                bridge_ex.shutdown()
+            sys.setswitchinterval(switch)
+            ex.shutdown()
+            for node in (bridge, agent, trainer):
+                node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    return summary
+
+
+def progress_tail(trainer: Any, agent: Any) -> str:
+    """The progress bar's tail: a traffic metric of the last episode and the CEA pool."""
+    out = ""
+    delay = trainer.last_row.get("trip_delay")
+    if isinstance(delay, float):
+        out += f"  delay {delay:.1f} s"
+    losses = agent.session.last_losses
+    if "n_real" in losses:
+        out += f"  pool {int(losses['n_real'])} real / {int(losses.get('n_cf', 0))} cf"
+    return out
+
+
+def run_live(
+    cfg: StackConfig, trainer: Any, agent: Any, bar: Progress, stop: list[str], run_dir: Path
+) -> dict[str, Any]:
+    """Agent + trainer only, on topics someone else (a real controller) publishes."""
+    ex = make_executor(cfg.executor)
+    for n in (trainer, agent):
+        ex.add_node(n)
+    last_note = time.monotonic()
+    try:
+        while not stop and (cfg.steps == 0 or trainer.steps < cfg.steps):
+            ex.spin_once(timeout_sec=0.05)
+            bar.update(trainer.steps, trainer.episodes, trainer.returns[-1] if trainer.returns else None)
+            state = str(agent.stats()["state"])
+            if state != "running" and time.monotonic() - last_note > 5.0:
+                last_note = time.monotonic()  # say why nothing happens (a wrong remap, say)
+                print(f"cea-train: agent {state}", file=sys.stderr, flush=True)
+    finally:
+        bar.close()
+        trainer.session.node_stats.update({"agent": {k: str(v) for k, v in agent.stats().items()}})
+        summary = trainer.finalize(
+            {
+                "interrupted": stop[0] if stop else "",
+                "live": True,
+                "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                "agent": agent.stats(),
+                "episodes_rows": trainer.rows,
+            }
+        )
+        ex.shutdown()
+        for n in (agent, trainer):
+            n.destroy_node()
+    return summary

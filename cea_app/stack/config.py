@@ -1,0 +1,204 @@
+"""The stack's configuration and what each node is started with."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from node_common.runtime import EXECUTORS
+from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, options_for
+
+SWITCH_INTERVAL_S = 0.0005
+"""GIL switch interval while the stack runs in one process: the bridge thread, woken by an action,
+gets the interpreter within this long even while the agent thread runs Python (default 5 ms)."""
+
+DEFAULT_STEPS = 2000
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """What one stack run does."""
+
+    env: str = "fake"
+    """Simulator (one of ENV_NAMES)."""
+    steps: int = DEFAULT_STEPS
+    """Decisions to run (0 = until --episodes or interrupted)."""
+    episodes: int = 0
+    """Stop after this many episodes (0 = no limit)."""
+    seed: int = 0
+    """Seed of the bridge (episode k: seed + k) and of the agent."""
+    run_dir: str = ""
+    """Where metrics.csv and summary.json go; empty = runs/<env>-<time>."""
+    ns: str = ""
+    """Namespace of the entity; empty = the env's default."""
+    algo: str = "auto"
+    """Agent algorithm: auto (rdqn-cea / ddpg-cea by action kind), an ALGOS name, or random (stand-in)."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """Config overrides of the algorithm (``--set KEY=VALUE``)."""
+    mode: str = "lockstep"
+    """Bridge mode: lockstep or live."""
+    processes: bool = False
+    """Each node in its own OS process."""
+    resume: bool = False
+    """Continue the run in run_dir from its newest usable checkpoint."""
+    checkpoint_every: int = 0
+    """Checkpoint every N steps (0: only the final one)."""
+    keep_last: int = 3
+    """Step checkpoints kept on disk (a learning curve evaluated afterwards needs them all)."""
+    eval_every: int = 0
+    """A greedy evaluation episode after every N training steps (logged to eval.csv); 0 = none."""
+    live_checkpoint: str = ""
+    """Live: no bridge; an inference-only agent from this checkpoint file serves existing topics."""
+    sim_time: bool = False
+    """Agent and trainer run with use_sim_time (their clocks follow the bridge's /clock)."""
+    executor: str = "events"
+    """rclpy executor: ``events`` (rclpy's EventsExecutor, C++: ~4x less overhead per message
+    than ``single``, measured) or ``single`` (SingleThreadedExecutor)."""
+    backend: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the env's options (:mod:`sim_bridge.backends.options`: episode_steps, ...)."""
+    exclusive_roles: bool = False
+    """Every node stops, and the run exits 1, when a second publisher appears on a topic of its role."""
+    preset: str = ""
+    """The task preset the run's task and overrides came from ("" for none; recorded only)."""
+
+    def __post_init__(self) -> None:
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"env {self.env!r} is not valid; choose one of: {', '.join(ENV_NAMES)}")
+        if self.steps < 0 or self.episodes < 0:
+            raise ValueError("steps and episodes must be >= 0 (0 = no limit)")
+        if self.steps == 0 and self.episodes == 0:
+            raise ValueError("give --steps N or --episodes N (both 0 would never stop)")
+        options_for(self.env, self.backend)  # validates the names and values
+        from cea_ros.core.algos import OFFLINE_ALGOS
+
+        if self.algo in OFFLINE_ALGOS and not self.live_checkpoint:
+            raise ValueError(
+                f"--algo {self.algo} is trained offline by cea-train-rollout, not by the stack; "
+                "run its checkpoint with --live --checkpoint F, or evaluate it with cea-evaluate --checkpoint F"
+            )
+        if self.live_checkpoint and (self.resume or self.processes):
+            raise ValueError("--live runs in one process and starts from --checkpoint, not --resume")
+        if self.resume and not self.run_dir:
+            raise ValueError("--resume needs the run directory to continue")
+        if self.eval_every < 0:
+            raise ValueError(f"--eval-every must be >= 0, got {self.eval_every}")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
+        if self.keep_last < 1:
+            raise ValueError(f"--keep-last must be >= 1, got {self.keep_last}")
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"executor {self.executor!r} is not valid; choose one of: {', '.join(EXECUTORS)}")
+
+    @property
+    def namespace(self) -> str:
+        """Effective namespace."""
+        return self.ns or DEFAULT_NS.get(self.env, self.env)
+
+    def resolved_run_dir(self) -> Path:
+        """The run directory (a timestamped default when none was given)."""
+        return Path(self.run_dir) if self.run_dir else Path("runs") / f"{self.env}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def new_stream() -> str:
+    """A stream id for one sitting's three nodes: each takes only the others' messages (a second
+    stack on the same namespace and domain is dropped as foreign, not paired)."""
+    import secrets
+
+    # a letter first: a bare hex id such as 12e45678 or 00123456 reads as a number in the
+    # parameters file, and the node then refuses its type (seen once in CI: the bridge exited 2)
+    return "s" + secrets.token_hex(4)
+
+
+def bridge_params(cfg: StackConfig, start_episode: int = 0, stream: str = "") -> dict[str, Any]:
+    return {
+        "stream": stream,
+        "env": cfg.env,
+        "ns": cfg.namespace,
+        "seed": cfg.seed,
+        "mode": cfg.mode,
+        "max_steps": cfg.steps,
+        "max_episodes": cfg.episodes,
+        "min_reward_readers": 2,
+        "start_episode": start_episode,
+        "exclusive_roles": cfg.exclusive_roles,
+    }
+
+
+RUN_TOKEN_FILE = "run_token"
+"""The run token of a sitting's agent and trainer, in the run folder (mode 600)."""
+
+
+def issue_run_token(run_dir: Path) -> str:
+    """Write a new run token for this sitting's agent and trainer to ``run_dir/run_token`` and
+    return the path: the state and checkpoint they pass each other are sealed with it, so no other
+    node on the domain can read the one or forge the other (``msgs_py.seal``)."""
+    from msgs_py.seal import write_token_file
+
+    path = run_dir / RUN_TOKEN_FILE
+    write_token_file(path)
+    return str(path)
+
+
+def trainer_params(cfg: StackConfig, run_dir: Path, token_file: str = "", stream: str = "") -> dict[str, Any]:
+    if cfg.live_checkpoint:  # the controller is someone else's: take its spec's stream
+        return {
+            "ns": cfg.namespace,
+            "run_dir": str(run_dir),
+            "run_token_file": token_file,
+            "checkpoint_file": cfg.live_checkpoint,
+            "final_checkpoint": False,
+            "exclusive_roles": cfg.exclusive_roles,
+        }
+    return {
+        "stream": stream,
+        "ns": cfg.namespace,
+        "run_dir": str(run_dir),
+        "resume": cfg.resume,
+        "checkpoint_every": cfg.checkpoint_every,
+        "eval_every": cfg.eval_every,
+        "keep_last": cfg.keep_last,
+        "exclusive_roles": cfg.exclusive_roles,
+        "run_token_file": token_file,
+    }
+
+
+def agent_params(cfg: StackConfig, token_file: str = "", stream: str = "") -> dict[str, Any]:
+    live = bool(cfg.live_checkpoint)
+    return {
+        "stream": "" if live else stream,  # live: the controller is someone else's
+        "ns": cfg.namespace,
+        "algo": cfg.algo,
+        "seed": cfg.seed,
+        "wait_for_restore": cfg.resume or live,
+        "overrides": json.dumps(cfg.overrides) if cfg.overrides else "",
+        "explore": not live,
+        "learn": not live,
+        "eval_every": 0 if live else cfg.eval_every,
+        "exclusive_roles": cfg.exclusive_roles,
+        "run_token_file": token_file,
+    }
+
+
+def start_episode(cfg: StackConfig, run_dir: Path) -> int:
+    """Where a resumed run's bridge starts (0 for a new run)."""
+    if not cfg.resume:
+        return 0
+    from cea_ros.core.checkpoint import Envelope
+    from cea_ros.recording import resume_point
+    from msgs_py.spec import EnvSpec
+
+    info, state, _, _ = resume_point(run_dir, Envelope.unpack)
+    env = EnvSpec.from_json(state.spec_json).env
+    if env != cfg.env:
+        raise ValueError(f"{info.path} is a checkpoint of env {env!r}; resume it with --env {env}")
+    return state.trainer.get("next_episode", 0)
+
+
+def check_checkpoint_file(path: Path) -> None:
+    """ValueError (one line) unless ``path`` is a readable, intact checkpoint."""
+    from cea_ros.recording import read_checkpoint_file
+
+    read_checkpoint_file(path)

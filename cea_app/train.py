@@ -1,0 +1,274 @@
+"""Start the bridge, agent and trainer nodes and run them for N decisions.
+
+    cea-train --env fake --steps 500 --run-dir runs/demo [--processes]
+
+Default: one process, one executor. ``--processes``: each node in its own OS process, talking
+over DDS. Writes ``RUN_DIR/metrics.csv`` and ``RUN_DIR/summary.json``; Ctrl-C / SIGTERM stop
+cleanly and still write them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from cea_app.cli import (
+    SUMO_FLAGS,
+    OneLineParser,
+    ResolvedTask,
+    add_sumo_args,
+    flag_options,
+    parse_set,
+    resolve_task,
+)
+from cea_app.presets import RUN_CONFIG, merge
+from cea_app.stack import (
+    StackConfig,
+    check_checkpoint_file,
+    final_evaluation,
+    mark_summary,
+    recording_problem,
+    role_conflicts,
+    run_in_process,
+    run_processes,
+    start_episode,
+)
+from cea_ros.core.algos import ALGOS
+from node_common.runtime import EXECUTORS
+from sim_bridge.backends import ENV_NAMES, check_backend
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of run_stack."""
+    d = StackConfig()  # the one set of defaults
+    p = OneLineParser(prog="cea-train", description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument(
+        "--env", default=None, choices=ENV_NAMES, help=f"simulator (default: the preset's or --config's, else {d.env})"
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=d.steps,
+        help=f"decisions to run in this sitting (default {d.steps}; with --resume: on top of the checkpoint's)",
+    )
+    p.add_argument("--episodes", type=int, default=d.episodes, help="stop after N episodes (0 = no limit)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--run-dir", default=d.run_dir, help="output folder (default runs/<env>-<time>)")
+    p.add_argument("--ns", default=d.ns, help="entity namespace (default: the env's own)")
+    p.add_argument(
+        "--algo",
+        default=None,
+        help=f"auto (default: rdqn-cea for discrete, ddpg-cea for box actions), {', '.join(ALGOS)}, "
+        "or random (stand-in); with a task preset it gets that preset's tuned settings (presets/algos/)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="algorithm config override, repeatable (cea.KEY for the augmenter); on top of the preset's",
+    )
+    p.add_argument("--mode", default=d.mode, choices=("lockstep", "live"))
+    p.add_argument("--episode-steps", type=int, default=None, help="decisions per episode (default: the env's own)")
+    p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
+    p.add_argument(
+        "--checkpoint-every", type=int, default=d.checkpoint_every, help="checkpoint every N steps (0: final only)"
+    )
+    p.add_argument(
+        "--keep-last",
+        type=int,
+        default=d.keep_last,
+        help=f"step checkpoints kept (default {StackConfig.keep_last})",
+    )
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=d.eval_every,
+        help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)",
+    )
+    p.add_argument(
+        "--final-eval",
+        type=int,
+        default=None,
+        metavar="N",
+        help="sumo: after training, evaluate the newest checkpoint greedily beside the signal's "
+        "program on N evaluation seeds (default 2 with --env sumo, 0 otherwise)",
+    )
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="no bridge: an inference-only agent from --checkpoint on existing topics of --ns",
+    )
+    p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
+    p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="ROS topic remap (repeatable)")
+    p.add_argument("--processes", action="store_true", help="each node in its own OS process")
+    p.add_argument("--executor", default=d.executor, choices=EXECUTORS, help=f"rclpy executor (default: {d.executor})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--sim-time",
+        action="store_true",
+        help="agent and trainer use_sim_time (follow /clock; costs two callbacks per step)",
+    )
+    p.add_argument(
+        "--exclusive-roles",
+        action="store_true",
+        help="stop and exit 1 when a second publisher appears on a role topic (another stack on the "
+        "namespace); default: warn, name it, go on",
+    )
+    add_sumo_args(p)
+    return p
+
+
+def resolve_run_task(args: argparse.Namespace) -> ResolvedTask:
+    """The run's task and agent settings. A new run: from ``--preset`` / ``--config`` / the flags.
+    ``--resume DIR``: from ``DIR/config.yaml`` (runs older than it: the flags, as given); a flag
+    that contradicts it, or a ``--preset`` / ``--config`` beside it, is refused in one line."""
+    recorded = Path(args.resume) / RUN_CONFIG if args.resume else None
+    if recorded is None or not recorded.is_file():
+        return resolve_task(args)
+    if args.preset or args.config:
+        raise ValueError(f"--resume {args.resume} reuses its {RUN_CONFIG}; leave --preset and --config out")
+    given = {**flag_options(args), **({"episode_steps": args.episode_steps} if args.episode_steps else {})}
+    bare = argparse.Namespace(**{**vars(args), "config": str(recorded), "env": None, "algo": None, "set": []})
+    for name in (*SUMO_FLAGS, "episode_steps"):
+        setattr(bare, name, None)
+    task = resolve_task(bare)
+    for name, value in given.items():
+        if task.options.get(name) != value:
+            flag = SUMO_FLAGS.get(name, "--episode-steps")
+            raise ValueError(
+                f"{flag} {value} contradicts the run's task ({name} {task.options.get(name)} in {recorded}); "
+                "leave it out"
+            )
+    for name, value in (("--env", args.env), ("--algo", args.algo)):
+        if value and value != getattr(task, name[2:]):
+            theirs = getattr(task, name[2:])
+            raise ValueError(f"{name} {value} contradicts the run's {name[2:]} ({theirs} in {recorded}); leave it out")
+    return dataclasses.replace(task, overrides=merge(task.overrides, parse_set(args.set)))
+
+
+def write_run_config(cfg: StackConfig, argv: list[str]) -> None:
+    """RUN_DIR/config.yaml: the run's resolved task and agent settings (a ``--config`` file and a
+    ROS 2 parameters file); ``--resume`` reads it back."""
+    from cea_app.presets import config_yaml
+
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    header = (
+        f"The resolved configuration of this run (preset: {cfg.preset or 'none'}).\n"
+        f"cea-train {' '.join(argv)}\n"
+        "Give it back with --config; --resume reads it; cea-bridge and cea-agent take it as --params-file."
+    )
+    text = config_yaml(cfg.env, cfg.backend, cfg.algo, cfg.overrides, header)
+    (run_dir / RUN_CONFIG).write_text(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; exit code 0 on success, 2 on bad arguments, 130/143 when interrupted."""
+    from rclpy.utilities import remove_ros_args
+
+    raw = list(sys.argv[1:] if argv is None else argv)
+    ros_args: list[str] = []
+    if "--ros-args" in raw:
+        i = raw.index("--ros-args")
+        ros_args = raw[i + 1 :]
+        raw = remove_ros_args(["run_stack", *raw])[1:]
+    args = build_parser().parse_args(raw)
+    for r in args.remap:
+        if ":=" not in r:
+            print(f"cea-train: error: --remap wants OLD:=NEW, got {r!r}", file=sys.stderr)
+            return 2
+        ros_args += ["-r", r]
+    if args.live != bool(args.checkpoint):
+        print("cea-train: error: --live and --checkpoint F go together", file=sys.stderr)
+        return 2
+    if args.live and not args.ns:
+        print("cea-train: error: --live needs --ns (the namespace of the controller's topics)", file=sys.stderr)
+        return 2
+    try:
+        if args.final_eval is not None and args.final_eval < 0:
+            raise ValueError(f"--final-eval must be >= 0, got {args.final_eval}")
+        if args.resume and args.run_dir and args.run_dir != args.resume:
+            raise ValueError("--resume DIR continues DIR: leave --run-dir out")
+        task = resolve_run_task(args)
+        cfg = StackConfig(
+            env=task.env,
+            steps=args.steps,
+            episodes=args.episodes,
+            seed=args.seed,
+            run_dir=args.resume or args.run_dir,
+            ns=args.ns,
+            algo=task.algo,
+            mode=args.mode,
+            processes=args.processes,
+            executor=args.executor,
+            resume=bool(args.resume),
+            checkpoint_every=args.checkpoint_every,
+            keep_last=args.keep_last,
+            overrides=task.overrides,
+            live_checkpoint=args.checkpoint,
+            sim_time=args.sim_time,
+            eval_every=args.eval_every,
+            exclusive_roles=args.exclusive_roles,
+            backend=task.options,
+            preset=task.preset,
+        )
+        from cea_ros.nodes.agent_config import check_algo
+
+        check_algo(cfg.algo)  # a bad --algo fails here, before any node starts
+        if cfg.live_checkpoint:
+            check_checkpoint_file(Path(cfg.live_checkpoint))
+        else:
+            check_backend(cfg.env, cfg.backend)  # and missing scenario files
+        if cfg.resume:
+            start_episode(cfg, Path(cfg.run_dir))  # no usable checkpoint: say so now
+    except ValueError as exc:
+        print(f"cea-train: error: {exc}", file=sys.stderr)
+        return 2
+    if cfg.run_dir == "":
+        cfg = dataclasses.replace(cfg, run_dir=str(cfg.resolved_run_dir()))
+    if not cfg.resume and not cfg.live_checkpoint:
+        write_run_config(cfg, raw)
+    runner = run_processes if cfg.processes else run_in_process
+    try:
+        summary = runner(cfg, progress=not args.no_progress, ros_args=ros_args)
+    except RuntimeError as exc:
+        print(f"cea-train: error: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:  # an option the simulator refuses once it has started (e.g. its phase count)
+        print(f"cea-train: error: {exc}", file=sys.stderr)
+        return 2
+    mean = summary.get("mean_return")
+    mean_s = "-" if mean is None else f"{mean:.3f}"
+    state = f" (interrupted by {summary['interrupted']})" if summary.get("interrupted") else ""
+    print(
+        f"cea-train: {summary.get('steps', 0)} steps, {summary.get('episodes', 0)} episodes, "
+        f"mean return {mean_s}{state}; run directory: {cfg.run_dir}"
+    )
+    conflicts = role_conflicts(summary)
+    if conflicts:
+        level = "error" if cfg.exclusive_roles else "warning"
+        print(f"cea-train: {level}: another publisher on this run's topics: {conflicts}", file=sys.stderr)
+        if cfg.exclusive_roles:
+            return 1
+    if summary.get("interrupted"):
+        return 130 if summary["interrupted"] == "SIGINT" else 143
+    bad = {n: c for n, c in summary.get("exit_codes", {}).items() if c not in (0, None)}
+    if bad:
+        print(f"cea-train: node processes failed: {bad}", file=sys.stderr)
+        return 1
+    problem = recording_problem(summary)
+    if problem:
+        mark_summary(Path(cfg.run_dir), {"recording_incomplete": problem})
+        print(f"cea-train: error: {problem}", file=sys.stderr)
+        return 1
+    n_eval = args.final_eval if args.final_eval is not None else (2 if cfg.env == "sumo" else 0)
+    if n_eval and not cfg.live_checkpoint and cfg.algo != "random":
+        return final_evaluation(cfg, n_eval)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,164 @@
+"""Task and hyperparameter presets and --config files: what they hold, their precedence, and the
+one-line errors for a bad name or a bad file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+
+from cea_app.cli import add_sumo_args, resolve_task, take_task_from
+from cea_app.presets import (
+    DEFAULT_PRESET,
+    config_yaml,
+    hyperparameters,
+    load_preset,
+    read_config_file,
+    task_names,
+)
+
+TRAFFIC_FLAGS = (
+    "--observation", "traffic", "--action-mask", "--reward", "halting", "--demand-per-episode",
+    "--min-phase-s", "20", "--detection-m", "300",
+)  # fmt: skip
+"""The flag string the recommended task was written as before it was a preset."""
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    p.add_argument("--env", default=None)
+    p.add_argument("--algo", default=None)
+    p.add_argument("--episode-steps", type=int, default=None)
+    p.add_argument("--set", action="append", default=[])
+    add_sumo_args(p)
+    return p.parse_args(list(argv))
+
+
+def test_the_package_ships_the_three_task_presets_and_sumo_defaults_to_traffic() -> None:
+    assert {"paper", "traffic", "congested"} <= set(task_names())
+    assert DEFAULT_PRESET["sumo"] == "traffic"
+    assert resolve_task(_args("--env", "sumo")).preset == "traffic"
+    assert resolve_task(_args("--env", "pendulum")).preset == ""  # no preset for other envs
+    assert resolve_task(_args("--preset", "congested")).env == "sumo"  # the env comes from the preset
+
+
+def test_the_traffic_preset_is_the_flag_string_it_replaces() -> None:
+    by_preset = resolve_task(_args("--preset", "traffic"))
+    by_flags = resolve_task(_args("--preset", "paper", *TRAFFIC_FLAGS))
+    assert by_preset.options == by_flags.options
+    congested = resolve_task(_args("--preset", "congested")).options
+    assert congested == {**by_preset.options, "demand_scale": 2.0}
+    assert resolve_task(_args("--preset", "paper")).options == {}  # the paper's task: SumoOptions' defaults
+
+
+def test_hyperparameters_per_algo_and_task() -> None:
+    assert hyperparameters("rdqn", "traffic") == {"gamma": 0.95, "v_min": -30.0, "v_max": 0.0}
+    assert hyperparameters("rdqn-cea", "traffic")["cea"]["sta"]["condition_on_state"] is True
+    assert hyperparameters("rdqn", "congested")["v_min"] == -100.0
+    assert hyperparameters("rdqn", "paper") == {}
+    assert hyperparameters("ddpg", "traffic") == {}  # no file for the backbone: its defaults
+    assert resolve_task(_args("--preset", "traffic")).overrides["cea"]["sta"]["standardize"] is True  # auto: rdqn-cea
+
+
+def test_flags_beat_the_file_which_beats_the_preset(tmp_path: Path) -> None:
+    f = tmp_path / "mine.yaml"
+    f.write_text(
+        "bridge:\n  ros__parameters:\n    env: sumo\n    min_phase: 15\n    detection_m: 200\n"
+        "agent:\n  ros__parameters:\n    algo: rdqn\n    overrides: {gamma: 0.9, lr: 0.001}\n"
+    )
+    task = resolve_task(_args("--config", str(f), "--detection-m", "250", "--set", "lr=0.002"))
+    assert task.options == {"min_phase": 15, "detection_m": 250.0}  # no preset under a file
+    assert (task.algo, task.overrides) == ("rdqn", {"gamma": 0.9, "lr": 0.002})
+    on_preset = resolve_task(
+        _args("--preset", "traffic", "--algo", "rdqn", "--min-phase-s", "25", "--set", "v_min=-50")
+    )
+    assert on_preset.options["min_phase"] == 25 and on_preset.options["reward"] == "halting"
+    assert on_preset.overrides == {"gamma": 0.95, "v_min": -50, "v_max": 0.0}
+    nested = resolve_task(_args("--preset", "traffic", "--set", 'cea.sta={"hidden": 64}')).overrides["cea"]["sta"]
+    assert nested["hidden"] == 64 and nested["standardize"] is True  # merged key by key
+
+
+def test_a_net_by_path_drops_what_applies_to_the_projects_intersection_only() -> None:
+    task = resolve_task(_args("--preset", "congested", "--net", "a.net.xml", "--route", "a.rou.xml"))
+    assert "demand_per_episode" not in task.options and "demand_scale" not in task.options
+    assert task.options["observation"] == "traffic"
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("bridge:\n  ros__parameters:\n    env: sumo\n    colour: red\n", "unknown key 'colour' for env sumo"),
+        (
+            "bridge:\n  ros__parameters:\n    env: sumo\n    min_phase: twenty\n",
+            "key 'min_phase' wants int, got 'twenty'",
+        ),
+        ("bridge:\n  ros__parameters:\n    env: sumo\n    action_mask: 1\n", "key 'action_mask' wants bool"),
+        ("bridge:\n  ros__parameters:\n    env: mars\n", "env must be one of"),
+        ("sumo:\n  ros__parameters:\n    env: sumo\n", "unknown key 'sumo' at the top"),
+        ("bridge:\n  env: sumo\n", "bridge must hold one key, ros__parameters"),
+        ("bridge: [1, 2\n", "is not valid YAML"),
+        (
+            "bridge:\n  ros__parameters:\n    env: sumo\nagent:\n  ros__parameters:\n    lr: 1\n",
+            "unknown key 'lr' in agent.ros__parameters",
+        ),
+        (
+            "bridge:\n  ros__parameters:\n    env: sumo\nagent:\n  ros__parameters:\n    overrides: '{bad'\n",
+            "key 'overrides' is not valid JSON",
+        ),
+    ],
+)
+def test_a_bad_config_file_is_one_line_naming_the_key_and_the_file(tmp_path: Path, text: str, match: str) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ValueError, match=match) as info:
+        read_config_file(f)
+    assert str(f) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_an_unknown_preset_lists_them_and_a_preset_of_another_env_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown preset 'fast'; valid: congested, paper, traffic"):
+        load_preset("fast")
+    with pytest.raises(ValueError, match="--preset traffic is a task of env sumo, not of --env cartpole"):
+        resolve_task(_args("--env", "cartpole", "--preset", "traffic"))
+
+
+def test_a_hyperparameter_the_config_does_not_take_names_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cea_app.presets as presets
+
+    (tmp_path / "algos").mkdir()
+    (tmp_path / "algos" / "rdqn.yaml").write_text("traffic:\n  gamma: 0.9\n  gamm: 0.9\n")
+    monkeypatch.setattr(presets, "PRESET_DIR", tmp_path)
+    with pytest.raises(ValueError, match=r"rdqn.yaml \(traffic\): unknown RainbowConfig option\(s\) \['gamm'\]"):
+        hyperparameters("rdqn", "traffic")
+
+
+def test_the_recorded_configuration_reads_back_as_the_same_task(tmp_path: Path) -> None:
+    task = resolve_task(_args("--preset", "traffic", "--algo", "rdqn"))
+    f = tmp_path / "config.yaml"
+    f.write_text(config_yaml(task.env, task.options, task.algo, task.overrides, "a header\nof two lines"))
+    back = resolve_task(_args("--config", str(f)))
+    assert (back.env, back.options, back.algo, back.overrides) == (task.env, task.options, task.algo, task.overrides)
+    assert f.read_text().startswith("# a header\n# of two lines\n")
+
+
+def test_a_checkpoint_brings_its_task_and_a_contradicting_flag_is_one_line(tmp_path: Path) -> None:
+    task = resolve_task(_args("--preset", "traffic", "--algo", "rdqn"))
+    (tmp_path / "checkpoints").mkdir()
+    ckpt = tmp_path / "checkpoints" / "step-000001000.ckpt"
+    (tmp_path / "config.yaml").write_text(config_yaml("sumo", task.options, "rdqn", task.overrides, ""))
+    args = _args("--seconds", "200")  # the scenario's flags apply
+    take_task_from(args, ckpt)
+    assert resolve_task(args, env="sumo").options == {**task.options, "seconds": 200}
+    with pytest.raises(ValueError, match="--min-phase-s 10 contradicts the task .* \\(min_phase 20 in"):
+        take_task_from(_args("--min-phase-s", "10"), ckpt)
+    with pytest.raises(ValueError, match="--preset paper sets observation default, but .* observation traffic"):
+        take_task_from(_args("--preset", "paper"), tmp_path)
+    bare = _args()
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    take_task_from(bare, tmp_path / "a" / "b" / "elsewhere.ckpt")  # no run folder: nothing taken
+    assert bare.config is None
+    json.dumps(task.overrides)  # the overrides are plain data
