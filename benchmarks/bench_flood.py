@@ -148,7 +148,7 @@ def one_run(
 ) -> dict[str, Any]:
     """Run the stack once under a flood of ``rate``; the figures of the run."""
     run_dir = out / mode / f"rate-{rate}"
-    cmd = [sys.executable, str(ROOT / "scripts" / "run_stack.py"), "--env", "fake", "--steps", str(steps)]
+    cmd = [sys.executable, "-m", "cea_app.train", "--env", "fake", "--steps", str(steps)]
     cmd += ["--run-dir", str(run_dir), "--no-progress", *(["--processes"] if mode == "processes" else [])]
     cmd += extra if "--algo" in extra else ["--algo", "random", *extra]
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}

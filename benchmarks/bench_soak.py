@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"env": args.env, "steps": args.steps, **(got or {})}))
         return 0 if got else 1
     out = Path(args.out)
-    cmd = [sys.executable, str(ROOT / "scripts" / "run_stack.py"), "--env", args.env, "--steps", str(args.steps)]
+    cmd = [sys.executable, "-m", "cea_app.train", "--env", args.env, "--steps", str(args.steps)]
     cmd += ["--run-dir", str(out), "--no-progress", *extra]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)

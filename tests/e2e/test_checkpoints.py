@@ -89,6 +89,10 @@ def test_a_checkpoint_of_another_env_is_refused(tmp_path: Path) -> None:
     assert run(["--env", "fake", "--algo", "random", "--steps", "60", "--run-dir", str(d)]).returncode == 0
     # --resume on another env: refused up front, in one line.
     r = run(["--env", "cartpole", "--algo", "random", "--resume", str(d)])
+    assert r.returncode == 2 and "--env cartpole contradicts the run's env (fake in" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    (d / "config.yaml").unlink()  # a run from before config.yaml: the checkpoint itself says it
+    r = run(["--env", "cartpole", "--algo", "random", "--resume", str(d)])
     assert r.returncode == 2 and "checkpoint of env 'fake'" in r.stderr and "--env fake" in r.stderr
     # --live against a cartpole bridge: the agent refuses the fake checkpoint and never acts; the
     # bridge carries on with its fallback, and the run says why the agent waits.

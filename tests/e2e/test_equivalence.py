@@ -60,7 +60,7 @@ def test_stack_and_direct_loop_learn_the_same(tmp_path: Path, env: str, algo: st
     r = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "scripts" / "train_direct.py"),
+            "-m", "cea_app.train_direct",
             "--env",
             env,
             "--algo",

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-GRID = [sys.executable, str(ROOT / "scripts" / "grid.py")]
+GRID = [sys.executable, "-m", "cea_app.grid"]
 
 
 def states(out: Path) -> dict[str, dict]:

@@ -60,8 +60,9 @@ def scenario() -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small rdqn-cea checkpoint trained through the stack on the default sumo scenario (150 s
-    episodes), then evaluated beside the program on one evaluation seed (``--final-eval 1``)."""
+    """A small rdqn-cea checkpoint trained through the stack on the paper's task (the example
+    controller speaks sumo-rl's default observation; 150 s episodes), then evaluated beside the
+    program and max-pressure on one evaluation seed (``--final-eval 1``)."""
     run_dir = tmp_path_factory.mktemp("live") / "train"
     r = subprocess.run(
         [
@@ -69,6 +70,8 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
             str(STACK),
             "--env",
             "sumo",
+            "--preset",
+            "paper",
             "--algo",
             "rdqn-cea",
             "--steps",
@@ -101,7 +104,7 @@ def test_training_ends_with_a_greedy_evaluation_beside_the_program(checkpoint: P
     report = json.loads((checkpoint.parents[1] / "final_eval.json").read_text())
     assert report["seeds"] == [10000]
     names = [c["controller"] for c in report["controllers"]]
-    assert names[0].startswith("learned (step-") and names[1] == "program"
+    assert names[0].startswith("learned (step-") and names[1:] == ["program", "max-pressure"]
     for c in report["controllers"]:
         assert c["episodes"] == 1 and c["trip_delay"] > 0 and c["departed_total"] > 0
         assert 0 < c["arrived_total"] <= c["departed_total"]
@@ -312,4 +315,4 @@ def test_the_controller_imports_nothing_from_the_project() -> None:
     tree = ast.parse(SIM.read_text())
     modules = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     modules |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-    assert not modules & {"msgs_py", "sim_bridge", "cea_ros", "scripts", "tests"}, modules
+    assert not modules & {"msgs_py", "sim_bridge", "cea_ros", "cea_app", "tests"}, modules

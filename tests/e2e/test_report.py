@@ -40,7 +40,7 @@ def test_table2_by_hand_and_bad_folders_left_out(tmp_path: Path) -> None:
     cells = [{"name": "pendulum/ppo/seed-1", "steps": 100}, {"name": "pendulum/sac/seed-1", "steps": 200}]
     (grid / "grid.json").write_text(json.dumps({"cells": cells}))
     r = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "report.py"), "--grid", str(grid)],
+        [sys.executable, "-m", "cea_app.report", "--grid", str(grid)],
         capture_output=True,
         text=True,
         timeout=120,
@@ -67,7 +67,7 @@ def test_ema_by_hand() -> None:
 
 def test_an_empty_grid_exits_1(tmp_path: Path) -> None:
     r = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "report.py"), "--grid", str(tmp_path)],
+        [sys.executable, "-m", "cea_app.report", "--grid", str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -90,13 +90,13 @@ def test_every_figure_from_a_tiny_grid(tmp_path: Path) -> None:
     out = tmp_path / "out"
     base = str(20 + os.getpid() % 40)
     g = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "grid.py"), "--out", str(out), "--grid", str(tmp_path / "g.json"),
+        [sys.executable, "-m", "cea_app.grid", "--out", str(out), "--grid", str(tmp_path / "g.json"),
          "--domain-base", base],
         capture_output=True, text=True, timeout=240,
     )  # fmt: skip
     assert g.returncode == 0, g.stderr
     r = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "report.py"), "--grid", str(out)],
+        [sys.executable, "-m", "cea_app.report", "--grid", str(out)],
         capture_output=True,
         text=True,
         timeout=120,

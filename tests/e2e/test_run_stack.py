@@ -313,7 +313,7 @@ def test_a_flood_of_malformed_messages_costs_no_fallback(tmp_path: Path) -> None
     # path's logging was throttled ahead of rclpy's logger (~0.5 ms a call), this starved the
     # EventsExecutor's timers and the run hung.
     domain = os.environ.get("ROS_DOMAIN_ID", "0")
-    cmd = [sys.executable, str(ROOT / "scripts" / "bench_flood.py"), "--rates", "2000", "--modes", "composed"]
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_flood.py"), "--rates", "2000", "--modes", "composed"]
     cmd += ["--steps", "3000", "--out", str(tmp_path), "--domain", domain, "--json"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=os.environ.copy(), cwd=ROOT)
     assert r.returncode == 0, (r.stdout + r.stderr)[-2000:]
