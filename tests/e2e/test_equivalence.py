@@ -60,7 +60,8 @@ def test_stack_and_direct_loop_learn_the_same(tmp_path: Path, env: str, algo: st
     r = subprocess.run(
         [
             sys.executable,
-            "-m", "cea_app.train_direct",
+            "-m",
+            "cea_app.train_direct",
             "--env",
             env,
             "--algo",

@@ -97,8 +97,17 @@ def test_the_lookahead_reference_runs_and_names_what_it_needs(tmp_path: Path) ->
     row = json.loads(ev.stdout.splitlines()[-1])
     assert row["controller"] == "lookahead-2" and row["trip_delay"] > 0 and row["switches_per_hour"] > 0
     bad = _run(
-        "evaluate.py", "--lookahead", "2", "--seeds", "10000", "--scenario-dir", str(tmp_path), "--seconds", "200",
-        "--preset", "paper",
+        "evaluate.py",
+        "--lookahead",
+        "2",
+        "--seeds",
+        "10000",
+        "--scenario-dir",
+        str(tmp_path),
+        "--seconds",
+        "200",
+        "--preset",
+        "paper",
     )
     assert bad.returncode == 2 and "--action-mask" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     alone = _run("evaluate.py", "--controller", "longest-queue", "--continuation", "x.ckpt", "--seconds", "200")
