@@ -12,7 +12,17 @@ import textwrap
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
     """The docstrings written under the fields of a dataclass (``x: int = 0`` then ``\"\"\"...\"\"\"``),
-    by field name, read from its source; empty when the source is not available."""
+    by field name, read from its source and its bases' (a field inherited from a shared block, such
+    as PERConfig, keeps its docstring); empty when no source is available."""
+    docs: dict[str, str] = {}
+    for base in reversed(cls.__mro__[1:]):
+        if base is not object and "__dataclass_fields__" in vars(base):
+            docs.update(field_docs(base))
+    return {**docs, **_own_field_docs(cls)}
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
+    """The field docstrings in ``cls``'s own source."""
     try:
         tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     except (OSError, TypeError, SyntaxError):

@@ -32,15 +32,33 @@ def _in_range(name: str, value: float, lo: float, hi: float, lo_open: bool = Fal
         raise ValueError(f"{name} must be a finite number in {lb}{lo}, {hi}{rb}, got {value!r}")
 
 
-def _check_per(cfg: RainbowConfig | DDPGConfig | SACConfig) -> None:
-    _in_range("alpha", cfg.alpha, 0.0, math.inf, hi_open=True)
-    _in_range("beta", cfg.beta, 0.0, 1.0)
-    _in_range("prior_eps", cfg.prior_eps, 0.0, math.inf, lo_open=True, hi_open=True)
-    _nonneg_int("beta_anneal_steps", cfg.beta_anneal_steps)
+@dataclass(frozen=True)
+class PERConfig:
+    """Prioritised replay, the block every replay-based backbone shares (Rainbow, DDPG, SAC, MBPO)."""
+
+    per: bool = False
+    """Prioritised replay (the ``-per`` algos). Set by the factory from the algo name."""
+    alpha: float = 0.2
+    """PER priority exponent (the paper's Rainbow: 0.2). 0 = uniform."""
+    beta: float = 0.6
+    """PER importance-sampling exponent at the start (the paper's Rainbow: 0.6), in [0, 1]."""
+    prior_eps: float = 1e-6
+    """Added to every priority (the row's |TD error|) so that no row gets probability 0 (paper: 1e-6)."""
+    beta_anneal_steps: int = 0
+    """Gradient steps over which beta rises linearly to 1; 0 keeps it at ``beta`` (the default,
+    since the paper gives a fixed beta)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.per, bool):
+            raise ValueError(f"per must be True or False, got {self.per!r}")
+        _in_range("alpha", self.alpha, 0.0, math.inf, hi_open=True)
+        _in_range("beta", self.beta, 0.0, 1.0)
+        _in_range("prior_eps", self.prior_eps, 0.0, math.inf, lo_open=True, hi_open=True)
+        _nonneg_int("beta_anneal_steps", self.beta_anneal_steps)
 
 
 @dataclass(frozen=True)
-class RainbowConfig:
+class RainbowConfig(PERConfig):
     """Rainbow DQN: dueling, noisy (factorised Gaussian), C51, n-step, double Q; PER optional."""
 
     gamma: float = 0.99
@@ -76,17 +94,6 @@ class RainbowConfig:
     """Gradient steps in one training round: the most work one ``update()`` call does."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip (the reference code: 10). 0 disables clipping."""
-    per: bool = False
-    """Prioritised replay (the ``-per`` algos). Set by the factory from the algo name."""
-    alpha: float = 0.2
-    """PER priority exponent (paper: 0.2). 0 = uniform."""
-    beta: float = 0.6
-    """PER importance-sampling exponent at the start (paper: 0.6), in [0, 1]."""
-    prior_eps: float = 1e-6
-    """Added to every priority so that no row gets probability 0 (paper: 1e-6)."""
-    beta_anneal_steps: int = 0
-    """Gradient steps over which beta rises linearly to 1; 0 keeps it at ``beta`` (the default,
-    since the paper gives a fixed beta)."""
 
     def __post_init__(self) -> None:
         _in_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
@@ -104,13 +111,11 @@ class RainbowConfig:
         _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
         if self.batch_size > self.memory_size:
             raise ValueError(f"batch_size ({self.batch_size}) must not exceed memory_size ({self.memory_size})")
-        if not isinstance(self.per, bool):
-            raise ValueError(f"per must be True or False, got {self.per!r}")
-        _check_per(self)
+        super().__post_init__()
 
 
 @dataclass(frozen=True)
-class DDPGConfig:
+class DDPGConfig(PERConfig):
     """DDPG with Gaussian exploration noise and soft-updated target networks; PER optional."""
 
     actor_lr: float = 2e-4
@@ -143,16 +148,6 @@ class DDPGConfig:
     """Gradient steps in one training round: the most work one ``update()`` call does."""
     max_grad_norm: float = 0.0
     """Gradient-norm clip for actor and critic; 0 (the default) disables it."""
-    per: bool = False
-    """Prioritised replay (the ``-per`` algos). Set by the factory from the algo name."""
-    alpha: float = 0.2
-    """PER priority exponent (as the paper's Rainbow: 0.2)."""
-    beta: float = 0.6
-    """PER importance-sampling exponent at the start (as the paper's Rainbow: 0.6), in [0, 1]."""
-    prior_eps: float = 1e-6
-    """Added to every priority (|TD error|) so that none is 0."""
-    beta_anneal_steps: int = 0
-    """Gradient steps over which beta rises linearly to 1; 0 keeps it fixed."""
 
     def __post_init__(self) -> None:
         for name in ("actor_lr", "critic_lr"):
@@ -166,14 +161,13 @@ class DDPGConfig:
         _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})")
-        for name in ("per", "random_warmup"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
-        _check_per(self)
+        if not isinstance(self.random_warmup, bool):
+            raise ValueError(f"random_warmup must be True or False, got {self.random_warmup!r}")
+        super().__post_init__()
 
 
 @dataclass(frozen=True)
-class SACConfig:
+class SACConfig(PERConfig):
     """Soft actor-critic: twin Q critics with soft targets and a learned temperature; a softmax
     policy for discrete actions (SAC-discrete), a tanh-squashed Gaussian for boxes; PER optional.
     Defaults: the paper's SAC-discrete table, for both action kinds."""
@@ -210,16 +204,6 @@ class SACConfig:
     """Gradient steps in one training round: the most work one ``update()`` call does."""
     max_grad_norm: float = 0.0
     """Gradient-norm clip for actor and critics; 0 (the default) disables it."""
-    per: bool = False
-    """Prioritised replay (the ``-per`` algos). Set by the factory from the algo name."""
-    alpha: float = 0.2
-    """PER priority exponent (as the paper's Rainbow: 0.2)."""
-    beta: float = 0.6
-    """PER importance-sampling exponent at the start (as the paper's Rainbow: 0.6), in [0, 1]."""
-    prior_eps: float = 1e-6
-    """Added to every priority (the mean |TD error| of the two critics) so that none is 0."""
-    beta_anneal_steps: int = 0
-    """Gradient steps over which beta rises linearly to 1; 0 keeps it fixed."""
 
     def __post_init__(self) -> None:
         for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
@@ -233,9 +217,7 @@ class SACConfig:
         _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})")
-        if not isinstance(self.per, bool):
-            raise ValueError(f"per must be True or False, got {self.per!r}")
-        _check_per(self)
+        super().__post_init__()
 
 
 @dataclass(frozen=True)
@@ -380,7 +362,9 @@ def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
     fields = {f.name: f for f in dataclasses.fields(config)}
     unknown = sorted(set(overrides) - set(fields))
     if unknown:
-        raise ValueError(f"unknown {type(config).__name__} option(s) {unknown}; valid: {', '.join(fields)}")
+        shared = [f.name for f in dataclasses.fields(PERConfig)] if isinstance(config, PERConfig) else []
+        names = [n for n in fields if n not in shared] + shared  # the algorithm's own first
+        raise ValueError(f"unknown {type(config).__name__} option(s) {unknown}; valid: {', '.join(names)}")
     values = {}
     for k, v in overrides.items():
         default = getattr(config, k)
