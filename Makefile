@@ -45,8 +45,11 @@ run: install
 	$(PY) -m cea_app.train --env $(ENV) $(RUN_ARGS) $(ARGS)
 
 # pytest's own exit code is kept in $(VENV)/.pytest-rc (make itself exits 2 on any failure).
+# Two workers (pytest-xdist), each test file on one of them, each worker on its own ROS domain;
+# JOBS=0 runs the tests in this process, one after the other.
+JOBS ?= 2
 test: install
-	@$(PY) -m pytest -q $(ARGS); rc=$$?; echo $$rc > $(VENV)/.pytest-rc; exit $$rc
+	@$(PY) -m pytest -q $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadfile) $(ARGS); rc=$$?; echo $$rc > $(VENV)/.pytest-rc; exit $$rc
 
 # The pure tier alone (no SUMO process, no ROS): about a minute and a half here.
 test-unit: install

@@ -181,13 +181,15 @@ rewarded for); the scenario's (demand, length, files) may differ when it is eval
 
 def run_config_of(path: Path) -> Path | None:
     """The ``config.yaml`` of a run folder, or of the run a checkpoint file belongs to
-    (``RUN/checkpoints/x.ckpt``); None when there is none (an older run, a bare file)."""
-    from cea_app.presets import RUN_CONFIG
+    (``RUN/checkpoints/x.ckpt``), or a rollout run's ``task.json``; None when there is none (an
+    older run, a bare file)."""
+    from cea_app.presets import ROLLOUT_TASK, RUN_CONFIG
 
     folder = path if path.is_dir() else path.parent
     for d in (folder, folder.parent):
-        if (d / RUN_CONFIG).is_file():
-            return d / RUN_CONFIG
+        for name in (RUN_CONFIG, ROLLOUT_TASK):
+            if (d / name).is_file():
+                return d / name
     return None
 
 

@@ -39,6 +39,9 @@ out when the scenario is a net given by path (``--net``)."""
 RUN_CONFIG = "config.yaml"
 """The file in a run folder that holds the run's resolved configuration."""
 
+ROLLOUT_TASK = "task.json"
+"""The file in a ``cea-train-rollout`` folder that holds the SUMO options it was labelled with."""
+
 AGENT_KEYS = ("algo", "overrides")
 """What a ``--config`` file's ``agent`` section may set."""
 
@@ -128,6 +131,12 @@ def read_config_file(path: Path, name: str = "", preset: str = "") -> TaskConfig
     anything it may not hold)."""
     from sim_bridge.backends import ENV_NAMES
 
+    if path.name == ROLLOUT_TASK:  # a rollout run's record: the SUMO options it was labelled with
+        try:
+            options = json.loads(path.read_text())["options"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path} holds no task options ({type(exc).__name__}: {exc})") from None
+        return TaskConfig(name=name or str(path), env="sumo", options=check_options("sumo", options, str(path)))
     doc = _read_yaml(path)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: want a mapping with bridge: ros__parameters: (and optionally agent:)")
@@ -254,3 +263,43 @@ def config_yaml(env: str, options: dict[str, Any], algo: str, overrides: dict[st
     doc = {"bridge": {"ros__parameters": bridge}, "agent": {"ros__parameters": agent}}
     lines = "".join(f"# {line}\n" for line in header.splitlines())
     return lines + yaml.safe_dump(doc, sort_keys=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``cea-presets``: list the task presets; ``show NAME [--algo A]`` prints one with the algo's
+    tuned settings as a ``--config`` / ROS 2 parameters file; ``path NAME`` prints its file."""
+    import sys
+
+    from cea_app.cli import OneLineParser
+
+    p = OneLineParser(prog="cea-presets", description="The task presets and their tuned settings.")
+    sub = p.add_subparsers(dest="what")
+    show = sub.add_parser("show", help="a preset as a --config file and ROS 2 parameters file")
+    show.add_argument("name")
+    show.add_argument("--algo", default="auto", help="whose tuned settings to include (default auto)")
+    path = sub.add_parser("path", help="the preset's file (a ROS 2 parameters file for the bridge)")
+    path.add_argument("name")
+    args = p.parse_args(argv)
+    try:
+        if args.what is None:
+            for name in task_names():
+                text = (PRESET_DIR / "tasks" / f"{name}.yaml").read_text()
+                comment = " ".join(x.lstrip("# ") for x in text.splitlines() if x.startswith("#"))
+                print(f"{name:<10} {comment.split(': ', 1)[-1].split('. ')[0].rstrip('.')}")
+            return 0
+        preset = load_preset(args.name)
+        if args.what == "path":
+            print(PRESET_DIR / "tasks" / f"{args.name}.yaml")
+            return 0
+        algo = resolve_auto(args.algo, preset.env)
+        overrides = hyperparameters(algo, preset.name)
+        header = f"--preset {preset.name} --algo {algo}: cea-bridge / cea-agent --ros-args --params-file FILE"
+        print(config_yaml(preset.env, preset.options, algo, overrides, header), end="")
+    except ValueError as exc:
+        print(f"cea-presets: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

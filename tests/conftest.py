@@ -1,7 +1,8 @@
 """Test isolation and ROS helpers.
 
 Every test session gets its own ROS_DOMAIN_ID and loopback-only discovery, so parallel runs do
-not hear each other and no traffic leaves the machine. Node tests make their own Context.
+not hear each other and no traffic leaves the machine; under pytest-xdist (``make test`` runs two
+workers) each worker takes the next domain after the session's. Node tests make their own Context.
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 if os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] != "LOCALHOST":
     raise RuntimeError("tests must run with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+if _WORKER.startswith("gw"):  # one domain per worker (0-101, the range safe on Linux)
+    os.environ["ROS_DOMAIN_ID"] = str((int(os.environ["ROS_DOMAIN_ID"]) + int(_WORKER[2:])) % 102)
 
 
 TIERS = ("unit", "sumo", "ros", "e2e")

@@ -281,9 +281,12 @@ def test_a_second_bridge_on_the_namespace_stops_an_exclusive_run(tmp_path: Path)
 
 
 def test_a_trainer_that_recorded_nothing_exits_1(tmp_path: Path) -> None:
+    # a name of its own: a "trainer" of an earlier test, killed, stays in the graph until its lease
+    # runs out, and SIGTERM sent before rclpy's handler is in place just kills (returncode -15)
+    name = f"trainer_{os.getpid()}_{time.monotonic_ns() % 1_000_000}"
     proc = subprocess.Popen(
         [sys.executable, "-m", "cea_ros.nodes.trainer_node", "--ros-args", "-p", "ns:=nobody_here"]
-        + ["-p", f"run_dir:={tmp_path / 'r'}", "-p", "final_checkpoint:=false"],
+        + ["-p", f"run_dir:={tmp_path / 'r'}", "-p", "final_checkpoint:=false", "-r", f"__node:={name}"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -295,7 +298,7 @@ def test_a_trainer_that_recorded_nothing_exits_1(tmp_path: Path) -> None:
     watcher = rclpy.create_node("watcher", context=ctx)
     try:  # SIGTERM once the trainer is up (before, Python's default handler would just kill it)
         deadline = time.monotonic() + 60
-        while "trainer" not in watcher.get_node_names() and time.monotonic() < deadline:
+        while name not in watcher.get_node_names() and time.monotonic() < deadline:
             time.sleep(0.2)
     finally:
         watcher.destroy_node()

@@ -498,6 +498,35 @@ def test_a_task_preset_is_a_ros_parameters_file_for_the_bridge(name: str) -> Non
         ctx.try_shutdown()
 
 
+def test_a_shown_preset_starts_the_bridge_and_the_agent_with_its_settings(tmp_path, capsys) -> None:
+    """``cea-presets show traffic --algo rdqn > f.yaml``: the task for the bridge, the algo and its
+    tuned overrides for the agent, from one parameters file."""
+    import json
+
+    import rclpy
+    from rclpy.context import Context
+
+    from cea_app.presets import main
+
+    assert main(["show", "traffic", "--algo", "rdqn"]) == 0
+    path = tmp_path / "traffic.yaml"
+    path.write_text(capsys.readouterr().out)
+    ctx = Context()
+    rclpy.init(args=["--ros-args", "--params-file", str(path)], context=ctx)
+    try:
+        bridge = BridgeNode(None, {"ns": NS, "autostart": False}, context=ctx)
+        agent = AgentNode(None, {"ns": NS}, context=ctx)
+        try:
+            assert bridge._options.observation == "traffic" and bridge._options.min_phase == 20
+            assert agent.cfg.algo == "rdqn"
+            assert json.loads(agent.cfg.overrides) == {"gamma": 0.95, "v_min": -30.0, "v_max": 0.0}
+        finally:
+            agent.destroy_node()
+            bridge.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
 def test_every_node_parameter_is_described_by_its_field_docstring(ros_context) -> None:
     from node_common.params import field_docs
     from sim_bridge.config import BridgeConfig
