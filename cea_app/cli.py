@@ -43,21 +43,37 @@ def _help(doc: str) -> str:
     the fields it names (``net`` or snake_case) written as their flags."""
     import re
 
-    flags = {**SUMO_FLAGS, "episode_steps": "--episode-steps"}
+    flags = {**SUMO_FLAGS, **STACK_FLAGS, "episode_steps": "--episode-steps"}
     text = doc.split(". ")[0].rstrip(".").replace("None:", "default:")
     text = re.sub(r"``([a-z_]+)``", lambda m: flags.get(m[1], m[1]), text)
     return re.sub(r"\b[a-z]+(?:_[a-z]+)+\b", lambda m: flags.get(m[0], m[0]), text).replace("``", "")
+
+
+STACK_FLAGS: dict[str, str] = {
+    "steps": "--steps",
+    "episodes": "--episodes",
+    "seed": "--seed",
+    "run_dir": "--run-dir",
+    "ns": "--ns",
+    "mode": "--mode",
+    "checkpoint_every": "--checkpoint-every",
+    "keep_last": "--keep-last",
+    "eval_every": "--eval-every",
+    "processes": "--processes",
+    "executor": "--executor",
+    "sim_time": "--sim-time",
+    "exclusive_roles": "--exclusive-roles",
+}
+"""StackConfig field -> its ``cea-train`` flag; type, default and help come from the dataclass. The
+fields not listed are set from other flags (``--env``, ``--algo``, ``--set``, ``--resume``,
+``--checkpoint``, the SUMO flags) or recorded only (``preset``)."""
 
 
 def add_sumo_args(p: argparse.ArgumentParser) -> None:
     """``--preset`` and ``--config`` (:mod:`cea_app.presets`), then the SUMO scenario and task flags
     (used by the sumo env only), derived from SumoOptions: each flag's type and help are its
     field's. A flag left out is None here: the preset's, the file's or the field's default applies."""
-    import dataclasses
-    import typing
-
     from cea_app.presets import task_names
-    from node_common.docs import field_docs
     from sim_bridge.backends import OBSERVATIONS, REWARDS, SumoOptions
 
     t = p.add_argument_group("task")
@@ -73,12 +89,26 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="a YAML file of task (and agent) settings, in a preset's form, e.g. a run's RUN_DIR/config.yaml",
     )
-    docs = field_docs(SumoOptions)
-    hints = typing.get_type_hints(SumoOptions)
-    fields = {f.name: f for f in dataclasses.fields(SumoOptions)}
-    choices: dict[str, Sequence[str]] = {"reward": REWARDS, "observation": OBSERVATIONS}
     g = p.add_argument_group("sumo scenario")
-    for name, flag in SUMO_FLAGS.items():
+    add_field_flags(g, SumoOptions, SUMO_FLAGS, {"reward": REWARDS, "observation": OBSERVATIONS}, unset=True)
+
+
+def add_field_flags(
+    g: Any, cls: type, flags: dict[str, str], choices: dict[str, Sequence[str]] | None = None, unset: bool = False
+) -> None:
+    """One flag per field of the dataclass ``cls`` named in ``flags`` (field -> flag): its type,
+    default and help (the field's docstring) are the field's. ``unset``: every flag defaults to None
+    (a preset or a file then fills what is left out; the help still shows the field's default).
+    A bool field is a switch (``use_libsumo`` is ``--traci``, which turns it off)."""
+    import typing
+
+    from node_common.docs import field_docs
+
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    choices = choices or {}
+    for name, flag in flags.items():
         default = fields[name].default
         help_ = _help(docs.get(name, ""))
         if name == "use_libsumo":
@@ -90,7 +120,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
                 help="TraCI with a sumo subprocess instead of libsumo",
             )
         elif hints[name] is bool:
-            g.add_argument(flag, dest=name, action="store_true", default=None, help=help_)
+            g.add_argument(flag, dest=name, action="store_true", default=None if unset else default, help=help_)
         else:
             kind = next(t for t in (int, float, str) if t in (hints[name], *typing.get_args(hints[name])))
             shown = "" if default in (None, "") else f" (default {default})"
@@ -99,7 +129,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
                 flag,
                 dest=name,
                 type=kind,
-                default=None,
+                default=None if unset else default,
                 choices=choices.get(name),
                 metavar=metavar,
                 help=help_ + shown,

@@ -15,9 +15,11 @@ import sys
 from pathlib import Path
 
 from cea_app.cli import (
+    STACK_FLAGS,
     SUMO_FLAGS,
     OneLineParser,
     ResolvedTask,
+    add_field_flags,
     add_sumo_args,
     flag_options,
     parse_set,
@@ -38,6 +40,7 @@ from cea_app.stack import (
 from cea_ros.core.algos import ALGOS
 from node_common.runtime import EXECUTORS
 from sim_bridge.backends import ENV_NAMES, check_backend
+from sim_bridge.config import MODES
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,16 +50,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--env", default=None, choices=ENV_NAMES, help=f"simulator (default: the preset's or --config's, else {d.env})"
     )
-    p.add_argument(
-        "--steps",
-        type=int,
-        default=d.steps,
-        help=f"decisions to run in this sitting (default {d.steps}; with --resume: on top of the checkpoint's)",
-    )
-    p.add_argument("--episodes", type=int, default=d.episodes, help="stop after N episodes (0 = no limit)")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--run-dir", default=d.run_dir, help="output folder (default runs/<env>-<time>)")
-    p.add_argument("--ns", default=d.ns, help="entity namespace (default: the env's own)")
     p.add_argument(
         "--algo",
         default=None,
@@ -70,24 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="algorithm config override, repeatable (cea.KEY for the augmenter); on top of the preset's",
     )
-    p.add_argument("--mode", default=d.mode, choices=("lockstep", "live"))
     p.add_argument("--episode-steps", type=int, default=None, help="decisions per episode (default: the env's own)")
     p.add_argument("--resume", metavar="DIR", default="", help="continue the run in DIR from its newest checkpoint")
-    p.add_argument(
-        "--checkpoint-every", type=int, default=d.checkpoint_every, help="checkpoint every N steps (0: final only)"
-    )
-    p.add_argument(
-        "--keep-last",
-        type=int,
-        default=d.keep_last,
-        help=f"step checkpoints kept (default {StackConfig.keep_last})",
-    )
-    p.add_argument(
-        "--eval-every",
-        type=int,
-        default=d.eval_every,
-        help="a greedy evaluation episode after every N training steps, logged to eval.csv (0: none)",
-    )
     p.add_argument(
         "--final-eval",
         type=int,
@@ -103,20 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
     p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="ROS topic remap (repeatable)")
-    p.add_argument("--processes", action="store_true", help="each node in its own OS process")
-    p.add_argument("--executor", default=d.executor, choices=EXECUTORS, help=f"rclpy executor (default: {d.executor})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--sim-time",
-        action="store_true",
-        help="agent and trainer use_sim_time (follow /clock; costs two callbacks per step)",
-    )
-    p.add_argument(
-        "--exclusive-roles",
-        action="store_true",
-        help="stop and exit 1 when a second publisher appears on a role topic (another stack on the "
-        "namespace); default: warn, name it, go on",
-    )
+    add_field_flags(p.add_argument_group("run"), StackConfig, STACK_FLAGS, {"mode": MODES, "executor": EXECUTORS})
     add_sumo_args(p)
     return p
 
@@ -194,24 +159,13 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--resume DIR continues DIR: leave --run-dir out")
         task = resolve_run_task(args)
         cfg = StackConfig(
-            env=task.env,
-            steps=args.steps,
-            episodes=args.episodes,
-            seed=args.seed,
+            **{name: getattr(args, name) for name in STACK_FLAGS if name != "run_dir"},
             run_dir=args.resume or args.run_dir,
-            ns=args.ns,
+            env=task.env,
             algo=task.algo,
-            mode=args.mode,
-            processes=args.processes,
-            executor=args.executor,
             resume=bool(args.resume),
-            checkpoint_every=args.checkpoint_every,
-            keep_last=args.keep_last,
             overrides=task.overrides,
             live_checkpoint=args.checkpoint,
-            sim_time=args.sim_time,
-            eval_every=args.eval_every,
-            exclusive_roles=args.exclusive_roles,
             backend=task.options,
             preset=task.preset,
         )

@@ -25,7 +25,8 @@ class StackConfig:
     env: str = "fake"
     """Simulator (one of ENV_NAMES)."""
     steps: int = DEFAULT_STEPS
-    """Decisions to run (0 = until --episodes or interrupted)."""
+    """Decisions to run in this sitting (with --resume: on top of the checkpoint's; 0 = until
+    --episodes or interrupted)."""
     episodes: int = 0
     """Stop after this many episodes (0 = no limit)."""
     seed: int = 0

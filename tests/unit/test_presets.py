@@ -162,3 +162,22 @@ def test_a_checkpoint_brings_its_task_and_a_contradicting_flag_is_one_line(tmp_p
     take_task_from(bare, tmp_path / "a" / "b" / "elsewhere.ckpt")  # no run folder: nothing taken
     assert bare.config is None
     json.dumps(task.overrides)  # the overrides are plain data
+
+
+def test_resume_reuses_the_recorded_configuration_and_refuses_a_contradiction(tmp_path: Path) -> None:
+    from cea_app.train import build_parser, resolve_run_task
+
+    task = resolve_task(_args("--preset", "congested", "--algo", "rdqn"))
+    (tmp_path / "config.yaml").write_text(config_yaml("sumo", task.options, "rdqn", task.overrides, ""))
+    again = resolve_run_task(build_parser().parse_args(["--resume", str(tmp_path), "--set", "lr=0.002"]))
+    assert (again.env, again.algo, again.options) == ("sumo", "rdqn", task.options)
+    assert again.overrides == {**task.overrides, "lr": 0.002}  # --set adds to what was recorded
+    same = resolve_run_task(build_parser().parse_args(["--resume", str(tmp_path), "--min-phase-s", "20"]))
+    assert same.options == task.options  # a flag that agrees is fine
+    for argv, match in (
+        (["--min-phase-s", "10"], "--min-phase-s 10 contradicts the run's task \\(min_phase 20 in"),
+        (["--algo", "rdqn-cea"], "--algo rdqn-cea contradicts the run's algo \\(rdqn in"),
+        (["--preset", "traffic"], "reuses its config.yaml; leave --preset and --config out"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            resolve_run_task(build_parser().parse_args(["--resume", str(tmp_path), *argv]))
