@@ -23,10 +23,11 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c "import random; print(random.randin
 
 .PHONY: install run test test-unit lint typecheck clean
 
+# --no-compile: Python compiles what it imports on first use (about 40 s less to install here).
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
+	$(PY) -m pip install --quiet --no-compile -e '.[$(EXTRAS)]'
 	touch $@
 
 # The optional AMX kernel of the nearest-neighbour search (cea_ros/core/nn_amx.py). A failed build

@@ -52,12 +52,7 @@ def _sumo_config(o: SumoOptions) -> SumoConfig:
         scenario_seed=o.scenario_seed,
         demand_scale=o.demand_scale,
         demand_per_episode=o.demand_per_episode,
-        reward=o.reward,
-        use_libsumo=o.use_libsumo,
-        controller_obs=o.controller_obs,
-        observation=o.observation,
-        detection_m=float(o.detection_m),
-        action_mask=o.action_mask,
+        **{**o.task_fields(), "detection_m": float(o.detection_m)},
         min_phase=o.min_phase or 0,  # SumoConfig: 0 = yellow + min green, no limit
         max_green_s=o.max_green_s or 0,
         max_red_s=o.max_red_s or 0,

@@ -7,6 +7,7 @@ ROS parameter it is declared typed but unset, so ``ros2 param get`` shows it as 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,8 +59,50 @@ class HighwayOptions:
 
 
 @dataclass(frozen=True)
-class SumoOptions:
-    """A SUMO scenario (the project's intersection, or a net by path) and how it is controlled."""
+class SumoTask:
+    """What a SUMO learner sees, is rewarded for and may ask: the fields the request
+    (:class:`SumoOptions`) and the resolved scenario (``sim_bridge.backends.sumo.SumoConfig``)
+    share, described and checked once."""
+
+    reward: str = "diff-waiting-time"
+    """Reward, one of diff-waiting-time, queue, pressure, average-speed (sumo-rl's), halting, wait,
+    delay (level rewards, see sim_bridge.backends.sumo_features)."""
+    observation: str = "default"
+    """Observation, ``default`` (sumo-rl's) or ``traffic`` (time in phase; queue, approaching
+    vehicles and wait per lane within detection_m)."""
+    detection_m: float = 150.0
+    """Metres before the stop line the ``traffic`` observation sees."""
+    action_mask: bool = False
+    """Declare which phases are feasible (``mask:<k>`` components, named in the spec's action mask):
+    agents then never ask for a change the minimum phase refuses."""
+    controller_obs: bool = False
+    """Append the classical controllers' features (ctl:*) to the observation; keep False for
+    learning agents."""
+    use_libsumo: bool = True
+    """libsumo in the worker process (fast); False: a sumo subprocess over TraCI."""
+
+    def __post_init__(self) -> None:
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward {self.reward!r} is not one of {', '.join(REWARDS)}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation {self.observation!r} is not one of {', '.join(OBSERVATIONS)}")
+        if not (
+            isinstance(self.detection_m, (int, float)) and math.isfinite(self.detection_m) and self.detection_m > 0
+        ):
+            raise ValueError(f"detection_m must be > 0 m, got {self.detection_m!r}")
+        for name in ("action_mask", "controller_obs", "use_libsumo"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+
+    def task_fields(self) -> dict[str, Any]:
+        """The shared fields' values (to build the other form from this one)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(SumoTask)}
+
+
+@dataclass(frozen=True)
+class SumoOptions(SumoTask):
+    """A SUMO scenario (the project's intersection, or a net by path) and how it is controlled: the
+    request, where None means the scenario's own (the bridge's parameters, the flags, the presets)."""
 
     episode_steps: int | None = None
     """Decisions per episode (5 s each); None: seconds / 5."""
@@ -72,16 +115,6 @@ class SumoOptions:
     net given by path."""
     seconds: int | None = None
     """Simulated seconds per episode, a multiple of 5; None: episode_steps x 5, else 2000."""
-    reward: str = "diff-waiting-time"
-    """Reward, one of diff-waiting-time, queue, pressure, average-speed (sumo-rl's), halting, wait,
-    delay (level rewards, see sim_bridge.backends.sumo_features)."""
-    observation: str = "default"
-    """Observation, ``default`` (sumo-rl's) or ``traffic`` (time in phase; queue, approaching
-    vehicles and wait per lane within detection_m)."""
-    detection_m: float = 150.0
-    """Metres before the stop line the ``traffic`` observation sees."""
-    action_mask: bool = False
-    """Declare which phases are feasible (``mask:<k>`` components, named in the spec's action mask)."""
     min_phase: int | None = None
     """Minimum seconds a phase is shown, its yellow included; None: yellow 2 + min green 5."""
     max_green_s: int | None = None
@@ -94,11 +127,6 @@ class SumoOptions:
     demand_per_episode: bool = False
     """The project's intersection: each episode's demand is drawn from its seed (else one demand,
     ``scenario_seed``, for every episode)."""
-    use_libsumo: bool = True
-    """libsumo in the worker process (fast); False: a sumo subprocess over TraCI."""
-    controller_obs: bool = False
-    """Append the classical controllers' features (ctl:*) to the observation; keep False for
-    learning agents."""
     scenario_dir: str = ""
     """Cache folder of generated scenarios; empty = ~/.cache/cea-ros/scenarios
     ($XDG_CACHE_HOME/cea-ros/scenarios)."""
@@ -106,18 +134,13 @@ class SumoOptions:
     """Seed of the generated intersection's demand (the episode seed drives SUMO itself)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         _at_least("episode_steps", self.episode_steps, 1, "", "seconds / 5")
         if bool(self.net) != bool(self.route):
             raise ValueError("a SUMO scenario by path needs both net and route (--net F --route F)")
         _at_least("begin", self.begin, 0, " s", "the scenario's start")
         if self.seconds is not None and (self.seconds < 5 or self.seconds % 5):
             raise ValueError(f"seconds must be a positive multiple of 5 s (leave it out for 2000), got {self.seconds}")
-        if self.reward not in REWARDS:
-            raise ValueError(f"reward {self.reward!r} is not one of {', '.join(REWARDS)}")
-        if self.observation not in OBSERVATIONS:
-            raise ValueError(f"observation {self.observation!r} is not one of {', '.join(OBSERVATIONS)}")
-        if not self.detection_m > 0:
-            raise ValueError(f"detection_m must be > 0 m, got {self.detection_m}")
         _at_least("min_phase", self.min_phase, 1, " s", "yellow + min green")
         _at_least("max_green_s", self.max_green_s, 1, " s", "no limit")
         _at_least("max_red_s", self.max_red_s, 1, " s", "no limit")

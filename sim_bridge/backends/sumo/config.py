@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from sim_bridge.backends import sumo_features as features
+from sim_bridge.backends.options import SumoTask
 from sim_bridge.safety import SafetyConfig
 
 SUMO_RL_REWARDS = features.SUMO_RL_REWARDS
@@ -71,9 +72,11 @@ def resolve_sumo_home() -> str:
     return os.environ["SUMO_HOME"]
 
 
-@dataclass(frozen=True)
-class SumoConfig:
-    """One SUMO scenario and how it is controlled."""
+@dataclass(frozen=True, kw_only=True)
+class SumoConfig(SumoTask):
+    """One SUMO scenario, resolved (its files, start and length known), and how it is controlled:
+    what the workers run. The learner's side (reward, observation, ...) is :class:`SumoTask`'s,
+    shared with the request, :class:`~sim_bridge.backends.options.SumoOptions`."""
 
     net: str
     """SUMO network (``.net.xml``) with exactly one traffic light."""
@@ -96,23 +99,9 @@ class SumoConfig:
     """Safety layer: longest green, yellow included (0: none); then the longest-waiting phase is served."""
     max_red_s: int = 0
     """Safety layer: longest a phase may wait for its green (0: none)."""
-    reward: str = "diff-waiting-time"
-    """Reward: one of :data:`REWARDS`."""
-    observation: str = "default"
-    """Observation: one of :data:`sumo_features.OBSERVATIONS`."""
-    detection_m: float = 150.0
-    """``traffic`` observation: metres before the stop line in which vehicles are counted."""
-    action_mask: bool = False
-    """Append ``mask:<k>`` (1 = phase k would be shown after this decision) and declare them as the
-    spec's ``action_mask``: agents then never ask for a change the minimum phase refuses."""
     route_per_episode: str = ""
     """JSON of an :class:`~sim_bridge.scenarios.intersection.IntersectionConfig`: each episode gets
     its own demand, generated with the episode's seed (empty: the ``route`` file every episode)."""
-    use_libsumo: bool = True
-    """True: libsumo inside the worker process (fast). False: a ``sumo`` subprocess over TraCI."""
-    controller_obs: bool = False
-    """Append the classical controllers' features (:data:`CONTROLLER_LABELS`) to the observation.
-    Leave False for learning agents (the paper's observation)."""
     sumo_warnings: bool = False
     """Let SUMO print its warnings (into the worker log)."""
     work_dir: str = ""
@@ -123,6 +112,7 @@ class SumoConfig:
     """Start the next episode's worker while the current episode runs (hides its start-up)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("begin", "seconds", "delta_time", "yellow_time", "min_green"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
@@ -141,14 +131,6 @@ class SumoConfig:
             raise ValueError(
                 f"seconds must be a positive multiple of delta_time ({self.delta_time} s), got {self.seconds}"
             )
-        if self.reward not in REWARDS:
-            raise ValueError(f"reward {self.reward!r} is not one of {', '.join(REWARDS)}")
-        if self.observation not in features.OBSERVATIONS:
-            raise ValueError(f"observation {self.observation!r} is not one of {', '.join(features.OBSERVATIONS)}")
-        if not (
-            isinstance(self.detection_m, (int, float)) and math.isfinite(self.detection_m) and self.detection_m > 0
-        ):
-            raise ValueError(f"detection_m must be > 0 m, got {self.detection_m!r}")
         if self.min_phase and self.min_phase < self.yellow_time + self.min_green:
             raise ValueError(
                 f"min_phase must be 0 (= yellow_time + min_green) or >= yellow_time + min_green "
