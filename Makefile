@@ -23,11 +23,12 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c "import random; print(random.randin
 
 .PHONY: install run test test-unit lint typecheck clean
 
-# --no-compile: Python compiles what it imports on first use (about 40 s less to install here).
+# pip compiles the .pyc files here: keep it (this machine sets PYTHONDONTWRITEBYTECODE=1, so with
+# --no-compile every import compiled torch from source again, and the tests took 708 s, not 470).
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet --no-compile -e '.[$(EXTRAS)]'
+	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
 	touch $@
 
 # The optional AMX kernel of the nearest-neighbour search (cea_ros/core/nn_amx.py). A failed build

@@ -48,6 +48,8 @@ class CheckpointScheduler:
         self._now = now
         self._next = start_steps - start_steps % every + every if every else 0
         self._asked_at = 0.0
+        self.final_asked = False
+        """The final checkpoint was asked for: what the trainer records after it is not in it."""
         self._final_due: int | None = None  # the bridge's step count when it said it is done
         self._final_due_at = 0.0  # when the bridge said so, or the recorded count last moved since
         self._final_seen = 0  # the recorded count at that moment
@@ -83,6 +85,7 @@ class CheckpointScheduler:
     def asked(self, final: bool) -> None:
         """The agent was asked."""
         self.state = State.IN_FLIGHT_FINAL if final else State.IN_FLIGHT
+        self.final_asked = self.final_asked or final
         self._asked_at = self._now()
 
     def unavailable(self, final: bool) -> None:

@@ -56,7 +56,7 @@ class TrainerSession:
         swept = self.store.sweep()  # the trainer is the folder's one writer
         if swept:
             warn(f"removed {swept} temporary file(s) an interrupted checkpoint write left in {self.store.dir}")
-        self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
+        self.drops: dict[str, int] = {k: 0 for k in (*REJECT_KINDS, "after_final")}
         self.drops_no_spec = 0
         self.spec_mismatch = 0
         self.node_stats: dict[str, dict[str, str]] = {}
@@ -132,7 +132,13 @@ class TrainerSession:
         return True
 
     def on_reward(self, rew: Reward) -> bool:
-        """Record a decoded reward; True when a periodic checkpoint is due now."""
+        """Record a decoded reward; True when a periodic checkpoint is due now. A reward that arrives
+        once the final checkpoint was asked for is counted (``after_final``) and not recorded: the
+        run's record then ends where its final checkpoint does, and a resume goes on from both (a
+        killed bridge's last rewards can trail the trainer's final request under load)."""
+        if self.schedule.final_asked:
+            self.drops["after_final"] += 1
+            return False
         dropped = self.recorder.add(rew, self.node_stats.get("agent", {}))
         if dropped:
             self.drops[dropped] += 1

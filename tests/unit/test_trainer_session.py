@@ -175,3 +175,19 @@ def test_a_state_older_than_the_last_written_is_refused_as_a_replay(tmp_path: Pa
     r.on_spec(SPEC)
     r.asked(final=True)
     assert r.save_state(at(9)) is False and r.save_state(at(11))
+
+
+def test_rewards_after_the_final_request_are_counted_not_recorded(tmp_path: Path) -> None:
+    """The record ends where the final checkpoint does: a killed bridge's last rewards, late under
+    load, would otherwise make the summary's steps run past the checkpoint a resume starts from."""
+    logs: list[str] = []
+    s = session(tmp_path, logs)
+    assert s.on_spec(SPEC)
+    for t in range(5):
+        s.on_reward(rew(0, t))
+    s.asked(final=True)
+    for t in range(5, 8):
+        assert s.on_reward(rew(0, t)) is False
+    s.save_state(state(1))
+    assert (tmp_path / "checkpoints" / "step-000000005.ckpt").exists()
+    assert s.summary()["steps"] == 5 and s.drops["after_final"] == 3
