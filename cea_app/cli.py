@@ -193,10 +193,14 @@ def resolve_task(args: argparse.Namespace, env: str | None = None, controller_ob
     if controller_obs:
         flags["controller_obs"] = True
     from_preset = dict(preset.options) if preset else {}
-    if (config and config.options.get("net")) or flags.get("net"):
-        for key in INTERSECTION_ONLY:  # the project's intersection only: not for a net by path
-            from_preset.pop(key, None)
-    options = {**from_preset, **(config.options if config else {}), **check_options(chosen, flags, "flags")}
+    from_config = dict(config.options) if config else {}
+    # the project's intersection only: not for a net by path (a net given here leaves out what the
+    # layers below it set of these; a flag of them beside --net is still refused)
+    for layer, net in ((from_preset, from_config.get("net") or flags.get("net")), (from_config, flags.get("net"))):
+        if net:
+            for key in INTERSECTION_ONLY:
+                layer.pop(key, None)
+    options = {**from_preset, **from_config, **check_options(chosen, flags, "flags")}
     options = non_default(chosen, options)
     algo = getattr(args, "algo", None) or (config.algo if config else "") or "auto"
     hyper = hyperparameters(resolve_auto(algo, chosen), preset.name) if preset and algo != "random" else {}
@@ -204,9 +208,10 @@ def resolve_task(args: argparse.Namespace, env: str | None = None, controller_ob
     return ResolvedTask(chosen, options, algo, overrides, preset.name if preset else "")
 
 
-TASK_KEYS = ("observation", "detection_m", "action_mask", "reward", "min_phase", "max_green_s", "max_red_s")
+TASK_KEYS = ("observation", "detection_m", "action_mask", "reward", "min_phase")
 """The SUMO options a trained controller is bound to (what it observes, how it may act, what it was
-rewarded for); the scenario's (demand, length, files) may differ when it is evaluated."""
+rewarded for); the scenario's (demand, length, files) and the safety layer's (``max_green_s``,
+``max_red_s``: a deployment's bound on any controller) may differ when it is evaluated."""
 
 
 def run_config_of(path: Path) -> Path | None:

@@ -39,7 +39,7 @@ from cea_app.stack import (
 )
 from cea_ros.core.algos import ALGOS
 from node_common.runtime import EXECUTORS
-from sim_bridge.backends import ENV_NAMES, check_backend
+from sim_bridge.backends import ENV_NAMES, check_backend, options_for
 from sim_bridge.config import MODES
 
 
@@ -100,13 +100,12 @@ def resolve_run_task(args: argparse.Namespace) -> ResolvedTask:
     for name in (*SUMO_FLAGS, "episode_steps"):
         setattr(bare, name, None)
     task = resolve_task(bare)
+    full = options_for(task.env, task.options)  # the defaults too: a flag may restate one
     for name, value in given.items():
-        if task.options.get(name) != value:
+        theirs = getattr(full, name, None)
+        if theirs != value:
             flag = SUMO_FLAGS.get(name, "--episode-steps")
-            raise ValueError(
-                f"{flag} {value} contradicts the run's task ({name} {task.options.get(name)} in {recorded}); "
-                "leave it out"
-            )
+            raise ValueError(f"{flag} {value} contradicts the run's task ({name} {theirs} in {recorded}); leave it out")
     for name, value in (("--env", args.env), ("--algo", args.algo)):
         if value and value != getattr(task, name[2:]):
             theirs = getattr(task, name[2:])
@@ -183,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if cfg.run_dir == "":
         cfg = dataclasses.replace(cfg, run_dir=str(cfg.resolved_run_dir()))
-    if not cfg.resume and not cfg.live_checkpoint:
+    if not cfg.live_checkpoint:  # a resume writes it again: its --set may have added to it
         write_run_config(cfg, raw)
     runner = run_processes if cfg.processes else run_in_process
     try:

@@ -174,6 +174,7 @@ def test_resume_reuses_the_recorded_configuration_and_refuses_a_contradiction(tm
     assert again.overrides == {**task.overrides, "lr": 0.002}  # --set adds to what was recorded
     same = resolve_run_task(build_parser().parse_args(["--resume", str(tmp_path), "--min-phase-s", "20"]))
     assert same.options == task.options  # a flag that agrees is fine
+    assert resolve_run_task(build_parser().parse_args(["--resume", str(tmp_path), "--demand-scale", "2.0"]))
     for argv, match in (
         (["--min-phase-s", "10"], "--min-phase-s 10 contradicts the run's task \\(min_phase 20 in"),
         (["--algo", "rdqn-cea"], "--algo rdqn-cea contradicts the run's algo \\(rdqn in"),
@@ -181,3 +182,13 @@ def test_resume_reuses_the_recorded_configuration_and_refuses_a_contradiction(tm
     ):
         with pytest.raises(ValueError, match=match):
             resolve_run_task(build_parser().parse_args(["--resume", str(tmp_path), *argv]))
+
+
+def test_a_checkpoint_evaluated_on_another_net_or_under_the_safety_layer_keeps_its_task(tmp_path: Path) -> None:
+    task = resolve_task(_args("--preset", "traffic"))
+    (tmp_path / "config.yaml").write_text(config_yaml("sumo", task.options, "rdqn", task.overrides, ""))
+    args = _args("--net", "a.net.xml", "--route", "a.rou.xml", "--max-green-s", "90", "--max-red-s", "300")
+    take_task_from(args, tmp_path)
+    options = resolve_task(args, env="sumo").options
+    assert "demand_per_episode" not in options and options["observation"] == "traffic"
+    assert (options["net"], options["max_green_s"], options["max_red_s"]) == ("a.net.xml", 90, 300)
