@@ -336,8 +336,10 @@ def test_a_second_bridge_and_a_forged_spec_are_not_heard(tmp_path: Path) -> None
     from msgs_py.topics import SPEC_QOS
 
     base = SCRIPT + ["--env", "fake", "--algo", "random", "--seed", "3", "--steps", "3000", "--processes"]
-    base += ["--no-progress", "--final-eval", "0"]
-    clean = subprocess.run(base + ["--run-dir", str(tmp_path / "clean")], capture_output=True, text=True, timeout=120)
+    base += ["--final-eval", "0"]
+    clean = subprocess.run(
+        base + ["--no-progress", "--run-dir", str(tmp_path / "clean")], capture_output=True, text=True, timeout=120
+    )
     assert clean.returncode == 0, clean.stderr[-2000:]
 
     ctx = rclpy.Context()
@@ -354,7 +356,7 @@ def test_a_second_bridge_and_a_forged_spec_are_not_heard(tmp_path: Path) -> None
     )
     try:
         time.sleep(3.0)
-        try:
+        try:  # with its progress lines: where it stood, should it not end
             out = subprocess.run(base + ["--run-dir", str(tmp_path / "x")], capture_output=True, text=True, timeout=180)
         except subprocess.TimeoutExpired as exc:  # once in CI (a clean run takes 8 s): say where it stood
             err = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else str(exc.stderr)
