@@ -60,8 +60,6 @@ class TaskConfig:
     """The ``agent`` section's algo; empty when the file sets none."""
     overrides: dict[str, Any] = field(default_factory=dict)
     """The ``agent`` section's algorithm overrides."""
-    preset: str = ""
-    """The preset's name ("" for a file of the user's)."""
 
 
 def task_names() -> tuple[str, ...]:
@@ -126,7 +124,7 @@ def check_options(env: str, options: dict[str, Any], where: str) -> dict[str, An
     return out
 
 
-def read_config_file(path: Path, name: str = "", preset: str = "") -> TaskConfig:
+def read_config_file(path: Path, name: str = "") -> TaskConfig:
     """A task preset or ``--config`` file (ValueError, one line naming the file and the key, for
     anything it may not hold)."""
     from sim_bridge.backends import ENV_NAMES
@@ -163,7 +161,7 @@ def read_config_file(path: Path, name: str = "", preset: str = "") -> TaskConfig
             raise ValueError(f"{path}: key 'overrides' is not valid JSON ({exc.msg})") from None
     if not isinstance(overrides, dict):
         raise ValueError(f"{path}: key 'overrides' wants a mapping (or its JSON), got {overrides!r}")
-    return TaskConfig(name=name or str(path), env=env, options=options, algo=algo, overrides=overrides, preset=preset)
+    return TaskConfig(name=name or str(path), env=env, options=options, algo=algo, overrides=overrides)
 
 
 def load_preset(name: str) -> TaskConfig:
@@ -171,7 +169,7 @@ def load_preset(name: str) -> TaskConfig:
     names = task_names()
     if name not in names:
         raise ValueError(f"unknown preset {name!r}; valid: {', '.join(names)}")
-    return read_config_file(PRESET_DIR / "tasks" / f"{name}.yaml", name=name, preset=name)
+    return read_config_file(PRESET_DIR / "tasks" / f"{name}.yaml", name=name)
 
 
 def hyperparameters(algo: str, task: str) -> dict[str, Any]:
@@ -204,14 +202,6 @@ def check_overrides(algo: str, overrides: dict[str, Any], where: str) -> None:
     from cea_ros.core.cea_config import cea_config_from_overrides
 
     parts = parse_algo(algo)
-    classes: dict[str, Any] = {
-        "rdqn": cfgs.RainbowConfig,
-        "ddpg": cfgs.DDPGConfig,
-        "sac": cfgs.SACConfig,
-        "ppo": cfgs.PPOConfig,
-        "mbpo": cfgs.MBPOConfig,
-        "rollout": cfgs.RolloutQConfig,
-    }
     opts = dict(overrides)
     cea = opts.pop("cea", None)
     try:
@@ -219,7 +209,8 @@ def check_overrides(algo: str, overrides: dict[str, Any], where: str) -> None:
             if not parts.cea:
                 raise ValueError(f"'cea' options given but {algo} has no CEA")
             cea_config_from_overrides(cea)
-        cfgs.config_with_overrides(classes[parts.backbone](), opts)
+        default: Any = cfgs.BACKBONE_CONFIGS[parts.backbone]()
+        cfgs.config_with_overrides(default, opts)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{where}: {exc}") from None
 

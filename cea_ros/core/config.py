@@ -351,6 +351,17 @@ class RolloutQConfig:
 
 C = TypeVar("C", RainbowConfig, DDPGConfig, SACConfig, PPOConfig, MBPOConfig, RolloutQConfig)
 
+BACKBONE_CONFIGS: dict[str, type[RainbowConfig | DDPGConfig | SACConfig | PPOConfig | MBPOConfig | RolloutQConfig]] = {
+    "rdqn": RainbowConfig,
+    "ddpg": DDPGConfig,
+    "sac": SACConfig,
+    "ppo": PPOConfig,
+    "mbpo": MBPOConfig,
+    "rollout": RolloutQConfig,
+}
+"""Backbone name (:func:`cea_ros.core.algos.parse_algo`) -> its config class: what the factory
+builds it with and what a preset's overrides are checked against."""
+
 
 def config_with_overrides(config: C, overrides: dict[str, Any] | None) -> C:
     """``dataclasses.replace`` that names the valid fields when a key is unknown.

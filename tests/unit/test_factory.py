@@ -171,3 +171,12 @@ def test_the_agent_node_imports_torch_ahead_only_where_it_will_be_needed() -> No
 
     assert imports_torch_ahead("auto") and imports_torch_ahead("rdqn-cea") and imports_torch_ahead("sac")
     assert not imports_torch_ahead("random") and not imports_torch_ahead("rdqn") and not imports_torch_ahead("ppo")
+
+
+@pytest.mark.parametrize("algo", ["rdqn", "ddpg", "sac", "ppo", "mbpo", "rollout"])
+def test_each_backbone_is_built_with_the_config_class_presets_are_checked_against(algo: str) -> None:
+    from cea_ros.core.config import BACKBONE_CONFIGS
+
+    box = algo == "ddpg"
+    space = SpaceSpec(3, "box", action_low=(-1.0,), action_high=(1.0,)) if box else SpaceSpec(3, "discrete", action_n=2)
+    assert type(build_agent(algo, space, seed=0).config) is BACKBONE_CONFIGS[algo]
