@@ -75,19 +75,28 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
     field's. A flag left out is None here: the preset's, the file's or the field's default applies."""
     from cea_app.presets import task_names
     from sim_bridge.backends import OBSERVATIONS, REWARDS, SumoOptions
+    from sim_bridge.config import EPISODE_SEEDS
 
     t = p.add_argument_group("task")
     t.add_argument(
         "--preset",
         default=None,
         metavar="NAME",
-        help=f"task preset, one of {', '.join(task_names())} (default with --env sumo: traffic, the recommended task)",
+        help=f"task preset, one of {', '.join(task_names())} (default with --env sumo: traffic, the recommended "
+        "task; cea-presets lists them)",
     )
     t.add_argument(
         "--config",
         default=None,
         metavar="FILE",
         help="a YAML file of task (and agent) settings, in a preset's form, e.g. a run's RUN_DIR/config.yaml",
+    )
+    t.add_argument(
+        "--episode-seeds",
+        default=None,
+        choices=EPISODE_SEEDS,
+        help="varied: episode k from seed + k (new traffic each episode; the default); fixed: every episode "
+        "replays the scenario of --seed (the paper preset's)",
     )
     g = p.add_argument_group("sumo scenario")
     add_field_flags(g, SumoOptions, SUMO_FLAGS, {"reward": REWARDS, "observation": OBSERVATIONS}, unset=True)
@@ -151,6 +160,8 @@ class ResolvedTask:
     """Algorithm overrides: the hyperparameter preset, the file's, then ``--set``."""
     preset: str
     """The task preset applied ("" for none)."""
+    episode_seeds: str = "varied"
+    """How the bridge seeds episodes: ``varied`` (seed + k) or ``fixed`` (every one with the seed)."""
 
 
 def flag_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -176,13 +187,13 @@ def resolve_task(args: argparse.Namespace, env: str | None = None, controller_ob
         resolve_auto,
     )
 
-    preset = load_preset(args.preset) if getattr(args, "preset", None) else None
     config = read_config_file(Path(args.config)) if getattr(args, "config", None) else None
     given_env = env or getattr(args, "env", None)
-    chosen = given_env or (config.env if config else None) or (preset.env if preset else None) or "fake"
-    for source, what in ((preset, f"--preset {args.preset}" if preset else ""), (config, f"--config {args.config}")):
-        if source is not None and source.env != chosen:
-            raise ValueError(f"{what} is a task of env {source.env}, not of --env {chosen}")
+    if config is not None and given_env and config.env != given_env:
+        raise ValueError(f"--config {args.config} is a task of env {config.env}, not of --env {given_env}")
+    wanted = given_env or (config.env if config else None)
+    preset = load_preset(args.preset, wanted) if getattr(args, "preset", None) else None
+    chosen = wanted or (preset.env if preset else None) or "fake"
     if preset is None and config is None and chosen in DEFAULT_PRESET:
         preset = load_preset(DEFAULT_PRESET[chosen])
     flags = flag_options(args)
@@ -203,9 +214,15 @@ def resolve_task(args: argparse.Namespace, env: str | None = None, controller_ob
     options = {**from_preset, **from_config, **check_options(chosen, flags, "flags")}
     options = non_default(chosen, options)
     algo = getattr(args, "algo", None) or (config.algo if config else "") or "auto"
-    hyper = hyperparameters(resolve_auto(algo, chosen), preset.name) if preset and algo != "random" else {}
+    hyper = hyperparameters(resolve_auto(algo, chosen), preset.name, chosen) if preset and algo != "random" else {}
     overrides = merge(merge(hyper, config.overrides if config else {}), parse_set(getattr(args, "set", None) or []))
-    return ResolvedTask(chosen, options, algo, overrides, preset.name if preset else "")
+    seeds = (
+        getattr(args, "episode_seeds", None)
+        or (config.episode_seeds if config else "")
+        or (preset.episode_seeds if preset else "")
+        or "varied"
+    )
+    return ResolvedTask(chosen, options, algo, overrides, preset.name if preset else "", seeds)
 
 
 TASK_KEYS = ("observation", "detection_m", "action_mask", "reward", "min_phase")

@@ -3,6 +3,7 @@
     cea-grid --out runs/grid                       # the paper's grid, 2 cells at a time
     cea-grid --out runs/grid --tasks pendulum --algos ddpg,sac --seeds 1-3 --steps 5000
     cea-grid --out runs/grid --grid my_grid.yaml --jobs 1 --direct
+    cea-grid --out runs/grid-paper --preset paper  # the paper's experiment as its authors ran it
 
 A grid is a list of entries ``{task, algos, seeds, steps, args}`` (``--grid`` FILE, YAML or JSON;
 default: the paper's, :data:`PAPER_GRID`); ``--tasks``/``--algos``/``--seeds`` keep a part of it and
@@ -12,6 +13,11 @@ default: the paper's, :data:`PAPER_GRID`); ``--tasks``/``--algos``/``--seeds`` k
 stack cell resumes from its newest checkpoint (a direct cell starts again). ``OUT/grid.json`` holds
 every cell's state; ``--list`` prints it. Exit 0 when every cell is done, 1 if one failed, 130 on
 Ctrl-C (run the same command again to go on).
+
+The grid runs under one protocol: ours (the default: SUMO cells run the ``sumo-rl`` task preset)
+or ``--preset NAME``, which every cell runs (``paper``: :data:`PAPER_PROTOCOL_GRID`, the tasks the
+preset covers, the authors' run lengths). ``grid.json`` records it; a folder of another protocol is
+refused.
 """
 
 from __future__ import annotations
@@ -47,6 +53,14 @@ PAPER_GRID: list[dict[str, Any]] = [
 """The paper's comparison (its algorithms per task and its seeds), 20 000 steps per cell: the
 paper's step counts (SUMO 60 000, Highway 20 000, DDPG 300 episodes) or 20k, whichever is smaller."""
 PAPER_STEPS = 20_000
+PAPER_PROTOCOL_GRID: list[dict[str, Any]] = [
+    {"task": "highway", "algos": ["rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per"], "seeds": [42, 43, 44, 45]},
+]
+"""The cells that decide whether CEA reproduces, under ``--preset paper``: the tasks the preset
+covers so far, the authors' seeds and run lengths (Highway 20 000 steps). Their highway_RDQN.py
+always uses prioritised replay, so it compares with rdqn-per and rdqn-cea-per."""
+DEFAULT_TASK_PRESET = {"sumo": "sumo-rl"}
+"""The task preset a task's cells run under our protocol (the paper's task)."""
 DONE, FAILED, QUEUED, RUNNING = "done", "failed", "queued", "running"
 
 
@@ -106,12 +120,14 @@ def checkpoint_steps(run_dir: Path) -> int:
     return int(env.trainer.get("steps", 0))
 
 
-def command(cell: Cell, run_dir: Path, direct: bool) -> list[str]:
-    """The command line of a cell (a resume of its checkpoint where it has one)."""
+def command(cell: Cell, run_dir: Path, direct: bool, protocol: str = "") -> list[str]:
+    """The command line of a cell (a resume of its checkpoint where it has one) under ``protocol``
+    (a task preset every cell runs; "" = ours)."""
     py = sys.executable
     base = ["--env", cell.task, "--algo", cell.algo, "--seed", str(cell.seed), *cell.args]
-    # the paper's comparison runs the paper's task (a resume takes it from the run's config.yaml)
-    preset = ["--preset", "paper"] if cell.task == "sumo" and not {"--preset", "--config"} & set(cell.args) else []
+    # the cell's task preset (a resume takes it from the run's config.yaml)
+    name = protocol or DEFAULT_TASK_PRESET.get(cell.task, "")
+    preset = ["--preset", name] if name and not {"--preset", "--config"} & set(cell.args) else []
     if direct:
         return [
             py,
@@ -152,8 +168,16 @@ def progress(cell: Cell, run_dir: Path) -> int:
 class Grid:
     """Runs the cells ``jobs`` at a time and keeps ``OUT/grid.json`` up to date."""
 
-    def __init__(self, cells: list[Cell], out: Path, jobs: int, direct: bool, domain_base: int) -> None:
+    def __init__(
+        self, cells: list[Cell], out: Path, jobs: int, direct: bool, domain_base: int, protocol: str = ""
+    ) -> None:
         self.cells, self.out, self.jobs, self.direct, self.domain_base = cells, out, jobs, direct, domain_base
+        self.protocol = protocol
+        recorded = self._read_protocol()
+        if recorded is not None and recorded != protocol:
+            theirs = f"--preset {recorded}" if recorded else "our protocol"
+            mine = f"--preset {protocol}" if protocol else "our protocol"
+            raise ValueError(f"{out} holds cells run under {theirs}, not {mine}; give that grid another --out")
         known = self._read_states()
         for c in cells:
             before = known.get(c.name, {})
@@ -169,6 +193,15 @@ class Grid:
         self.stopping = False
         self._signalled: set[str] = set()
 
+    def _read_protocol(self) -> str | None:
+        """The protocol ``grid.json`` records ("" = ours; a grid.json older than the record: ours),
+        None when there is no grid.json."""
+        try:
+            doc = json.loads((self.out / "grid.json").read_text())
+        except (OSError, ValueError):
+            return None
+        return str(doc.get("protocol", "")) if isinstance(doc, dict) else None
+
     def _read_states(self) -> dict[str, dict[str, Any]]:
         try:
             return {c["name"]: c for c in json.loads((self.out / "grid.json").read_text())["cells"]}
@@ -181,7 +214,7 @@ class Grid:
         mine = {c.name for c in self.cells}
         others = [row for name, row in self._read_states().items() if name not in mine]
         rows = others + [{"name": c.name, **asdict(c)} for c in self.cells]
-        write_json_atomic(self.out / "grid.json", {"direct": self.direct, "cells": rows})
+        write_json_atomic(self.out / "grid.json", {"direct": self.direct, "protocol": self.protocol, "cells": rows})
 
     def _start(self, cell: Cell) -> None:
         run_dir = self.out / cell.name
@@ -189,7 +222,7 @@ class Grid:
         slot = next(i for i in range(self.jobs) if i not in {s for _, _, s, _ in self.running.values()})
         env = {**os.environ, "ROS_DOMAIN_ID": str(self.domain_base + slot), "OMP_NUM_THREADS": "1"}
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        cmd = command(cell, run_dir, self.direct)
+        cmd = command(cell, run_dir, self.direct, self.protocol)
         if cell.resumed_at >= cell.steps:  # stopped after its last checkpoint: nothing left to run
             cell.state = DONE
             return
@@ -273,6 +306,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--direct", action="store_true", help="the plain loop instead of the ROS stack")
     p.add_argument("--domain-base", type=int, default=60, help="ROS_DOMAIN_ID of the first slot (default 60)")
     p.add_argument("--list", action="store_true", help="print the cells and their states, run nothing")
+    p.add_argument(
+        "--preset",
+        default="",
+        metavar="NAME",
+        help="run every cell under this task preset (paper: the authors' experiment; default: our protocol)",
+    )
     return p
 
 
@@ -284,8 +323,18 @@ def select(args: argparse.Namespace) -> list[Cell]:
         grid = yaml.safe_load(Path(args.grid).read_text())
         if not isinstance(grid, list):
             raise ValueError(f"{args.grid} must hold a list of {{task, algos, seeds, steps, args}}")
+    elif args.preset == "paper":
+        grid = PAPER_PROTOCOL_GRID
     else:
         grid = PAPER_GRID
+    if args.preset:
+        from cea_app.presets import preset_envs
+
+        covered = preset_envs(args.preset)
+        asked = set(args.tasks.split(",")) if args.tasks else {str(e.get("task")) for e in grid}
+        outside = sorted(asked - set(covered))
+        if outside:
+            raise ValueError(f"--preset {args.preset} covers {', '.join(covered)}, not {', '.join(map(str, outside))}")
     if args.tasks:
         wanted = args.tasks.split(",")
         bad = [t for t in wanted if t not in TASKS]
@@ -305,6 +354,16 @@ def select(args: argparse.Namespace) -> list[Cell]:
     return expand(grid, args.steps)
 
 
+def check_sta_files(cells: list[Cell], protocol: str) -> None:
+    """ValueError, one line with the command that makes it, when a cell's pre-trained STA is missing."""
+    if not protocol:
+        return
+    from cea_app.presets import check_sta_file, hyperparameters
+
+    for c in cells:
+        check_sta_file(c.task, c.algo, hyperparameters(c.algo, protocol, c.task), protocol)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run (or ``--list``) the grid."""
     p = build_parser()
@@ -316,7 +375,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         p.error(str(exc))
     out = Path(args.out).resolve()
-    grid = Grid(cells, out, args.jobs, args.direct, args.domain_base)
+    try:
+        grid = Grid(cells, out, args.jobs, args.direct, args.domain_base, args.preset)
+        if not args.list:
+            check_sta_files(cells, args.preset)
+    except ValueError as exc:
+        p.error(str(exc))
     if args.list:
         for c in grid.cells:
             print(f"{c.name:40s} {c.steps:>7d} steps  {c.state}")

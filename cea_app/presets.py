@@ -1,11 +1,14 @@
 """Task and hyperparameter presets: YAML files in the package, and the user's own ``--config`` files.
 
-A **task preset** (``presets/tasks/<name>.yaml``) is a ROS 2 parameters file for the bridge: its
-``bridge: ros__parameters:`` holds ``env`` and options of that env (the fields of
-:mod:`sim_bridge.backends.options`), so ``cea-bridge --ros-args --params-file traffic.yaml`` runs
-the same task the commands run with ``--preset traffic``. A **hyperparameter preset**
-(``presets/algos/<backbone>.yaml``, as RL Zoo keeps them) has one entry per task preset: fields of
-the backbone's config, and under ``cea`` the augmenter's (used by the ``-cea`` algos only).
+A **task preset** is a folder ``presets/tasks/<name>/`` with one file per env it covers,
+``<env>.yaml``. Each is a ROS 2 parameters file for the bridge: its ``bridge: ros__parameters:``
+holds ``env``, options of that env (the fields of :mod:`sim_bridge.backends.options`) and how
+episodes are seeded (``episode_seeds``), so ``cea-bridge --ros-args --params-file traffic/sumo.yaml``
+runs the same task the commands run with ``--preset traffic``. A **hyperparameter preset**
+(``presets/algos/<backbone>.yaml``, as RL Zoo keeps them) has one entry per task preset, and an
+entry ``<name>/<env>`` adds to it for one env: fields of the backbone's config, and under ``cea``
+the augmenter's (used by the ``-cea`` algos only). A bare file name as ``cea.sta_file`` there names
+a file in the STA cache (:func:`sta_cache_dir`).
 
 A ``--config FILE`` has the task preset's form and may add ``agent: ros__parameters:`` with
 ``algo`` and ``overrides`` (a mapping, or its JSON as a ROS parameter takes it). Every training
@@ -45,6 +48,18 @@ ROLLOUT_TASK = "task.json"
 AGENT_KEYS = ("algo", "overrides")
 """What a ``--config`` file's ``agent`` section may set."""
 
+BRIDGE_TASK_KEYS = ("episode_seeds",)
+"""Bridge parameters (not env options) a task preset or ``--config`` file may set."""
+
+
+def sta_cache_dir() -> Path:
+    """Where the presets' pre-trained STA files live: ``$XDG_CACHE_HOME/cea-ros/sta``
+    (``~/.cache/cea-ros/sta`` when unset)."""
+    import os
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "cea-ros" / "sta"
+
 
 @dataclass(frozen=True)
 class TaskConfig:
@@ -60,11 +75,34 @@ class TaskConfig:
     """The ``agent`` section's algo; empty when the file sets none."""
     overrides: dict[str, Any] = field(default_factory=dict)
     """The ``agent`` section's algorithm overrides."""
+    episode_seeds: str = ""
+    """How the bridge seeds episodes (``varied`` or ``fixed``); empty when the file does not say."""
 
 
 def task_names() -> tuple[str, ...]:
     """The task presets the package ships."""
-    return tuple(sorted(p.stem for p in (PRESET_DIR / "tasks").glob("*.yaml")))
+    return tuple(sorted(p.name for p in (PRESET_DIR / "tasks").iterdir() if p.is_dir()))
+
+
+def preset_envs(name: str) -> tuple[str, ...]:
+    """The envs the task preset ``name`` covers (ValueError listing the presets for an unknown one)."""
+    names = task_names()
+    if name not in names:
+        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(names)}")
+    return tuple(sorted(p.stem for p in (PRESET_DIR / "tasks" / name).glob("*.yaml")))
+
+
+def preset_file(name: str, env: str | None = None) -> Path:
+    """The file of preset ``name`` for ``env`` (None: the preset's env when it covers one).
+    ValueError, one line naming the envs it covers, for an env it does not cover."""
+    envs = preset_envs(name)
+    if env is None:
+        if len(envs) != 1:
+            raise ValueError(f"--preset {name} covers {', '.join(envs)}: give --env")
+        env = envs[0]
+    if env not in envs:
+        raise ValueError(f"--preset {name} is a task of {' and '.join(envs)}, not of --env {env}")
+    return PRESET_DIR / "tasks" / name / f"{env}.yaml"
 
 
 def _read_yaml(path: Path) -> Any:
@@ -145,6 +183,12 @@ def read_config_file(path: Path, name: str = "") -> TaskConfig:
     env = bridge.pop("env", None)
     if env not in ENV_NAMES:
         raise ValueError(f"{path}: bridge.ros__parameters.env must be one of {', '.join(ENV_NAMES)}, got {env!r}")
+    seeds = bridge.pop("episode_seeds", "")
+    if seeds:
+        from sim_bridge.config import EPISODE_SEEDS
+
+        if seeds not in EPISODE_SEEDS:
+            raise ValueError(f"{path}: key 'episode_seeds' wants one of {', '.join(EPISODE_SEEDS)}, got {seeds!r}")
     options = check_options(env, bridge, str(path))
     agent = _section(doc, "agent", path)
     bad = sorted(set(agent) - set(AGENT_KEYS))
@@ -161,21 +205,23 @@ def read_config_file(path: Path, name: str = "") -> TaskConfig:
             raise ValueError(f"{path}: key 'overrides' is not valid JSON ({exc.msg})") from None
     if not isinstance(overrides, dict):
         raise ValueError(f"{path}: key 'overrides' wants a mapping (or its JSON), got {overrides!r}")
-    return TaskConfig(name=name or str(path), env=env, options=options, algo=algo, overrides=overrides)
+    return TaskConfig(
+        name=name or str(path), env=env, options=options, algo=algo, overrides=overrides, episode_seeds=seeds
+    )
 
 
-def load_preset(name: str) -> TaskConfig:
-    """The task preset ``name`` (ValueError listing the presets for an unknown one)."""
-    names = task_names()
-    if name not in names:
-        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(names)}")
-    return read_config_file(PRESET_DIR / "tasks" / f"{name}.yaml", name=name)
+def load_preset(name: str, env: str | None = None) -> TaskConfig:
+    """The task preset ``name`` for ``env`` (None: its only env). ValueError, one line, listing the
+    presets for an unknown name or the envs it covers for an env it does not."""
+    return read_config_file(preset_file(name, env), name=name)
 
 
-def hyperparameters(algo: str, task: str) -> dict[str, Any]:
-    """The tuned overrides of ``algo`` on the task preset ``task`` (``cea`` kept for the -cea algos
-    only); empty when its backbone has no file or the file no entry for the task. ValueError, one
-    line naming the file and the key, when an entry holds what the config does not take."""
+def hyperparameters(algo: str, task: str, env: str = "") -> dict[str, Any]:
+    """The tuned overrides of ``algo`` on the task preset ``task`` for ``env``: the entry ``task``,
+    then ``task/env`` merged on it (``cea`` kept for the -cea algos only; a bare ``cea.sta_file``
+    name made a path in :func:`sta_cache_dir`); empty when its backbone has no file or the file no
+    entry. ValueError, one line naming the file and the key, when an entry holds what the config
+    does not take."""
     from cea_ros.core.algos import parse_algo
 
     parts = parse_algo(algo)
@@ -185,14 +231,34 @@ def hyperparameters(algo: str, task: str) -> dict[str, Any]:
     doc = _read_yaml(path) or {}
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: want one entry per task preset")
-    entry = doc.get(task) or {}
-    if not isinstance(entry, dict):
-        raise ValueError(f"{path}: the entry {task!r} must be a mapping of config fields")
-    out = dict(entry)
+    out: dict[str, Any] = {}
+    for key in (task, f"{task}/{env}") if env else (task,):
+        entry = doc.get(key) or {}
+        if not isinstance(entry, dict):
+            raise ValueError(f"{path}: the entry {key!r} must be a mapping of config fields")
+        out = merge(out, entry)
     if not parts.cea:
         out.pop("cea", None)
+    sta_file = out.get("cea", {}).get("sta_file", "")
+    if sta_file and "/" not in sta_file:
+        out["cea"]["sta_file"] = str(sta_cache_dir() / sta_file)
     check_overrides(algo, out, f"{path} ({task})")
     return out
+
+
+def check_sta_file(env: str, algo: str, overrides: dict[str, Any], preset: str) -> None:
+    """ValueError, one line with the command that makes it, when the pre-trained STA a run's
+    ``cea.sta_file`` names does not exist."""
+    from cea_ros.core.algos import parse_algo
+
+    path = (overrides.get("cea") or {}).get("sta_file", "") if parse_algo(resolve_auto(algo, env)).cea else ""
+    if not path or Path(path).is_file():
+        return
+    flags = f" --preset {preset}" if preset else ""
+    raise ValueError(
+        f"the STA file {path} does not exist ({resolve_auto(algo, env)} loads it pre-trained); make it with: "
+        f"cea-train-sta --env {env}{flags} --steps 5000 --updates 5000 --out {path}"
+    )
 
 
 def check_overrides(algo: str, overrides: dict[str, Any], where: str) -> None:
@@ -243,13 +309,21 @@ def non_default(env: str, options: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in full.items() if k in options and v != defaults[k]}
 
 
-def config_yaml(env: str, options: dict[str, Any], algo: str, overrides: dict[str, Any], header: str) -> str:
+def config_yaml(
+    env: str,
+    options: dict[str, Any],
+    algo: str,
+    overrides: dict[str, Any],
+    header: str,
+    episode_seeds: str = "varied",
+) -> str:
     """The resolved configuration in the ``--config`` form, which is also a ROS 2 parameters file:
-    every option of ``env`` (those left at None, "the scenario's own", left out)."""
+    every option of ``env`` (those left at None, "the scenario's own", left out) and how episodes
+    are seeded."""
     from sim_bridge.backends import options_for
 
     full = dataclasses.asdict(options_for(env, options))
-    bridge = {"env": env, **{k: v for k, v in full.items() if v is not None}}
+    bridge = {"env": env, "episode_seeds": episode_seeds, **{k: v for k, v in full.items() if v is not None}}
     agent = {"algo": algo, "overrides": json.dumps(overrides, sort_keys=True)}
     doc = {"bridge": {"ros__parameters": bridge}, "agent": {"ros__parameters": agent}}
     lines = "".join(f"# {line}\n" for line in header.splitlines())
@@ -267,25 +341,30 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="what")
     show = sub.add_parser("show", help="a preset as a --config file and ROS 2 parameters file")
     show.add_argument("name")
+    show.add_argument("--env", default=None, help="the env, for a preset that covers several")
     show.add_argument("--algo", default="auto", help="whose tuned settings to include (default auto)")
     path = sub.add_parser("path", help="the preset's file (a ROS 2 parameters file for the bridge)")
     path.add_argument("name")
+    path.add_argument("--env", default=None, help="the env, for a preset that covers several")
     args = p.parse_args(argv)
     try:
         if args.what is None:
             for name in task_names():
-                text = (PRESET_DIR / "tasks" / f"{name}.yaml").read_text()
+                envs = preset_envs(name)
+                text = preset_file(name, envs[0]).read_text()
                 comment = " ".join(x.lstrip("# ") for x in text.splitlines() if x.startswith("#"))
-                print(f"{name:<10} {comment.split(': ', 1)[-1].split('. ')[0].rstrip('.')}")
+                summary = comment.split(": ", 1)[-1].split(". ")[0].rstrip(".")
+                print(f"{name:<10} {','.join(envs):<10} {summary}")
             return 0
-        preset = load_preset(args.name)
         if args.what == "path":
-            print(PRESET_DIR / "tasks" / f"{args.name}.yaml")
+            print(preset_file(args.name, args.env))
             return 0
+        preset = load_preset(args.name, args.env)
         algo = resolve_auto(args.algo, preset.env)
-        overrides = hyperparameters(algo, preset.name)
+        overrides = hyperparameters(algo, preset.name, preset.env)
         header = f"--preset {preset.name} --algo {algo}: cea-bridge / cea-agent --ros-args --params-file FILE"
-        print(config_yaml(preset.env, preset.options, algo, overrides, header), end="")
+        seeds = preset.episode_seeds or "varied"
+        print(config_yaml(preset.env, preset.options, algo, overrides, header, seeds), end="")
     except ValueError as exc:
         print(f"cea-presets: error: {exc}", file=sys.stderr)
         return 2

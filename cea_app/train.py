@@ -25,7 +25,7 @@ from cea_app.cli import (
     parse_set,
     resolve_task,
 )
-from cea_app.presets import RUN_CONFIG, merge
+from cea_app.presets import RUN_CONFIG, check_sta_file, merge
 from cea_app.stack import (
     StackConfig,
     check_checkpoint_file,
@@ -96,7 +96,9 @@ def resolve_run_task(args: argparse.Namespace) -> ResolvedTask:
     if args.preset or args.config:
         raise ValueError(f"--resume {args.resume} reuses its {RUN_CONFIG}; leave --preset and --config out")
     given = {**flag_options(args), **({"episode_steps": args.episode_steps} if args.episode_steps else {})}
-    bare = argparse.Namespace(**{**vars(args), "config": str(recorded), "env": None, "algo": None, "set": []})
+    bare = argparse.Namespace(
+        **{**vars(args), "config": str(recorded), "env": None, "algo": None, "set": [], "episode_seeds": None}
+    )
     for name in (*SUMO_FLAGS, "episode_steps"):
         setattr(bare, name, None)
     task = resolve_task(bare)
@@ -106,10 +108,11 @@ def resolve_run_task(args: argparse.Namespace) -> ResolvedTask:
         if theirs != value:
             flag = SUMO_FLAGS.get(name, "--episode-steps")
             raise ValueError(f"{flag} {value} contradicts the run's task ({name} {theirs} in {recorded}); leave it out")
-    for name, value in (("--env", args.env), ("--algo", args.algo)):
+    for name, value in (("--env", args.env), ("--algo", args.algo), ("--episode-seeds", args.episode_seeds)):
         if value and value != getattr(task, name[2:]):
-            theirs = getattr(task, name[2:])
-            raise ValueError(f"{name} {value} contradicts the run's {name[2:]} ({theirs} in {recorded}); leave it out")
+            field = name[2:].replace("-", "_")
+            theirs = getattr(task, field)
+            raise ValueError(f"{name} {value} contradicts the run's {field} ({theirs} in {recorded}); leave it out")
     return dataclasses.replace(task, overrides=merge(task.overrides, parse_set(args.set)))
 
 
@@ -125,7 +128,7 @@ def write_run_config(cfg: StackConfig, argv: list[str]) -> None:
         f"cea-train {' '.join(argv)}\n"
         "Give it back with --config; --resume reads it; cea-bridge and cea-agent take it as --params-file."
     )
-    text = config_yaml(cfg.env, cfg.backend, cfg.algo, cfg.overrides, header)
+    text = config_yaml(cfg.env, cfg.backend, cfg.algo, cfg.overrides, header, cfg.episode_seeds)
     (run_dir / RUN_CONFIG).write_text(text)
 
 
@@ -167,10 +170,13 @@ def main(argv: list[str] | None = None) -> int:
             live_checkpoint=args.checkpoint,
             backend=task.options,
             preset=task.preset,
+            episode_seeds=task.episode_seeds,
         )
         from cea_ros.nodes.agent_config import check_algo
 
         check_algo(cfg.algo)  # a bad --algo fails here, before any node starts
+        if not cfg.live_checkpoint:
+            check_sta_file(cfg.env, cfg.algo, cfg.overrides, cfg.preset)
         if cfg.live_checkpoint:
             check_checkpoint_file(Path(cfg.live_checkpoint))
         else:

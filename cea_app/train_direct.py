@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from cea_app.cli import OneLineParser, add_sumo_args, resolve_task
+from cea_app.presets import check_sta_file
 from cea_ros.nodes.convert import space_from_spec, spec_overrides
 
 ENVS = ("cartpole", "highway", "pendulum", "lunar", "sumo")
@@ -42,7 +43,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--env", required=True, choices=ENVS, help="simulator backend")
     p.add_argument("--algo", required=True, choices=ALGOS, help="backbone and variants")
     p.add_argument("--steps", required=True, type=int, help="env steps to train for (>= 1)")
-    p.add_argument("--seed", type=int, default=0, help="seeds torch, the agent and the env (episode k: seed + k)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds torch, the agent and the env (episode k: seed + k; see --episode-seeds)",
+    )
     p.add_argument("--run-dir", required=True, type=Path, help="where metrics.csv and summary.json go")
     p.add_argument("--episode-steps", type=int, default=None, help="decisions per episode (default: the env's own)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
@@ -63,7 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from sim_bridge.backends import ENV_NAMES, BackendError, check_backend, make_backend
 
     # Seeding, in one place: the global torch RNG (for any library code that uses it), the agent's
-    # own generators (from the same seed), and the env (episode k is reset with seed + k).
+    # own generators (from the same seed), and the env (episode k is reset with seed + k, or seed).
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
 
@@ -73,6 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         task = resolve_task(args)
         options, overrides = task.options, task.overrides
         check_backend(args.env, options)
+        check_sta_file(args.env, args.algo, overrides, task.preset)
     except ValueError as exc:
         p.error(str(exc))
     backend = make_backend(args.env, options)
@@ -85,7 +92,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (ValueError, NotImplementedError) as exc:
             p.error(str(exc))
         csv = MetricsCsv(args.run_dir, tuple(spec.metric_names))
-        summary = train(agent, backend, args.steps, args.seed, on_episode=csv.write, env_errors=(BackendError,))
+        fixed = task.episode_seeds == "fixed"
+        summary = train(
+            agent, backend, args.steps, args.seed, on_episode=csv.write, env_errors=(BackendError,), fixed_seed=fixed
+        )
     finally:
         if csv is not None:
             csv.close()
@@ -97,6 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         algo=args.algo,
         seed=args.seed,
         overrides=overrides,
+        preset=task.preset,
+        episode_seeds=task.episode_seeds,
         config=dataclasses.asdict(config) if config is not None else {},
         threads=args.threads,
         device=args.device,

@@ -8,6 +8,10 @@ from msgs_py.spec import check_stream
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES
 
 MODES = ("lockstep", "live")
+EPISODE_SEEDS = ("varied", "fixed")
+"""How episodes are seeded: ``varied`` (episode k from seed + k: new traffic every episode) or
+``fixed`` (every episode from the run's seed: one scenario replayed, as the CEA authors' Rainbow
+scripts train)."""
 
 
 @dataclass(frozen=True)
@@ -19,7 +23,10 @@ class BridgeConfig:
     ns: str = ""
     """Namespace of the entity's topics; empty = the env's default (DEFAULT_NS)."""
     seed: int = 0
-    """Episode k is reset with seed + k."""
+    """Episode k is reset with seed + k (with ``episode_seeds`` fixed: every episode with seed)."""
+    episode_seeds: str = "varied"
+    """``varied`` (new traffic every episode) or ``fixed`` (every episode replays the scenario of
+    ``seed``, the CEA authors' Rainbow protocol)."""
     start_episode: int = 0
     """Id of the first episode (a resumed run continues the ids and the seeds)."""
     autostart: bool = True
@@ -65,6 +72,10 @@ class BridgeConfig:
         check_stream(self.stream)
         if self.env not in ENV_NAMES:
             raise ValueError(f"env {self.env!r} is not valid; choose one of: {', '.join(ENV_NAMES)}")
+        if self.episode_seeds not in EPISODE_SEEDS:
+            raise ValueError(
+                f"episode_seeds {self.episode_seeds!r} is not valid; choose one of: {', '.join(EPISODE_SEEDS)}"
+            )
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r} is not valid; choose one of: {', '.join(MODES)}")
         for name in ("max_steps", "max_episodes", "start_episode"):

@@ -198,6 +198,10 @@ class Stepper:
         """Take no more steps (before a shutdown): actions and ticks still queued are ignored."""
         self.halted = True
 
+    def episode_seed(self, episode: int) -> int:
+        """The reset seed of episode id ``episode`` (from 1): seed + id, or seed when fixed."""
+        return self.cfg.seed if self.cfg.episode_seeds == "fixed" else self.cfg.seed + episode
+
     def finish_pending(self) -> None:
         """Publish the reward of the last step if it is still pending (before a shutdown)."""
         self._finish_step()
@@ -241,7 +245,7 @@ class Stepper:
     def _begin_episode(self) -> None:
         for attempt in range(3):
             try:
-                first = self.backend.reset(self.cfg.seed + self._episode + 1)
+                first = self.backend.reset(self.episode_seed(self._episode + 1))
                 break
             except BackendError as exc:
                 self.sim_faults += 1

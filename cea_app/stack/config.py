@@ -30,7 +30,7 @@ class StackConfig:
     episodes: int = 0
     """Stop after this many episodes (0 = no limit)."""
     seed: int = 0
-    """Seed of the bridge (episode k: seed + k) and of the agent."""
+    """Seed of the bridge (episode k: seed + k, see ``episode_seeds``) and of the agent."""
     run_dir: str = ""
     """Where metrics.csv and summary.json go; empty = runs/<env>-<time>."""
     ns: str = ""
@@ -64,6 +64,8 @@ class StackConfig:
     """Every node stops, and the run exits 1, when a second publisher appears on a topic of its role."""
     preset: str = ""
     """The task preset the run's task and overrides came from ("" for none; recorded only)."""
+    episode_seeds: str = "varied"
+    """``varied``: episode k is reset with seed + k; ``fixed``: every episode with seed."""
 
     def __post_init__(self) -> None:
         if self.env not in ENV_NAMES:
@@ -119,6 +121,7 @@ def bridge_params(cfg: StackConfig, start_episode: int = 0, stream: str = "") ->
         "env": cfg.env,
         "ns": cfg.namespace,
         "seed": cfg.seed,
+        "episode_seeds": cfg.episode_seeds,
         "mode": cfg.mode,
         "max_steps": cfg.steps,
         "max_episodes": cfg.episodes,

@@ -123,6 +123,8 @@ class CounterfactualAugmenter:
         """R² of the last ``cf_reward="linear"`` fit on its rows."""
         self.self_match_excluded = 0
         """Real rows not matched in a round because ``exclude_self_match`` made them trivial there."""
+        self.empty_used_upto = 0
+        """``expand_empty_slots``: the unfilled slots below this one were sources of a round already."""
         self._pretrain_rows: np.ndarray | None = None
         """Rows of the pre-training in progress (spread over steps); None when none is."""
         self._pretrain_left = 0
@@ -338,7 +340,7 @@ class CounterfactualAugmenter:
         if b.full and not c.augment_when_full:
             return res
         if sources is None:
-            src = b.unused_real_indices()
+            src = self._empty_slot_sources() if c.expand_empty_slots else b.unused_real_indices()
         else:
             src = np.unique(np.asarray(sources, dtype=np.int64))
             if len(src) and (src.min() < 0 or src.max() >= len(b) or b.is_cf[src].any()):
@@ -366,7 +368,14 @@ class CounterfactualAugmenter:
         qrows = torch.from_numpy(np.flatnonzero(finite))
         n = len(b)
         queries = cf_next[qrows]
-        if c.exclude_self_match:  # one search without the round's trivial targets (not cached)
+        if c.expand_empty_slots:  # the authors' targets: the first size - 1 non-counterfactual slots
+            targets = self._empty_slot_targets()
+            valid = np.zeros(int(targets[-1]) + 1 if len(targets) else 0, dtype=bool)
+            valid[targets] = True
+            m = nearest_real(
+                queries, b.next_obs[: len(valid)], valid, c.distance, keep, c.nn_block_elems, backend=self.nn_backend
+            )
+        elif c.exclude_self_match:  # one search without the round's trivial targets (not cached)
             valid = ~b.is_cf[:n] & ~trivial_targets(b, src)
             self.self_match_excluded += int((~b.is_cf[:n]).sum() - valid.sum())
             m = nearest_real(
@@ -389,7 +398,9 @@ class CounterfactualAugmenter:
         self.self_match_kept += int(self_matches(b, q_src, m.target.numpy()).sum())
         kept = qrows[m.query].numpy()
         tgt = m.target.numpy()
-        b.used_for_aug[src] = True
+        b.used_for_aug[src] = True  # an empty slot's flag lasts until a row is written there
+        if c.expand_empty_slots and len(src):
+            self.empty_used_upto = max(self.empty_used_upto, int(src.max()) + 1)
         if len(kept):
             reward = b.reward[tgt].copy()
             if c.cf_reward == "linear":
@@ -397,9 +408,8 @@ class CounterfactualAugmenter:
                 if coef is not None:
                     nxt = cf_next.numpy()[kept].astype(np.float64)
                     reward = (nxt @ coef[:-1] + coef[-1]).astype(np.float32)
-            b.add_batch(
-                q_obs.numpy()[kept], cf_act.numpy()[kept], reward, cf_next.numpy()[kept], b.done[tgt].copy(), is_cf=True
-            )
+            done = np.zeros(len(kept), dtype=np.float32) if c.cf_done == "zero" else b.done[tgt].copy()
+            b.add_batch(q_obs.numpy()[kept], cf_act.numpy()[kept], reward, cf_next.numpy()[kept], done, is_cf=True)
         self.rounds += 1
         self.cf_added_total += len(kept)
         res.update(
@@ -409,6 +419,21 @@ class CounterfactualAugmenter:
             n_queries=float(len(rows)),
         )
         return res
+
+    def _empty_slot_sources(self) -> np.ndarray:
+        """``expand_empty_slots``: the first ``size - 1`` slots of the whole capacity that are not
+        counterfactual and not yet used, unfilled (all-zero) slots included, as the authors' buffer
+        takes them. The empty slots used before are ``[size, empty_used_upto)``."""
+        b = self.buffer
+        free = ~b.is_cf & ~b.used_for_aug
+        free[len(b) : self.empty_used_upto] = False
+        return np.flatnonzero(free)[: max(len(b) - 1, 0)]
+
+    def _empty_slot_targets(self) -> np.ndarray:
+        """``expand_empty_slots``: the match targets, the first ``size - 1`` non-counterfactual slots
+        of the whole capacity (unfilled ones included)."""
+        b = self.buffer
+        return np.flatnonzero(~b.is_cf)[: max(len(b) - 1, 0)]
 
     # --- persistence ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -427,6 +452,7 @@ class CounterfactualAugmenter:
             "infeasible_dropped": self.infeasible_dropped,
             "self_match_kept": self.self_match_kept,
             "self_match_excluded": self.self_match_excluded,
+            "empty_used_upto": self.empty_used_upto,
             "pretrain_rows": None if self._pretrain_rows is None else torch.from_numpy(self._pretrain_rows.copy()),
             "pretrain_left": self._pretrain_left,
             "last_sta_loss": self.last_sta_loss,
@@ -447,6 +473,7 @@ class CounterfactualAugmenter:
         self.infeasible_dropped = int(state.get("infeasible_dropped", 0))
         self.self_match_kept = int(state.get("self_match_kept", 0))
         self.self_match_excluded = int(state.get("self_match_excluded", 0))
+        self.empty_used_upto = int(state.get("empty_used_upto", 0))
         rows = state.get("pretrain_rows")
         self._pretrain_rows = None if rows is None else np.asarray(rows, dtype=np.int64)
         self._pretrain_left = int(state.get("pretrain_left", 0))

@@ -17,6 +17,8 @@ ESTIMATORS = ("auto", "grid", "mc")
 INITS = ("uniform", "stratified")
 CF_REWARDS = ("ctp", "linear")
 """Valid ``CEAConfig.cf_reward`` values."""
+CF_DONES = ("copy", "zero")
+"""Valid ``CEAConfig.cf_done`` values."""
 NN_BACKENDS = ("auto", "torch", "amx")
 """Nearest-neighbour search backends (CEAConfig.nn_backend)."""
 
@@ -138,12 +140,25 @@ class CEAConfig:
     paper); ``linear`` computes it from ``ŝ'`` with a least-squares fit of reward on next state over
     the buffer's real rows, refitted each round (for rewards that are a function of the next
     state; ``cea-cf-fidelity`` measures both)."""
+    cf_done: str = "copy"
+    """Done flag of a kept counterfactual row: ``copy`` the matched real transition's (CTP, as for
+    the reward), or ``zero``: never terminal (the CEA authors' Rainbow scripts)."""
+    expand_empty_slots: bool = False
+    """Reproduce a defect of the CEA authors' Rainbow buffer: its unfilled slots (all-zero rows)
+    count as real experience not yet used, so a round's sources and its match targets are the first
+    ``size - 1`` non-counterfactual slots of the whole capacity, empty ones included. Rounds then
+    grow and fill the buffer with rows of all-zero states. For reproducing their numbers only
+    (``cea-grid --preset paper``); off = only filled rows."""
     sta: STAConfig = field(default_factory=STAConfig)
     """The state transition autoencoder."""
 
     def __post_init__(self) -> None:
         if self.cf_reward not in CF_REWARDS:
             raise ValueError(f"cf_reward must be one of {CF_REWARDS}, got {self.cf_reward!r}")
+        if self.cf_done not in CF_DONES:
+            raise ValueError(f"cf_done must be one of {CF_DONES}, got {self.cf_done!r}")
+        if not isinstance(self.expand_empty_slots, bool):
+            raise ValueError(f"expand_empty_slots must be True or False, got {self.expand_empty_slots!r}")
         if not (math.isfinite(self.threshold_ratio) and 0.0 < self.threshold_ratio <= 1.0):
             raise ValueError(f"threshold_ratio must be in (0, 1] (paper: 0.1), got {self.threshold_ratio}")
         if self.distance not in DISTANCES:

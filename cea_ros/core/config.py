@@ -79,6 +79,10 @@ class RainbowConfig(PERConfig):
     n_step: int = 3
     """Steps summed into the n-step return (1 turns n-step off). The loss is the 1-step C51 loss
     plus the n-step one, each row's n-step view bootstrapping with its own ``gamma^k``."""
+    truncation_is_terminal: bool = False
+    """Store an episode cut by its time limit (truncated) as terminal, so that nothing bootstraps
+    from its last state. Wrong for a time limit the state does not show; the CEA authors' scripts
+    do it (``done = terminated or truncated``) and the ``paper`` preset keeps it."""
     memory_size: int = 20000
     """Replay capacity in transitions, real and counterfactual together (paper: 20000)."""
     batch_size: int = 128
@@ -109,6 +113,8 @@ class RainbowConfig(PERConfig):
             raise ValueError(f"v_max ({self.v_max}) must be greater than v_min ({self.v_min})")
         _in_range("noisy_std", self.noisy_std, 0.0, math.inf, lo_open=True, hi_open=True)
         _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
+        if not isinstance(self.truncation_is_terminal, bool):
+            raise ValueError(f"truncation_is_terminal must be True or False, got {self.truncation_is_terminal!r}")
         if self.batch_size > self.memory_size:
             raise ValueError(f"batch_size ({self.batch_size}) must not exceed memory_size ({self.memory_size})")
         super().__post_init__()

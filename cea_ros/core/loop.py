@@ -56,8 +56,10 @@ def train(
     seed: int,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     env_errors: tuple[type[BaseException], ...] = (),
+    fixed_seed: bool = False,
 ) -> dict[str, Any]:
-    """Run ``steps`` env steps of learning; episode ``k`` (from 0) is reset with ``seed + k``.
+    """Run ``steps`` env steps of learning; episode ``k`` (from 0) is reset with ``seed + k``
+    (``fixed_seed``: every episode with ``seed``, one scenario replayed).
 
     ``on_episode`` receives one dict per finished episode: ``episode`` (index from 0), ``step``
     (env steps so far, this episode included), ``return``, ``length``, ``wall_s`` (seconds since
@@ -80,7 +82,7 @@ def train(
         raise ValueError(f"steps must be >= 0, got {steps}")
     t0 = time.perf_counter()
     episode = 0
-    obs = np.asarray(env.reset(seed + episode), dtype=np.float64)
+    obs = np.asarray(env.reset(seed), dtype=np.float64)
     ep_return, ep_len = 0.0, 0
     metric_sums: dict[str, float] = {}
     returns: list[float] = []
@@ -126,7 +128,7 @@ def train(
             if on_episode is not None:
                 on_episode(row)
             episode += 1
-            obs = np.asarray(env.reset(seed + episode), dtype=np.float64)
+            obs = np.asarray(env.reset(seed if fixed_seed else seed + episode), dtype=np.float64)
             ep_return, ep_len, metric_sums = 0.0, 0, {}
         else:
             pending = tr

@@ -141,11 +141,14 @@ class RainbowAgent(OffPolicyAgent):
 
     def _store(self, t: Transition, a: float) -> None:
         """Store the 1-step and n-step views of a real transition."""
-        slot = self.buffer.add(t.obs, np.array([a]), float(t.reward), t.next_obs, bool(t.terminated))
+        done = bool(t.terminated or (t.truncated and self.config.truncation_is_terminal))
+        slot = self.buffer.add(t.obs, np.array([a]), float(t.reward), t.next_obs, done)
         self.nstep_link[slot] = -1
         if self.nstep is not None:
             write = self.buffer.n_added - 1
-            rows = self.nstep.push(t.obs, np.array([a]), t.reward, t.next_obs, t.terminated, t.truncated, tag=write)
+            rows = self.nstep.push(
+                t.obs, np.array([a]), t.reward, t.next_obs, done, t.truncated and not done, tag=write
+            )
             self._store_nstep(rows)
 
     def _store_nstep(self, rows: list[NStepTransition]) -> None:

@@ -97,3 +97,32 @@ def test_an_interrupted_stack_cell_resumes_from_its_checkpoint(tmp_path: Path) -
 def test_bad_names_get_one_line(tmp_path: Path, args: list[str], needle: str) -> None:
     r = subprocess.run([*GRID, "--out", str(tmp_path), *args], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_paper_protocol_is_one_switch_recorded_and_not_mixed(tmp_path: Path, monkeypatch, capsys) -> None:
+    from cea_app import grid as g
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    cells = g.expand(g.PAPER_PROTOCOL_GRID)
+    assert {c.task for c in cells} == {"highway"} and len(cells) == 16 and {c.steps for c in cells} == {20_000}
+    cmd = g.command(cells[0], tmp_path / "c", direct=True, protocol="paper")
+    assert cmd[cmd.index("--preset") + 1] == "paper"
+    sumo = g.Cell("sumo", "rdqn", 42, 100)
+    ours = g.command(sumo, tmp_path / "s", direct=True)
+    assert ours[ours.index("--preset") + 1] == "sumo-rl"  # ours: the paper's task, our protocol
+    out = tmp_path / "out"
+    # the -cea cells need the pre-trained STA: one line with the command that makes it
+    with pytest.raises(SystemExit) as stop:
+        g.main(["--out", str(out), "--preset", "paper", "--algos", "rdqn-cea"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2
+    assert "cea-train-sta --env highway --preset paper" in err and len(err.strip().splitlines()) == 1
+    # a folder of one protocol refuses the other
+    g.Grid(g.expand(g.PAPER_PROTOCOL_GRID), out, 1, True, 60, "paper").save()
+    assert json.loads((out / "grid.json").read_text())["protocol"] == "paper"
+    with pytest.raises(ValueError, match="holds cells run under --preset paper, not our protocol"):
+        g.Grid(cells, out, 1, True, 60, "")
+    # a task the preset does not cover
+    with pytest.raises(SystemExit):
+        g.main(["--out", str(tmp_path / "o2"), "--preset", "paper", "--tasks", "pendulum"])
+    assert "--preset paper covers highway, not pendulum" in capsys.readouterr().err

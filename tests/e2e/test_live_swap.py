@@ -71,7 +71,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "--env",
             "sumo",
             "--preset",
-            "paper",
+            "sumo-rl",
             "--algo",
             "rdqn-cea",
             "--steps",

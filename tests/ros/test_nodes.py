@@ -475,23 +475,26 @@ def test_final_checkpoint_asked_while_a_periodic_one_is_in_flight_is_still_writt
     assert (tmp_path / "checkpoints" / "step-000000040.ckpt").exists()
 
 
-@pytest.mark.parametrize("name", ["traffic", "congested", "paper"])
-def test_a_task_preset_is_a_ros_parameters_file_for_the_bridge(name: str) -> None:
+@pytest.mark.parametrize(
+    ("name", "env"), [("traffic", "sumo"), ("congested", "sumo"), ("sumo-rl", "sumo"), ("paper", "highway")]
+)
+def test_a_task_preset_is_a_ros_parameters_file_for_the_bridge(name: str, env: str) -> None:
     """``cea-bridge --ros-args --params-file <preset>.yaml`` gives the bridge the preset's task."""
     import rclpy
     from rclpy.context import Context
 
-    from cea_app.presets import PRESET_DIR, load_preset
+    from cea_app.presets import load_preset, preset_file
     from sim_bridge.backends import options_for
 
     ctx = Context()
-    path = PRESET_DIR / "tasks" / f"{name}.yaml"
+    path = preset_file(name, env)
     rclpy.init(args=["--ros-args", "--params-file", str(path)], context=ctx)
     try:
         bridge = BridgeNode(None, {"ns": NS, "autostart": False}, context=ctx)  # nothing starts before configure
         try:
-            assert bridge.cfg.env == "sumo"
-            assert bridge._options == options_for("sumo", load_preset(name).options)
+            preset = load_preset(name, env)
+            assert bridge.cfg.env == env and bridge.cfg.episode_seeds == (preset.episode_seeds or "varied")
+            assert bridge._options == options_for(env, preset.options)
         finally:
             bridge.destroy_node()
     finally:

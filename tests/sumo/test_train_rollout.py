@@ -107,7 +107,7 @@ def test_the_lookahead_reference_runs_and_names_what_it_needs(tmp_path: Path) ->
         "--seconds",
         "200",
         "--preset",
-        "paper",
+        "sumo-rl",
     )
     assert bad.returncode == 2 and "--action-mask" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     alone = _run("evaluate.py", "--controller", "longest-queue", "--continuation", "x.ckpt", "--seconds", "200")

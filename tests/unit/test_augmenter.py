@@ -673,3 +673,48 @@ def test_linear_cf_reward_computes_the_reward_of_the_predicted_next_state() -> N
     assert not np.allclose(ctp.buffer.reward[cf], lin(ctp.buffer.next_obs[cf]), atol=1e-2)
     with pytest.raises(ValueError, match="cf_reward must be one of"):
         cea_config_from_overrides({"cf_reward": "oracle"})
+
+
+# --- the CEA authors' buffer, reproduced on request ---------------------------------------------
+def test_cf_done_zero_stores_no_terminal_counterfactual() -> None:
+    for cf_done, any_done in (("copy", True), ("zero", False)):
+        buf = chest_buffer()
+        augmenter(buf, OracleSTA(GRID, grid_moves), threshold_ratio=1.0, cf_done=cf_done).augment()
+        cf = np.flatnonzero(buf.is_cf[: len(buf)])
+        assert len(cf) and bool(buf.done[cf].any()) is any_done  # copy: the moves into the chest are terminal
+
+
+def _far_from_zero_buffer() -> ReplayBuffer:
+    """30 real rows whose states and next states are >= 1, then 10 counterfactual rows; capacity 200."""
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(200, 2, 1, seed=0)
+    obs = rng.integers(2, 6, (30, 2)).astype(np.float32)
+    act = rng.integers(0, 4, (30, 1)).astype(np.float32)
+    nxt = obs + MOVES.numpy()[act[:, 0].astype(int)]
+    buf.add_batch(obs, act, chest_reward(nxt), nxt, np.zeros(30, np.float32))
+    cf = np.full((10, 2), 50.0, np.float32)
+    buf.add_batch(cf, np.zeros((10, 1), np.float32), np.full(10, 999.0, np.float32), cf, np.zeros(10, np.float32), True)
+    return buf
+
+
+def test_expand_empty_slots_takes_unfilled_slots_as_real_rows() -> None:
+    # the authors' buffer takes the first size - 1 = 39 slots that are neither counterfactual nor
+    # used: the 30 real rows and 9 empty (all-zero) slots, as sources and as match targets
+    buf = _far_from_zero_buffer()
+    sta = OracleSTA(GRID, lambda o, a: -o)  # every ŝ' is (0, 0): an empty slot's next state
+    aug = augmenter(buf, sta, threshold_ratio=1.0, expand_empty_slots=True)
+    out = aug.augment()
+    assert out["n_sources"] == 39 and aug.empty_used_upto == 49
+    seen = torch.cat(sta.seen_obs).numpy()
+    assert (seen == 0).all(1).sum() == 9 * 3  # the 9 empty slots' all-zero states, 3 actions each
+    new = np.arange(40, len(buf))
+    assert len(new) == 39 * 3 and (buf.reward[new] == 0).all()  # matched to empty slots: reward 0
+    assert (buf.obs[new] == 0).all(1).sum() == 27
+    # a resumed augmenter does not take the used empty slots again
+    aug2 = augmenter(copy.deepcopy(buf), OracleSTA(GRID, grid_moves), expand_empty_slots=True)
+    aug2.load_state_dict(aug.state_dict())
+    assert aug2.empty_used_upto == 49 and aug2._empty_slot_sources().min() >= 49
+    # off (the default): only filled, unused real rows, matched among real rows
+    buf = _far_from_zero_buffer()
+    assert augmenter(buf, OracleSTA(GRID, lambda o, a: -o), threshold_ratio=1.0).augment()["n_sources"] == 30
+    assert not (buf.reward[40 : len(buf)] == 0).any()

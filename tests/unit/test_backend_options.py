@@ -66,8 +66,8 @@ def test_none_in_overrides_means_the_default() -> None:
 
 
 def test_sumo_flags_come_from_the_dataclass() -> None:
-    assert backend_overrides(_args("--preset", "paper")) == {}  # the paper's task: every default is SumoOptions'
-    args = _args("--preset", "paper", "--min-phase-s", "20", "--traci", "--begin", "0", "--episode-steps", "40")
+    assert backend_overrides(_args("--preset", "sumo-rl")) == {}  # sumo-rl's task: every default is SumoOptions'
+    args = _args("--preset", "sumo-rl", "--min-phase-s", "20", "--traci", "--begin", "0", "--episode-steps", "40")
     assert backend_overrides(args) == {"min_phase": 20, "use_libsumo": False, "begin": 0, "episode_steps": 40}
     assert options_for("sumo", backend_overrides(args)).begin == 0  # type: ignore[union-attr]
     help_text = argparse.ArgumentParser()

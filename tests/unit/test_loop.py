@@ -71,6 +71,12 @@ def test_episode_rows_and_seeds():
     assert out["returns"] == [r["return"] for r in rows]
 
 
+def test_fixed_seed_replays_one_scenario():
+    env = ChainEnv()
+    train(FixedAgent(SpaceSpec(2, "discrete", action_n=2)), env, 10, seed=5, fixed_seed=True)
+    assert env.seeds == [5, 5, 5]
+
+
 def test_terminated_episode_is_cut_short():
     class Hit(FixedAgent):
         def act(self, obs, explore=True):

@@ -37,7 +37,7 @@ def _args(*argv: str) -> argparse.Namespace:
 
 
 def test_the_package_ships_the_three_task_presets_and_sumo_defaults_to_traffic() -> None:
-    assert {"paper", "traffic", "congested"} <= set(task_names())
+    assert {"paper", "sumo-rl", "traffic", "congested"} <= set(task_names())
     assert DEFAULT_PRESET["sumo"] == "traffic"
     assert resolve_task(_args("--env", "sumo")).preset == "traffic"
     assert resolve_task(_args("--env", "pendulum")).preset == ""  # no preset for other envs
@@ -46,18 +46,18 @@ def test_the_package_ships_the_three_task_presets_and_sumo_defaults_to_traffic()
 
 def test_the_traffic_preset_is_the_flag_string_it_replaces() -> None:
     by_preset = resolve_task(_args("--preset", "traffic"))
-    by_flags = resolve_task(_args("--preset", "paper", *TRAFFIC_FLAGS))
+    by_flags = resolve_task(_args("--preset", "sumo-rl", *TRAFFIC_FLAGS))
     assert by_preset.options == by_flags.options
     congested = resolve_task(_args("--preset", "congested")).options
     assert congested == {**by_preset.options, "demand_scale": 2.0}
-    assert resolve_task(_args("--preset", "paper")).options == {}  # the paper's task: SumoOptions' defaults
+    assert resolve_task(_args("--preset", "sumo-rl")).options == {}  # sumo-rl's task: SumoOptions' defaults
 
 
 def test_hyperparameters_per_algo_and_task() -> None:
     assert hyperparameters("rdqn", "traffic") == {"gamma": 0.95, "v_min": -30.0, "v_max": 0.0}
     assert hyperparameters("rdqn-cea", "traffic")["cea"]["sta"]["condition_on_state"] is True
     assert hyperparameters("rdqn", "congested")["v_min"] == -100.0
-    assert hyperparameters("rdqn", "paper") == {}
+    assert hyperparameters("rdqn", "sumo-rl") == {}
     assert hyperparameters("ddpg", "traffic") == {}  # no file for the backbone: its defaults
     assert resolve_task(_args("--preset", "traffic")).overrides["cea"]["sta"]["standardize"] is True  # auto: rdqn-cea
 
@@ -118,10 +118,12 @@ def test_a_bad_config_file_is_one_line_naming_the_key_and_the_file(tmp_path: Pat
 
 
 def test_an_unknown_preset_lists_them_and_a_preset_of_another_env_is_refused() -> None:
-    with pytest.raises(ValueError, match="unknown preset 'fast'; valid: congested, paper, traffic"):
+    with pytest.raises(ValueError, match="unknown preset 'fast'; valid: congested, paper, sumo-rl, traffic"):
         load_preset("fast")
-    with pytest.raises(ValueError, match="--preset traffic is a task of env sumo, not of --env cartpole"):
+    with pytest.raises(ValueError, match="--preset traffic is a task of sumo, not of --env cartpole"):
         resolve_task(_args("--env", "cartpole", "--preset", "traffic"))
+    with pytest.raises(ValueError, match="--preset paper is a task of highway, not of --env cartpole"):
+        resolve_task(_args("--env", "cartpole", "--preset", "paper"))
 
 
 def test_a_hyperparameter_the_config_does_not_take_names_the_file(
@@ -155,8 +157,8 @@ def test_a_checkpoint_brings_its_task_and_a_contradicting_flag_is_one_line(tmp_p
     assert resolve_task(args, env="sumo").options == {**task.options, "seconds": 200}
     with pytest.raises(ValueError, match="--min-phase-s 10 contradicts the task .* \\(min_phase 20 in"):
         take_task_from(_args("--min-phase-s", "10"), ckpt)
-    with pytest.raises(ValueError, match="--preset paper sets observation default, but .* observation traffic"):
-        take_task_from(_args("--preset", "paper"), tmp_path)
+    with pytest.raises(ValueError, match="--preset sumo-rl sets observation default, but .* observation traffic"):
+        take_task_from(_args("--preset", "sumo-rl"), tmp_path)
     bare = _args()
     (tmp_path / "a" / "b").mkdir(parents=True)
     take_task_from(bare, tmp_path / "a" / "b" / "elsewhere.ckpt")  # no run folder: nothing taken
@@ -192,3 +194,33 @@ def test_a_checkpoint_evaluated_on_another_net_or_under_the_safety_layer_keeps_i
     options = resolve_task(args, env="sumo").options
     assert "demand_per_episode" not in options and options["observation"] == "traffic"
     assert (options["net"], options["max_green_s"], options["max_red_s"]) == ("a.net.xml", 90, 300)
+
+
+def test_the_paper_preset_runs_highway_as_the_authors_scripts_do(tmp_path: Path) -> None:
+    from cea_app.presets import sta_cache_dir
+
+    task = resolve_task(_args("--preset", "paper", "--algo", "rdqn-cea-per"))
+    assert (task.env, task.episode_seeds, task.preset) == ("highway", "fixed", "paper")
+    o = task.overrides
+    assert (o["n_step"], o["warmup"], o["truncation_is_terminal"]) == (1, 256, True)
+    assert o["cea"]["threshold_ratio"] == 0.2 and o["cea"]["cf_done"] == "zero" and o["cea"]["expand_empty_slots"]
+    assert o["cea"]["sta_file"] == str(sta_cache_dir() / "paper-highway.pt")
+    assert "cea" not in resolve_task(_args("--preset", "paper", "--algo", "rdqn")).overrides
+    assert resolve_task(_args("--env", "sumo")).episode_seeds == "varied"
+    assert resolve_task(_args("--preset", "paper", "--episode-seeds", "varied")).episode_seeds == "varied"
+    # recorded and read back
+    f = tmp_path / "config.yaml"
+    f.write_text(config_yaml(task.env, task.options, task.algo, task.overrides, "", task.episode_seeds))
+    back = resolve_task(_args("--config", str(f)))
+    assert (back.env, back.episode_seeds, back.overrides) == ("highway", "fixed", task.overrides)
+
+
+def test_a_missing_pre_trained_sta_is_one_line_with_the_command_that_makes_it(tmp_path: Path) -> None:
+    from cea_app.presets import check_sta_file
+
+    missing = str(tmp_path / "sta.pt")
+    with pytest.raises(ValueError, match=f"cea-train-sta --env highway --preset paper .* --out {missing}"):
+        check_sta_file("highway", "rdqn-cea", {"cea": {"sta_file": missing}}, "paper")
+    check_sta_file("highway", "rdqn", {"cea": {"sta_file": missing}}, "paper")  # no CEA: no STA needed
+    (tmp_path / "sta.pt").write_bytes(b"x")
+    check_sta_file("highway", "rdqn-cea", {"cea": {"sta_file": missing}}, "paper")

@@ -274,6 +274,18 @@ def test_no_nstep_when_n_is_one():
     saved(agent.state_dict())
 
 
+@pytest.mark.parametrize("as_terminal", [False, True])
+def test_a_truncated_step_is_terminal_only_when_asked(as_terminal):
+    cfg = RainbowConfig(**{**SMALL.__dict__, "truncation_is_terminal": as_terminal})
+    agent = RainbowAgent(SPACE, cfg, seed=0)
+    for i in range(3):
+        agent.observe(transition(i, trunc=(i == 2)))
+    agent.observe(transition(3, term=True))
+    assert agent.buffer.done[:4].tolist() == [0.0, 0.0, float(as_terminal), 1.0]
+    assert agent.nstep_buffer is not None  # the n-step rows of the cut episode end as the 1-step row does
+    assert agent.nstep_buffer.done[:3].tolist() == [float(as_terminal)] * 3
+
+
 @pytest.mark.parametrize(
     "field, value, match",
     [
@@ -293,6 +305,7 @@ def test_no_nstep_when_n_is_one():
         ("per", 1, "per"),
         ("target_update", 0, "target_update"),
         ("warmup", -1, "warmup"),
+        ("truncation_is_terminal", 1, "truncation_is_terminal"),
     ],
 )
 def test_config_rejects(field, value, match):

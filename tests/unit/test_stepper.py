@@ -121,6 +121,22 @@ def test_episode_seeds_follow_the_start_episode() -> None:
     assert [r.id for r in port.rewards()] == [StepId(5, 0), StepId(5, 1), StepId(6, 0), StepId(6, 1)]
 
 
+def test_fixed_episode_seeds_replay_the_run_seed() -> None:
+    seeds: list[int] = []
+
+    class Seeded(FakeBackend):
+        def reset(self, seed: int) -> np.ndarray:
+            seeds.append(seed)
+            return super().reset(seed)
+
+    stepper, _, _ = make(Seeded(episode_steps=2), seed=10, start_episode=5, max_episodes=2, episode_seeds="fixed")
+    stepper.tick()
+    answer(stepper, 4)
+    assert seeds == [10, 10] and stepper.episodes == 2
+    with pytest.raises(ValueError, match="episode_seeds 'same' is not valid; choose one of: varied, fixed"):
+        make(Seeded(episode_steps=2), episode_seeds="same")
+
+
 def test_start_waits_for_the_agent_then_starts_anyway() -> None:
     stepper, port, clock = make(present=False, wait_for_agent_s=10.0)
     stepper.tick()

@@ -1,5 +1,5 @@
 # congested: the traffic task at twice the project's demand (8000 vehicles instead of 4000).
-# A ROS 2 parameters file too: cea-bridge --ros-args --params-file congested.yaml
+# A ROS 2 parameters file too: cea-bridge --ros-args --params-file congested/sumo.yaml
 bridge:
   ros__parameters:
     env: sumo
