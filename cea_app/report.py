@@ -16,7 +16,10 @@ writes into ``--out`` (default ``GRID/report``):
 
 Per seed: Mean and Std of the episode returns over the whole training curve, Final the mean
 return of the last 10 % of the episodes (at least one); a table cell is the mean over seeds with
-the min-max in brackets and the number of seeds. A folder without a readable metrics.csv and
+the min-max in brackets and the number of seeds. Beside it, Table 2 as the paper most likely
+computed it (:func:`smoothed_stats`: one curve, the mean over seeds by episode, smoothed as its
+figures are; Final its last point). The report names the grid's protocol (``grid.json``: ours or
+``--preset paper``). A folder without a readable metrics.csv and
 summary.json, with fewer steps than its cell asked for, or interrupted before them, is listed as left out,
 never fatal.
 Needs matplotlib (the ``plot`` or ``test`` extra).
@@ -149,6 +152,16 @@ def cell(values: list[float]) -> str:
     return f"{np.mean(values):.1f} ({min(values):.1f} to {max(values):.1f}, n={len(values)})"
 
 
+def smoothed_stats(group: list[Run]) -> tuple[float, float, float]:
+    """Mean, Std and Final of one curve: the mean over the seeds' returns by episode index (up to
+    the shortest run's episodes), smoothed with :data:`EMA` as the paper's figures are; Final is the
+    smoothed curve's last point. How the paper computed Table 2 is not published: this is the most
+    likely reading of its curves."""
+    n = min(len(r.returns) for r in group)
+    curve = ema(np.mean([r.returns[:n] for r in group], axis=0))
+    return float(curve.mean()), float(curve.std()), float(curve[-1])
+
+
 def table2(runs: list[Run]) -> list[dict[str, Any]]:
     """One row per (task, algo): per-seed Mean, Std, Final and their summary over seeds."""
     rows = []
@@ -158,6 +171,7 @@ def table2(runs: list[Run]) -> list[dict[str, Any]]:
         row: dict[str, Any] = {"task": task, "algo": algo, "seeds": [r.seed for r in group]}
         for i, k in enumerate(("mean", "std", "final")):
             row[k] = stats[:, i].tolist()
+        row["smoothed"] = list(smoothed_stats(group))
         evals = [r.summary["final_evaluation"] for r in group if "final_evaluation" in r.summary]
         for key in ("trip_delay", "mean_waiting_time", "arrived_total"):
             row[f"eval_{key}"] = [float(e[key]) for e in evals if key in e]
@@ -165,21 +179,47 @@ def table2(runs: list[Run]) -> list[dict[str, Any]]:
     return rows
 
 
-def markdown(rows: list[dict[str, Any]], left: list[str], figures: list[str]) -> str:
+def protocol_line(protocol: str | None) -> str:
+    """What the report says of the grid's protocol (``grid.json``'s; None: no grid.json)."""
+    if protocol is None:
+        return "Protocol: not recorded (no grid.json)."
+    if protocol == "paper":
+        return (
+            "Protocol: **paper** (`cea-grid --preset paper`): the authors' experiment as their scripts run it, "
+            "every episode replaying the run's seed (docs/paper_protocol.md)."
+        )
+    if protocol:
+        return f"Protocol: every cell under `--preset {protocol}`."
+    return "Protocol: **ours** (new traffic every episode; SUMO cells run the sumo-rl task)."
+
+
+def markdown(rows: list[dict[str, Any]], left: list[str], figures: list[str], protocol: str | None = "") -> str:
     """report.md's text."""
     out = [
         "# Experiment grid report",
         "",
-        f"Final = mean return of the last {FINAL_SHARE:.0%} of each run's episodes; each cell: the mean over "
-        "seeds (min to max, number of seeds). The paper's numbers are its Table 2.",
+        protocol_line(protocol),
+        "",
+        f"Over raw episodes: Final = mean return of the last {FINAL_SHARE:.0%} of each run's episodes; each "
+        "cell: the mean over seeds (min to max, number of seeds). Smoothed: Table 2 as the paper most likely "
+        f"computed it, over one curve (the mean over seeds by episode, EMA {EMA}; Final its last point). The "
+        "paper's numbers are its Table 2.",
         "",
     ]
     for task in sorted({r["task"] for r in rows}):
-        out += [f"## {task}", "", "| algo | Mean | Std | Final | paper (Mean / Std / Final) |", "|---|---|---|---|---|"]
+        out += [
+            f"## {task}",
+            "",
+            "| algo | Mean | Std | Final | smoothed: Mean / Std / Final | paper (Mean / Std / Final) |",
+            "|---|---|---|---|---|---|",
+        ]
         for r in (r for r in rows if r["task"] == task):
             paper = PAPER_TABLE2.get(task, {}).get(PAPER_NAME.get(r["algo"], ""), None)
             ref = " / ".join(f"{v:g}" for v in paper) if paper else "–"
-            out.append(f"| {r['algo']} | {cell(r['mean'])} | {cell(r['std'])} | {cell(r['final'])} | {ref} |")
+            smooth = " / ".join(f"{v:.1f}" for v in r["smoothed"])
+            out.append(
+                f"| {r['algo']} | {cell(r['mean'])} | {cell(r['std'])} | {cell(r['final'])} | {smooth} | {ref} |"
+            )
         traffic = [r for r in rows if r["task"] == task and r["eval_trip_delay"]]
         if traffic:
             out += ["", "Greedy evaluation of the newest checkpoint (run_stack's final_eval.json):", "",
@@ -341,12 +381,18 @@ def main(argv: list[str] | None = None) -> int:
     rows = table2(runs)
     with (out / "table2.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["task", "algo", "seeds", "mean", "std", "final", "mean_over_seeds", "final_over_seeds"])
+        w.writerow(["task", "algo", "seeds", "mean", "std", "final", "mean_over_seeds", "final_over_seeds",
+                    "smoothed_mean", "smoothed_std", "smoothed_final"])  # fmt: skip
         for r in rows:
             w.writerow([r["task"], r["algo"], len(r["seeds"]), *(json.dumps(r[k]) for k in ("mean", "std", "final")),
-                        f"{np.mean(r['mean']):.6g}", f"{np.mean(r['final']):.6g}"])  # fmt: skip
+                        f"{np.mean(r['mean']):.6g}", f"{np.mean(r['final']):.6g}",
+                        *(f"{v:.6g}" for v in r["smoothed"])])  # fmt: skip
     made = figures(runs, out)
-    (out / "report.md").write_text(markdown(rows, left, made))
+    try:
+        protocol: str | None = str(json.loads((grid / "grid.json").read_text()).get("protocol", ""))
+    except (OSError, ValueError, AttributeError):
+        protocol = None
+    (out / "report.md").write_text(markdown(rows, left, made, protocol))
     print(f"cea-report: {len(runs)} runs, {len(left)} left out, {len(made)} figures -> {out / 'report.md'}")
     return 0
 

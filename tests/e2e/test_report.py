@@ -52,8 +52,14 @@ def test_table2_by_hand_and_bad_folders_left_out(tmp_path: Path) -> None:
     one = np.arange(1.0, 21.0)
     assert means == pytest.approx([10.5, 10.0]) and stds == pytest.approx([one.std(), 0.0])
     assert finals == pytest.approx([19.5, 10.0])  # the last 10 %: 2 of 20 episodes, 1 of 10
+    # smoothed: the mean over the two seeds for the first 10 episodes (the shorter run's), then EMA 0.05
+    curve = ema((np.arange(1.0, 11.0) + 10.0) / 2)
+    smoothed = [float(rows["sac"][k]) for k in ("smoothed_mean", "smoothed_std", "smoothed_final")]
+    assert smoothed == pytest.approx([curve.mean(), curve.std(), curve[-1]], rel=1e-5)
     md = (grid / "report" / "report.md").read_text()
     assert "| sac | 10.2 (10.0 to 10.5, n=2) |" in md and "-624.6 / 401.7 / -345.7" in md  # beside the paper's
+    assert f"| {curve.mean():.1f} / {curve.std():.1f} / {curve[-1]:.1f} |" in md
+    assert "Protocol: **ours**" in md  # grid.json records no other protocol
     assert "pendulum/ppo/seed-1: incomplete: 20 of 100 steps" in md
     assert "pendulum/ppo/seed-2: interrupted (SIGINT) at 20 steps" in md
     assert "pendulum/ddpg/seed-1: metrics.csv unreadable" in md
