@@ -33,6 +33,7 @@ SUMO_FLAGS: dict[str, str] = {
     "demand_per_episode": "--demand-per-episode",
     "use_libsumo": "--traci",
     "scenario_dir": "--scenario-dir",
+    "scenario": "--scenario",
 }
 """SumoOptions field -> its command-line flag (``--traci`` sets ``use_libsumo`` False). The flags'
 types, defaults and help come from the dataclass; the fields not listed here are not flags."""
@@ -76,6 +77,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
     from cea_app.presets import task_names
     from sim_bridge.backends import OBSERVATIONS, REWARDS, SumoOptions
     from sim_bridge.config import EPISODE_SEEDS
+    from sim_bridge.scenarios.intersection import SCENARIOS
 
     t = p.add_argument_group("task")
     t.add_argument(
@@ -99,7 +101,8 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
         "replays the scenario of --seed (the paper preset's)",
     )
     g = p.add_argument_group("sumo scenario")
-    add_field_flags(g, SumoOptions, SUMO_FLAGS, {"reward": REWARDS, "observation": OBSERVATIONS}, unset=True)
+    choices = {"reward": REWARDS, "observation": OBSERVATIONS, "scenario": tuple(SCENARIOS)}
+    add_field_flags(g, SumoOptions, SUMO_FLAGS, choices, unset=True)
 
 
 def add_field_flags(

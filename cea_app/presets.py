@@ -35,7 +35,7 @@ PRESET_DIR = Path(__file__).parent / "presets"
 DEFAULT_PRESET: dict[str, str] = {"sumo": "traffic"}
 """The task preset an env runs when the command names none (the recommended one)."""
 
-INTERSECTION_ONLY = ("demand_per_episode", "demand_scale")
+INTERSECTION_ONLY = ("demand_per_episode", "demand_scale", "scenario")
 """SUMO options that apply to the project's intersection only: a preset's values of these are left
 out when the scenario is a net given by path (``--net``)."""
 
@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
                 text = preset_file(name, envs[0]).read_text()
                 comment = " ".join(x.lstrip("# ") for x in text.splitlines() if x.startswith("#"))
                 summary = comment.split(": ", 1)[-1].split(". ")[0].rstrip(".")
-                print(f"{name:<10} {','.join(envs):<10} {summary}")
+                print(f"{name:<10} {','.join(envs):<13} {summary}")
             return 0
         if args.what == "path":
             print(preset_file(args.name, args.env))

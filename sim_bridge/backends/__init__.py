@@ -52,6 +52,7 @@ def _sumo_config(o: SumoOptions) -> SumoConfig:
         scenario_seed=o.scenario_seed,
         demand_scale=o.demand_scale,
         demand_per_episode=o.demand_per_episode,
+        scenario=o.scenario,
         **{**o.task_fields(), "detection_m": float(o.detection_m)},
         min_phase=o.min_phase or 0,  # SumoConfig: 0 = yellow + min green, no limit
         max_green_s=o.max_green_s or 0,

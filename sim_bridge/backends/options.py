@@ -132,9 +132,16 @@ class SumoOptions(SumoTask):
     ($XDG_CACHE_HOME/cea-ros/scenarios)."""
     scenario_seed: int = 0
     """Seed of the generated intersection's demand (the episode seed drives SUMO itself)."""
+    scenario: str = "project"
+    """The generated intersection's variant: ``project`` (ours) or ``paper`` (the CEA authors'
+    congested one: slow vehicles, random lanes, a 100 s program; sim_bridge/scenarios)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        from sim_bridge.scenarios.intersection import SCENARIOS
+
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}, got {self.scenario!r}")
         _at_least("episode_steps", self.episode_steps, 1, "", "seconds / 5")
         if bool(self.net) != bool(self.route):
             raise ValueError("a SUMO scenario by path needs both net and route (--net F --route F)")

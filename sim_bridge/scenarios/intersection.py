@@ -50,6 +50,10 @@ EPISODE_SECONDS = 2000
 """The paper's episode length (simulated seconds)."""
 
 
+DEPART_LANES = ("best", "random", "free", "first")
+"""Valid ``IntersectionConfig.depart_lane`` values (SUMO's)."""
+
+
 @dataclass(frozen=True)
 class IntersectionConfig:
     """Parameters of the generated intersection; the defaults are the paper's scenario."""
@@ -74,6 +78,14 @@ class IntersectionConfig:
     """Green times of the static program for the four phases (proportioned to the lane demand)."""
     yellow_s: int = 2
     """Yellow time after every green, in the static program."""
+    accel: float = 2.6
+    """The vehicles' acceleration, m/s² (SUMO's passenger car: 2.6)."""
+    max_speed_mps: float = 16.67
+    """The vehicles' top speed (the lanes' limit applies below it)."""
+    depart_lane: str = "best"
+    """SUMO's ``departLane`` of every vehicle: ``best`` (the lane that suits its route) or ``random``."""
+    depart_speed: str = "max"
+    """SUMO's ``departSpeed``: ``max`` (as fast as is safe) or a speed in m/s (e.g. ``10``)."""
 
     def __post_init__(self) -> None:
         if self.vehicles < 1:
@@ -94,11 +106,39 @@ class IntersectionConfig:
             raise ValueError(f"program_green_s needs 4 green times >= 1 s, got {self.program_green_s}")
         if self.yellow_s < 1:
             raise ValueError(f"yellow_s must be >= 1, got {self.yellow_s}")
+        if not (self.accel > 0 and self.max_speed_mps > 0):
+            raise ValueError(f"accel and max_speed_mps must be > 0, got {self.accel} and {self.max_speed_mps}")
+        if self.depart_lane not in DEPART_LANES:
+            raise ValueError(f"depart_lane must be one of {', '.join(DEPART_LANES)}, got {self.depart_lane!r}")
+        if self.depart_speed != "max":
+            try:
+                ok = float(self.depart_speed) >= 0
+            except ValueError:
+                ok = False
+            if not ok:
+                raise ValueError(f"depart_speed must be 'max' or a speed >= 0 in m/s, got {self.depart_speed!r}")
 
     def key(self) -> str:
         """Short stable hash of the configuration and the generator version (the cache key)."""
         payload = json.dumps({"v": GENERATOR_VERSION, **asdict(self)}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+SCENARIOS: dict[str, dict[str, object]] = {
+    "project": {},
+    "paper": {
+        "accel": 1.0,
+        "max_speed_mps": 25.0,
+        "depart_lane": "random",
+        "depart_speed": "10",
+        "program_green_s": (100, 100, 100, 100),
+        "yellow_s": 100,
+    },
+}
+"""Variants of the intersection: ``project`` (the defaults) and ``paper``, the CEA authors'
+congested one (their ``env/big-intersection`` files: vehicles that accelerate at 1 m/s² and enter
+at 10 m/s on a random lane, a static program that shows every phase, yellows included, for 100 s).
+The geometry, the lanes and the demand generator are the same."""
 
 
 @dataclass(frozen=True)
@@ -227,8 +267,8 @@ def demand(cfg: IntersectionConfig) -> list[tuple[float, str, str]]:
 
 def _routes_xml(cfg: IntersectionConfig) -> str:
     rows = [
-        '    <vType id="car" vClass="passenger" accel="2.6" decel="4.5" sigma="0.5" '
-        'length="5.0" minGap="2.5" maxSpeed="16.67"/>'
+        f'    <vType id="car" vClass="passenger" accel="{cfg.accel:g}" decel="4.5" sigma="0.5" '
+        f'length="5.0" minGap="2.5" maxSpeed="{cfg.max_speed_mps:g}"/>'
     ]
     for arm in range(4):
         for turn, target in _turn_targets(arm).items():
@@ -236,7 +276,7 @@ def _routes_xml(cfg: IntersectionConfig) -> str:
     for i, (t, origin, turn) in enumerate(demand(cfg)):
         rows.append(
             f'    <vehicle id="v{i}" type="car" route="{origin}_{turn}" depart="{t:.1f}" '
-            f'departLane="best" departSpeed="max"/>'
+            f'departLane="{cfg.depart_lane}" departSpeed="{cfg.depart_speed}"/>'
         )
     return "<routes>\n" + "\n".join(rows) + "\n</routes>\n"
 

@@ -30,3 +30,6 @@ paper/highway:
   cea:
     threshold_ratio: 0.2         # highway_RDQN.py passes distance_threshold=0.2
     sta_file: paper-highway.pt   # pre-trained on random-policy data; a bare name is in the STA cache
+paper/sumo:
+  cea:
+    sta_file: paper-sumo.pt      # RDQN.py keeps distance_threshold 0.1 (the default)

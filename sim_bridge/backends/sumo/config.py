@@ -181,6 +181,7 @@ def scenario_config(
     scenario_seed: int = 0,
     demand_scale: float = 1.0,
     demand_per_episode: bool = False,
+    scenario: str = "project",
     **options: Any,
 ) -> SumoConfig:
     """A :class:`SumoConfig` for a net given by path, or for the project's own intersection.
@@ -190,7 +191,8 @@ def scenario_config(
     1000 s for 2000 s. ``begin`` and ``seconds`` None mean those defaults (begin 0 for a net
     given by path). ``episode_steps`` sets ``seconds = episode_steps * delta_time``.
     ``demand_scale`` multiplies the intersection's vehicles; ``demand_per_episode`` draws each
-    episode's demand from its seed (both for the project's intersection only).
+    episode's demand from its seed; ``scenario`` picks the intersection's variant (``SCENARIOS``:
+    ``project`` or ``paper``); all three for the project's intersection only.
     ``options`` are the remaining :class:`SumoConfig` fields.
     """
     if bool(net) != bool(route):
@@ -209,22 +211,26 @@ def scenario_config(
         from sim_bridge.scenarios.intersection import (
             EPISODE_BEGIN_S,
             EPISODE_SECONDS,
+            SCENARIOS,
             IntersectionConfig,
             build_intersection,
         )
 
         if not (math.isfinite(demand_scale) and demand_scale > 0):
             raise ValueError(f"demand_scale must be > 0, got {demand_scale}")
-        scenario = IntersectionConfig(seed=scenario_seed, vehicles=max(1, round(4000 * demand_scale)))
-        files = build_intersection(scenario, scenario_dir or None)
+        if scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}, got {scenario!r}")
+        variant: dict[str, Any] = dict(SCENARIOS[scenario])
+        built = IntersectionConfig(seed=scenario_seed, vehicles=max(1, round(4000 * demand_scale)), **variant)
+        files = build_intersection(built, scenario_dir or None)
         net, route = str(files.net), str(files.route)
         if demand_per_episode:
-            options["route_per_episode"] = json.dumps({k: v for k, v in asdict(scenario).items() if k != "seed"})
+            options["route_per_episode"] = json.dumps({k: v for k, v in asdict(built).items() if k != "seed"})
         default_begin, default_seconds = EPISODE_BEGIN_S, EPISODE_SECONDS
     else:
-        if demand_scale != 1.0 or demand_per_episode:
+        if demand_scale != 1.0 or demand_per_episode or scenario != "project":
             raise ValueError(
-                "demand_scale and demand_per_episode apply to the project's intersection only; "
+                "demand_scale, demand_per_episode and scenario apply to the project's intersection only; "
                 "for a net given by path, scale or vary its route file"
             )
         net = str(Path(net).expanduser().resolve())

@@ -1,6 +1,6 @@
-# sumo-rl: sumo-rl's default task, which the CEA paper describes (its observation, the
-# diff-waiting-time reward, a change every 10 s, one demand for every episode), under our protocol
-# (new traffic every episode). Every learner trails the signal's own program on it
+# sumo-rl: sumo-rl's default task, the one the CEA paper describes. Its observation, the
+# diff-waiting-time reward, a change every 10 s and one demand for every episode, under our
+# protocol (new SUMO seeds every episode). Every learner trails the signal's own program on it
 # (docs/results.md); the default comparison grid runs it.
 # A ROS 2 parameters file too: cea-bridge --ros-args --params-file sumo-rl/sumo.yaml
 bridge:
