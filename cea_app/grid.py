@@ -55,10 +55,16 @@ paper's step counts (SUMO 60 000, Highway 20 000, DDPG 300 episodes) or 20k, whi
 PAPER_STEPS = 20_000
 PAPER_PROTOCOL_GRID: list[dict[str, Any]] = [
     {"task": "highway", "algos": ["rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per"], "seeds": [42, 43, 44, 45]},
+    {
+        "task": "sumo",
+        "algos": ["rdqn", "rdqn-per", "rdqn-cea", "rdqn-cea-per"],
+        "seeds": [42, 43, 44, 45],
+        "steps": 60_000,
+    },
 ]
 """The cells that decide whether CEA reproduces, under ``--preset paper``: the tasks the preset
-covers so far, the authors' seeds and run lengths (Highway 20 000 steps). Their highway_RDQN.py
-always uses prioritised replay, so it compares with rdqn-per and rdqn-cea-per."""
+covers so far, the authors' seeds and run lengths (Highway 20 000 steps, SUMO 60 000). Their
+highway_RDQN.py always uses prioritised replay, so it compares with rdqn-per and rdqn-cea-per."""
 DEFAULT_TASK_PRESET = {"sumo": "sumo-rl"}
 """The task preset a task's cells run under our protocol (the paper's task)."""
 DONE, FAILED, QUEUED, RUNNING = "done", "failed", "queued", "running"

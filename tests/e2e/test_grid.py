@@ -104,7 +104,7 @@ def test_the_paper_protocol_is_one_switch_recorded_and_not_mixed(tmp_path: Path,
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     cells = g.expand(g.PAPER_PROTOCOL_GRID)
-    assert {c.task for c in cells} == {"highway"} and len(cells) == 16 and {c.steps for c in cells} == {20_000}
+    assert {(c.task, c.steps) for c in cells} == {("highway", 20_000), ("sumo", 60_000)} and len(cells) == 32
     cmd = g.command(cells[0], tmp_path / "c", direct=True, protocol="paper")
     assert cmd[cmd.index("--preset") + 1] == "paper"
     sumo = g.Cell("sumo", "rdqn", 42, 100)
@@ -116,7 +116,7 @@ def test_the_paper_protocol_is_one_switch_recorded_and_not_mixed(tmp_path: Path,
         g.main(["--out", str(out), "--preset", "paper", "--algos", "rdqn-cea"])
     err = capsys.readouterr().err
     assert stop.value.code == 2
-    assert "cea-train-sta --env highway --preset paper" in err and len(err.strip().splitlines()) == 1
+    assert "cea-train-sta --env highway --preset paper" in err and len(err.strip().splitlines()) == 1  # the first
     # a folder of one protocol refuses the other
     g.Grid(g.expand(g.PAPER_PROTOCOL_GRID), out, 1, True, 60, "paper").save()
     assert json.loads((out / "grid.json").read_text())["protocol"] == "paper"
@@ -125,4 +125,4 @@ def test_the_paper_protocol_is_one_switch_recorded_and_not_mixed(tmp_path: Path,
     # a task the preset does not cover
     with pytest.raises(SystemExit):
         g.main(["--out", str(tmp_path / "o2"), "--preset", "paper", "--tasks", "pendulum"])
-    assert "--preset paper covers highway, not pendulum" in capsys.readouterr().err
+    assert "--preset paper covers highway, sumo, not pendulum" in capsys.readouterr().err

@@ -117,6 +117,27 @@ def test_scenario_is_deterministic_and_matches_the_paper(tmp_path: Path) -> None
     assert len(turns) == 20 and ("north_in", "3", "l") in turns and ("north_in", "0", "r") in turns
 
 
+def test_the_papers_variant_has_the_authors_vehicles_and_program(tmp_path: Path) -> None:
+    from sim_bridge.scenarios.intersection import SCENARIOS
+
+    paper = build_intersection(IntersectionConfig(seed=3, **SCENARIOS["paper"]), tmp_path)  # type: ignore[arg-type]
+    ours = build_intersection(IntersectionConfig(seed=3), tmp_path)
+    routes = ET.parse(paper.route).getroot()
+    vtype = routes.find("vType")
+    assert (vtype.get("accel"), vtype.get("maxSpeed")) == ("1", "25")
+    cars = routes.findall("vehicle")
+    assert len(cars) == 4000 and {(v.get("departLane"), v.get("departSpeed")) for v in cars} == {("random", "10")}
+    assert [v.get("depart") for v in cars] == [
+        v.get("depart") for v in ET.parse(ours.route).getroot().findall("vehicle")
+    ]
+    logic = ET.parse(paper.net).getroot().find("tlLogic")
+    assert [int(p.get("duration")) for p in logic.findall("phase")] == [100] * 8
+    with pytest.raises(ValueError, match="depart_lane must be one of"):
+        IntersectionConfig(depart_lane="left")
+    with pytest.raises(ValueError, match="depart_speed must be 'max' or a speed"):
+        IntersectionConfig(depart_speed="fast")
+
+
 def test_program_slots_and_rule() -> None:
     program = [("GGrr", 33.0), ("yyrr", 2.0), ("rrGG", 6.0), ("rryy", 2.0)]
     assert program_slots(program, 5, 2, 5) == (35, 10)  # 6 + 2 = 8 rounds up to 10 (>= yellow + min green)

@@ -122,7 +122,7 @@ def test_an_unknown_preset_lists_them_and_a_preset_of_another_env_is_refused() -
         load_preset("fast")
     with pytest.raises(ValueError, match="--preset traffic is a task of sumo, not of --env cartpole"):
         resolve_task(_args("--env", "cartpole", "--preset", "traffic"))
-    with pytest.raises(ValueError, match="--preset paper is a task of highway, not of --env cartpole"):
+    with pytest.raises(ValueError, match="--preset paper is a task of highway and sumo, not of --env cartpole"):
         resolve_task(_args("--env", "cartpole", "--preset", "paper"))
 
 
@@ -199,15 +199,23 @@ def test_a_checkpoint_evaluated_on_another_net_or_under_the_safety_layer_keeps_i
 def test_the_paper_preset_runs_highway_as_the_authors_scripts_do(tmp_path: Path) -> None:
     from cea_app.presets import sta_cache_dir
 
-    task = resolve_task(_args("--preset", "paper", "--algo", "rdqn-cea-per"))
+    with pytest.raises(ValueError, match="--preset paper covers highway, sumo: give --env"):
+        resolve_task(_args("--preset", "paper"))
+    task = resolve_task(_args("--env", "highway", "--preset", "paper", "--algo", "rdqn-cea-per"))
     assert (task.env, task.episode_seeds, task.preset) == ("highway", "fixed", "paper")
     o = task.overrides
     assert (o["n_step"], o["warmup"], o["truncation_is_terminal"]) == (1, 256, True)
     assert o["cea"]["threshold_ratio"] == 0.2 and o["cea"]["cf_done"] == "zero" and o["cea"]["expand_empty_slots"]
     assert o["cea"]["sta_file"] == str(sta_cache_dir() / "paper-highway.pt")
-    assert "cea" not in resolve_task(_args("--preset", "paper", "--algo", "rdqn")).overrides
+    assert "cea" not in resolve_task(_args("--env", "highway", "--preset", "paper", "--algo", "rdqn")).overrides
     assert resolve_task(_args("--env", "sumo")).episode_seeds == "varied"
-    assert resolve_task(_args("--preset", "paper", "--episode-seeds", "varied")).episode_seeds == "varied"
+    varied = resolve_task(_args("--env", "highway", "--preset", "paper", "--episode-seeds", "varied"))
+    assert varied.episode_seeds == "varied"
+    sumo = resolve_task(_args("--env", "sumo", "--preset", "paper", "--algo", "rdqn-cea"))
+    assert sumo.options["scenario"] == "paper" and sumo.episode_seeds == "fixed"
+    assert (
+        sumo.overrides["cea"]["sta_file"].endswith("paper-sumo.pt") and "threshold_ratio" not in sumo.overrides["cea"]
+    )
     # recorded and read back
     f = tmp_path / "config.yaml"
     f.write_text(config_yaml(task.env, task.options, task.algo, task.overrides, "", task.episode_seeds))
