@@ -101,7 +101,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
         "replays the scenario of --seed (the paper preset's)",
     )
     g = p.add_argument_group("sumo scenario")
-    choices = {"reward": REWARDS, "observation": OBSERVATIONS, "scenario": tuple(SCENARIOS)}
+    choices: dict[str, Sequence[str]] = {"reward": REWARDS, "observation": OBSERVATIONS, "scenario": tuple(SCENARIOS)}
     add_field_flags(g, SumoOptions, SUMO_FLAGS, choices, unset=True)
 
 

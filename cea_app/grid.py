@@ -61,10 +61,18 @@ PAPER_PROTOCOL_GRID: list[dict[str, Any]] = [
         "seeds": [42, 43, 44, 45],
         "steps": 60_000,
     },
+    {
+        "task": "pendulum",
+        "algos": ["ddpg", "ddpg-per", "ddpg-cea", "ddpg-cea-per"],
+        "seeds": [1, 2, 3, 4, 5, 6, 7],
+        "steps": 60_000,
+    },
 ]
-"""The cells that decide whether CEA reproduces, under ``--preset paper``: the tasks the preset
-covers so far, the authors' seeds and run lengths (Highway 20 000 steps, SUMO 60 000). Their
-highway_RDQN.py always uses prioritised replay, so it compares with rdqn-per and rdqn-cea-per."""
+"""The cells that decide whether CEA reproduces, under ``--preset paper``: the authors' seeds and
+run lengths (Highway 20 000 steps, SUMO 60 000, Pendulum 300 episodes of 200 steps). Their
+highway_RDQN.py always uses prioritised replay, so it compares with rdqn-per and rdqn-cea-per.
+Lunar lander's 300 episodes vary in length, and a cell runs a number of steps: it is left out
+(``cea-train --env lunar --preset paper --episodes 300`` runs one)."""
 DEFAULT_TASK_PRESET = {"sumo": "sumo-rl"}
 """The task preset a task's cells run under our protocol (the paper's task)."""
 DONE, FAILED, QUEUED, RUNNING = "done", "failed", "queued", "running"

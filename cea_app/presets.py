@@ -101,7 +101,7 @@ def preset_file(name: str, env: str | None = None) -> Path:
             raise ValueError(f"--preset {name} covers {', '.join(envs)}: give --env")
         env = envs[0]
     if env not in envs:
-        raise ValueError(f"--preset {name} is a task of {' and '.join(envs)}, not of --env {env}")
+        raise ValueError(f"--preset {name} is a task of {', '.join(envs)}, not of --env {env}")
     return PRESET_DIR / "tasks" / name / f"{env}.yaml"
 
 

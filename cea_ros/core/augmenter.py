@@ -123,6 +123,8 @@ class CounterfactualAugmenter:
         """R² of the last ``cf_reward="linear"`` fit on its rows."""
         self.self_match_excluded = 0
         """Real rows not matched in a round because ``exclude_self_match`` made them trivial there."""
+        self.episodes = 0
+        """Episodes finished (counted for ``interval_episodes``)."""
         self.empty_used_upto = 0
         """``expand_empty_slots``: the unfilled slots below this one were sources of a round already."""
         self._pretrain_rows: np.ndarray | None = None
@@ -163,11 +165,14 @@ class CounterfactualAugmenter:
                 out["sta_pretrained"] = float(self.sta_ready)
         elif self.sta_ready and self.config.finetune_every and self.steps % self.config.finetune_every == 0:
             out["sta_loss"] = self.finetune()
-        if (
-            self.sta_ready
-            and self.steps % self.config.interval_steps == 0
-            and (self.config.augment_when_full or not self.buffer.full)
-        ):
+        c = self.config
+        if c.interval_episodes:
+            ended = bool(transition.terminated or transition.truncated)
+            self.episodes += ended
+            due = ended and (self.episodes - 1) % c.interval_episodes == 0  # after episode 0, N, 2N, ...
+        else:
+            due = self.steps % c.interval_steps == 0
+        if self.sta_ready and due and (c.augment_when_full or not self.buffer.full):
             out.update(self.augment())
         out["sta_loss"] = out["sta_loss"] or self.last_sta_loss
         out["nan_rejected"] = float(self.nan_rejected)
@@ -409,7 +414,10 @@ class CounterfactualAugmenter:
                     nxt = cf_next.numpy()[kept].astype(np.float64)
                     reward = (nxt @ coef[:-1] + coef[-1]).astype(np.float32)
             done = np.zeros(len(kept), dtype=np.float32) if c.cf_done == "zero" else b.done[tgt].copy()
-            b.add_batch(q_obs.numpy()[kept], cf_act.numpy()[kept], reward, cf_next.numpy()[kept], done, is_cf=True)
+            actions = cf_act.numpy()[kept]
+            if c.cf_action_index and not self.space.discrete:  # the authors' argmax(dim=1), as they store it
+                actions = np.repeat(actions.argmax(1)[:, None], actions.shape[1], 1).astype(np.float32)
+            b.add_batch(q_obs.numpy()[kept], actions, reward, cf_next.numpy()[kept], done, is_cf=True)
         self.rounds += 1
         self.cf_added_total += len(kept)
         res.update(
@@ -453,6 +461,7 @@ class CounterfactualAugmenter:
             "self_match_kept": self.self_match_kept,
             "self_match_excluded": self.self_match_excluded,
             "empty_used_upto": self.empty_used_upto,
+            "episodes": self.episodes,
             "pretrain_rows": None if self._pretrain_rows is None else torch.from_numpy(self._pretrain_rows.copy()),
             "pretrain_left": self._pretrain_left,
             "last_sta_loss": self.last_sta_loss,
@@ -474,6 +483,7 @@ class CounterfactualAugmenter:
         self.self_match_kept = int(state.get("self_match_kept", 0))
         self.self_match_excluded = int(state.get("self_match_excluded", 0))
         self.empty_used_upto = int(state.get("empty_used_upto", 0))
+        self.episodes = int(state.get("episodes", 0))
         rows = state.get("pretrain_rows")
         self._pretrain_rows = None if rows is None else np.asarray(rows, dtype=np.int64)
         self._pretrain_left = int(state.get("pretrain_left", 0))

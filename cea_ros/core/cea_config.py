@@ -14,7 +14,7 @@ from typing import Any
 
 DISTANCES = ("l2", "l1")
 ESTIMATORS = ("auto", "grid", "mc")
-INITS = ("uniform", "stratified")
+INITS = ("uniform", "stratified", "grid")
 CF_REWARDS = ("ctp", "linear")
 """Valid ``CEAConfig.cf_reward`` values."""
 CF_DONES = ("copy", "zero")
@@ -66,6 +66,9 @@ class CEAConfig:
     """Metric of the closest-transition-pair search: ``l2`` (Euclidean) or ``l1`` (Manhattan)."""
     interval_steps: int = 256
     """Environment steps between two augmentation rounds (authors' code: 2 x batch size 128)."""
+    interval_episodes: int = 0
+    """Rounds after finished episodes instead: after episode 0, N, 2N, ... (the CEA authors' DDPG
+    script: 20); 0 = every ``interval_steps`` steps."""
     rows_per_round: int = 0
     """Real source transitions drawn per round; 0 = every real transition not yet used."""
     max_rows_per_round: int = 32768
@@ -96,7 +99,13 @@ class CEAConfig:
     plain box integral, which rewards pushing kernels out of small boxes (samples stack on the
     bounds); on removes that reward (measured in tests/unit/test_counterfactual.py)."""
     entropy_init: str = "uniform"
-    """Start of the new samples: ``uniform`` (independent draws) or ``stratified`` (a Latin hypercube)."""
+    """Start of the new samples: ``uniform`` (independent draws), ``stratified`` (a Latin
+    hypercube) or ``grid`` (k evenly spaced values per dimension, bounds included, so
+    ``n_new_actions`` must be k to the action dimension: the CEA authors' DDPG script)."""
+    cf_action_index: bool = False
+    """Reproduce a defect of the CEA authors' DDPG script: a continuous counterfactual row stores,
+    in every action component, the index of the largest component of its action (0, 1, ...)
+    instead of the action. For reproducing their numbers only (``--preset paper``)."""
     nn_block_elems: int = 1 << 19
     """Distance-matrix elements computed at once by the nearest-neighbour search (4 bytes each);
     bounds its working memory independently of the buffer size."""
@@ -157,6 +166,8 @@ class CEAConfig:
             raise ValueError(f"cf_reward must be one of {CF_REWARDS}, got {self.cf_reward!r}")
         if self.cf_done not in CF_DONES:
             raise ValueError(f"cf_done must be one of {CF_DONES}, got {self.cf_done!r}")
+        if not isinstance(self.cf_action_index, bool):
+            raise ValueError(f"cf_action_index must be True or False, got {self.cf_action_index!r}")
         if not isinstance(self.expand_empty_slots, bool):
             raise ValueError(f"expand_empty_slots must be True or False, got {self.expand_empty_slots!r}")
         if not (math.isfinite(self.threshold_ratio) and 0.0 < self.threshold_ratio <= 1.0):
@@ -182,6 +193,7 @@ class CEAConfig:
             "entropy_steps",
             "finetune_every",
             "finetune_updates",
+            "interval_episodes",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (sizes cannot be negative), got {getattr(self, name)}")

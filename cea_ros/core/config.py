@@ -154,6 +154,9 @@ class DDPGConfig(PERConfig):
     """Gradient steps in one training round: the most work one ``update()`` call does."""
     max_grad_norm: float = 0.0
     """Gradient-norm clip for actor and critic; 0 (the default) disables it."""
+    truncation_is_terminal: bool = False
+    """Store an episode cut by its time limit as terminal (no bootstrap from its last state); the
+    CEA authors' DDPG update does it (``1 - dones | truncated``) and the ``paper`` preset keeps it."""
 
     def __post_init__(self) -> None:
         for name in ("actor_lr", "critic_lr"):
@@ -169,6 +172,8 @@ class DDPGConfig(PERConfig):
             raise ValueError(f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})")
         if not isinstance(self.random_warmup, bool):
             raise ValueError(f"random_warmup must be True or False, got {self.random_warmup!r}")
+        if not isinstance(self.truncation_is_terminal, bool):
+            raise ValueError(f"truncation_is_terminal must be True or False, got {self.truncation_is_terminal!r}")
         super().__post_init__()
 
 

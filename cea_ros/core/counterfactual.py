@@ -36,7 +36,7 @@ AUTO_GRID_LIMITS = {1: (100, 100), 2: (16, 64), 3: (12, 24)}
 """Per action dimension, the (least, most) grid points per dimension that ``grid_points=0`` picks."""
 GRID_MAX_DIM = 3
 """``auto`` uses the grid estimator up to this action dimension, Monte Carlo beyond."""
-INITS = ("uniform", "stratified")
+INITS = ("uniform", "stratified", "grid")
 _LETTERS = "xyzuvw"
 
 
@@ -312,7 +312,8 @@ def max_entropy_actions(
     """Counterfactual continuous actions by maximum-entropy sampling.
 
     ``real``: ``(B, D)`` real actions (clamped into ``[low, high]``). For every row, ``n_new``
-    samples start uniform in the box (``init="stratified"``: a Latin hypercube); with the fixed
+    samples start uniform in the box (``init="stratified"``: a Latin hypercube; ``"grid"``: the
+    points of an evenly spaced grid with k values per dimension, ``n_new = k ** D``); with the fixed
     real action they form a Gaussian KDE whose kernel *standard deviation* is ``bandwidth``, in
     action units (paper: variance 0.2, i.e. ``sqrt(0.2)``). ``steps`` Adam steps at ``lr`` ascend
     the estimated entropy (``estimator``, ``normalize``: see the module docstring), each followed
@@ -329,6 +330,13 @@ def max_entropy_actions(
     real_c = torch.maximum(torch.minimum(real, hi), lo)[:, None, :]  # (B, 1, D)
     if init == "uniform":
         u = torch.rand(b, n_new, d, generator=generator, dtype=real.dtype, device=real.device)
+    elif init == "grid":
+        k = round(n_new ** (1.0 / d)) if n_new else 0
+        if k**d != n_new:
+            raise ValueError(f"init grid needs n_new = k ** {d} (k values per dimension), got {n_new}")
+        axis = torch.linspace(0.0, 1.0, k, dtype=real.dtype, device=real.device) if k > 1 else torch.full((k,), 0.5)
+        mesh = torch.stack(torch.meshgrid(*[axis] * d, indexing="ij"), dim=-1).reshape(n_new, d)
+        u = mesh.to(real.dtype)[None].expand(b, n_new, d).clone()
     else:
         strata = torch.argsort(torch.rand(b, n_new, d, generator=generator, device=real.device), dim=1)
         jitter = torch.rand(b, n_new, d, generator=generator, dtype=real.dtype, device=real.device)

@@ -84,7 +84,8 @@ class DDPGAgent(OffPolicyAgent):
         return a
 
     def _store(self, t: Transition, action: np.ndarray) -> None:
-        self.buffer.add(t.obs, action, float(t.reward), t.next_obs, bool(t.terminated))
+        done = t.terminated or (t.truncated and self.config.truncation_is_terminal)
+        self.buffer.add(t.obs, action, float(t.reward), t.next_obs, bool(done))
 
     def _gradient_step(self) -> dict[str, float]:
         cfg = self.config

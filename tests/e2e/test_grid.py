@@ -104,7 +104,8 @@ def test_the_paper_protocol_is_one_switch_recorded_and_not_mixed(tmp_path: Path,
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     cells = g.expand(g.PAPER_PROTOCOL_GRID)
-    assert {(c.task, c.steps) for c in cells} == {("highway", 20_000), ("sumo", 60_000)} and len(cells) == 32
+    assert {(c.task, c.steps) for c in cells} == {("highway", 20_000), ("sumo", 60_000), ("pendulum", 60_000)}
+    assert len(cells) == 16 + 16 + 28
     cmd = g.command(cells[0], tmp_path / "c", direct=True, protocol="paper")
     assert cmd[cmd.index("--preset") + 1] == "paper"
     sumo = g.Cell("sumo", "rdqn", 42, 100)
@@ -124,5 +125,5 @@ def test_the_paper_protocol_is_one_switch_recorded_and_not_mixed(tmp_path: Path,
         g.Grid(cells, out, 1, True, 60, "")
     # a task the preset does not cover
     with pytest.raises(SystemExit):
-        g.main(["--out", str(tmp_path / "o2"), "--preset", "paper", "--tasks", "pendulum"])
-    assert "--preset paper covers highway, sumo, not pendulum" in capsys.readouterr().err
+        g.main(["--out", str(tmp_path / "o2"), "--preset", "paper", "--tasks", "cartpole"])
+    assert "--preset paper covers highway, lunar, pendulum, sumo, not cartpole" in capsys.readouterr().err

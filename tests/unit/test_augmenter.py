@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -553,7 +554,7 @@ def test_load_sta_skips_pretraining() -> None:
         ({"entropy_estimator": "kde"}, "grid"),
         ({"max_cf_fraction": 0.0}, r"\(0, 1\]"),
         ({"grid_points": 1}, ">= 2"),
-        ({"entropy_init": "grid"}, "uniform"),
+        ({"entropy_init": "lattice"}, "uniform"),
         ({"no_such_option": 1}, "valid"),
         ({"sta": {"hidden": 0}}, "hidden"),
         ({"sta": {"nope": 1}}, "valid"),
@@ -718,3 +719,54 @@ def test_expand_empty_slots_takes_unfilled_slots_as_real_rows() -> None:
     buf = _far_from_zero_buffer()
     assert augmenter(buf, OracleSTA(GRID, lambda o, a: -o), threshold_ratio=1.0).augment()["n_sources"] == 30
     assert not (buf.reward[40 : len(buf)] == 0).any()
+
+
+def test_rounds_after_every_nth_episode_on_the_rows_drawn() -> None:
+    # the CEA authors' DDPG schedule: a round after episodes 0, N, 2N, ... (10-step episodes here)
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(2000, 2, 1, seed=0)
+    ov = {"pretrain_transitions": 0, "interval_episodes": 3, "rows_per_round": 4, "threshold_ratio": 0.5}
+    aug = build_augmenter(GRID, buf, seed=0, overrides=ov)
+    rounds = []
+    for step in range(1, 101):
+        t = dataclasses.replace(_grid_step(rng), truncated=step % 10 == 0)
+        buf.add(t.obs, t.action, t.reward, t.next_obs, t.terminated)
+        if aug.on_env_step(t)["n_sources"]:
+            rounds.append(step)
+    assert rounds == [10, 40, 70, 100]  # after episodes 0, 3, 6 and 9
+    assert buf.used_for_aug[: len(buf)].sum() == 4 * 4  # 4 rows a round
+    again = build_augmenter(GRID, ReplayBuffer(2000, 2, 1), seed=0, overrides=ov)
+    again.load_state_dict(aug.state_dict())
+    assert again.episodes == 10
+
+
+def test_the_action_index_defect_stores_the_argmax_in_every_component() -> None:
+    space = SpaceSpec(obs_size=2, action_kind="box", action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    rng = np.random.default_rng(0)
+    for defect in (False, True):
+        buf = ReplayBuffer(500, 2, 2, seed=0)
+        obs = rng.random((20, 2)).astype(np.float32)
+        act = rng.uniform(-1, 1, (20, 2)).astype(np.float32)
+        buf.add_batch(obs, act, np.zeros(20, np.float32), obs + act, np.zeros(20, np.float32))
+        sta = OracleSTA(space, lambda o, a: a)
+        aug = augmenter(
+            buf, sta, space, threshold_ratio=1.0, n_new_actions=9, entropy_init="grid", cf_action_index=defect
+        )
+        aug.augment()
+        stored = buf.action[20 : len(buf)]
+        assert len(stored) == 180
+        if defect:  # 0 or 1 in both components, where the STA saw the actions themselves
+            assert set(np.unique(stored)) <= {0.0, 1.0} and (stored[:, 0] == stored[:, 1]).all()
+            assert not np.allclose(buf.next_obs[20 : len(buf)], buf.obs[20 : len(buf)] + stored, atol=1e-3)
+        else:
+            assert np.allclose(buf.next_obs[20 : len(buf)], buf.obs[20 : len(buf)] + stored, atol=1e-6)
+
+
+def test_grid_start_of_the_new_actions() -> None:
+    from cea_ros.core.counterfactual import max_entropy_actions
+
+    real = torch.zeros(2, 2)
+    start = max_entropy_actions(real, -1.0, 1.0, 9, torch.Generator().manual_seed(0), steps=0, init="grid")
+    assert start.shape == (2, 9, 2) and set(start[0, :, 0].tolist()) == {-1.0, 0.0, 1.0}
+    with pytest.raises(ValueError, match="init grid needs n_new = k \\*\\* 2"):
+        max_entropy_actions(real, -1.0, 1.0, 3, torch.Generator(), steps=0, init="grid")

@@ -222,6 +222,6 @@ def test_sampler_rejects_bad_arguments() -> None:
     with pytest.raises(ValueError, match="standard deviation"):
         max_entropy_actions(torch.zeros(2, 1), -1.0, 1.0, 3, g, bandwidth=0.0)
     with pytest.raises(ValueError, match="init"):
-        max_entropy_actions(torch.zeros(2, 1), -1.0, 1.0, 3, g, init="grid")
+        max_entropy_actions(torch.zeros(2, 1), -1.0, 1.0, 3, g, init="lattice")
     with pytest.raises(ValueError, match="low < high"):
         max_entropy_actions(torch.zeros(2, 1), 1.0, 1.0, 3, g)

@@ -202,3 +202,12 @@ def test_config_paper_defaults():
     c = DDPGConfig()
     assert (c.actor_lr, c.critic_lr, c.hidden, c.buffer_size, c.warmup) == (2e-4, 2e-4, 128, 50000, 5000)
     assert (c.gamma, c.sigma, c.tau, c.batch_size) == (0.98, 0.01, 0.005, 128)
+
+
+@pytest.mark.parametrize("as_terminal", [False, True])
+def test_a_truncated_step_is_terminal_only_when_asked(as_terminal):
+    agent = DDPGAgent(SPACE, DDPGConfig(**{**SMALL.__dict__, "truncation_is_terminal": as_terminal}), seed=0)
+    o = np.zeros(3)
+    agent.observe(Transition(o, np.array([0.0, 0.5]), 1.0, o, False, True))
+    agent.observe(Transition(o, np.array([0.0, 0.5]), 1.0, o, True, False))
+    assert agent.buffer.done[:2].tolist() == [float(as_terminal), 1.0]

@@ -122,7 +122,7 @@ def test_an_unknown_preset_lists_them_and_a_preset_of_another_env_is_refused() -
         load_preset("fast")
     with pytest.raises(ValueError, match="--preset traffic is a task of sumo, not of --env cartpole"):
         resolve_task(_args("--env", "cartpole", "--preset", "traffic"))
-    with pytest.raises(ValueError, match="--preset paper is a task of highway and sumo, not of --env cartpole"):
+    with pytest.raises(ValueError, match="--preset paper is a task of highway, lunar, pendulum, sumo, not of --env"):
         resolve_task(_args("--env", "cartpole", "--preset", "paper"))
 
 
@@ -199,7 +199,7 @@ def test_a_checkpoint_evaluated_on_another_net_or_under_the_safety_layer_keeps_i
 def test_the_paper_preset_runs_highway_as_the_authors_scripts_do(tmp_path: Path) -> None:
     from cea_app.presets import sta_cache_dir
 
-    with pytest.raises(ValueError, match="--preset paper covers highway, sumo: give --env"):
+    with pytest.raises(ValueError, match="--preset paper covers highway, lunar, pendulum, sumo: give --env"):
         resolve_task(_args("--preset", "paper"))
     task = resolve_task(_args("--env", "highway", "--preset", "paper", "--algo", "rdqn-cea-per"))
     assert (task.env, task.episode_seeds, task.preset) == ("highway", "fixed", "paper")
@@ -232,3 +232,13 @@ def test_a_missing_pre_trained_sta_is_one_line_with_the_command_that_makes_it(tm
     check_sta_file("highway", "rdqn", {"cea": {"sta_file": missing}}, "paper")  # no CEA: no STA needed
     (tmp_path / "sta.pt").write_bytes(b"x")
     check_sta_file("highway", "rdqn-cea", {"cea": {"sta_file": missing}}, "paper")
+
+
+def test_the_paper_preset_runs_ddpg_and_its_cea_as_the_authors_script_does() -> None:
+    lunar = resolve_task(_args("--env", "lunar", "--preset", "paper", "--algo", "ddpg-cea"))
+    cea = lunar.overrides["cea"]
+    assert lunar.overrides["truncation_is_terminal"] is True and lunar.episode_seeds == "varied"
+    assert (cea["interval_episodes"], cea["rows_per_round"], cea["n_new_actions"]) == (20, 128, 9)
+    assert cea["cf_action_index"] is True and cea["entropy_init"] == "grid"
+    pendulum = resolve_task(_args("--env", "pendulum", "--preset", "paper", "--algo", "ddpg-cea")).overrides["cea"]
+    assert pendulum["n_new_actions"] == 3 and "cf_action_index" not in pendulum
