@@ -3,7 +3,7 @@
     python benchmarks/bench_stack.py --env sumo --steps 2000 --json
     python benchmarks/bench_stack.py --env pendulum --steps 5000 --json
 
-Both sides build the same agent (``--algo``, default auto: rdqn-cea / ddpg-cea), seed and
+Both sides build the same agent (``--algo``, default the CEA one: rdqn-cea / ddpg-cea), seed and
 config (``--set``; default ``warmup=500`` so that learning happens within the run), and do one
 update per env step. Direct: the core's loop against the backend. Stack: bridge + agent + trainer
 in lockstep, in one process (and with ``--processes`` also one process per node). The agent
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="bench_stack.py", description=__doc__.splitlines()[0] if __doc__ else "")
     p.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: sumo and pendulum")
     p.add_argument("--steps", type=int, default=0, help="default: 2000 for sumo, 5000 otherwise")
-    p.add_argument("--algo", default="auto")
+    p.add_argument("--algo", default="", help="default: rdqn-cea, or ddpg-cea for box actions")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--set",
@@ -86,9 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     overrides = parse_set(args.set if args.set is not None else DEFAULT_SETS)
     for env in args.env or ["sumo", "pendulum"]:
         steps = args.steps or (2000 if env == "sumo" else 5000)
-        direct = direct_seconds(env, args.algo, steps, args.seed, overrides)
+        algo = args.algo or ("ddpg-cea" if env in ("pendulum", "lunar") else "rdqn-cea")
+        direct = direct_seconds(env, algo, steps, args.seed, overrides)
         for processes in [False, True] if args.processes else [False]:
-            s = stack_run(env, args.algo, steps, args.seed, overrides, processes)
+            s = stack_run(env, algo, steps, args.seed, overrides, processes)
             row = {
                 "env": env,
                 "mode": "processes" if processes else "one-process",

@@ -249,14 +249,15 @@ def hyperparameters(algo: str, task: str, env: str = "") -> dict[str, Any]:
 def check_sta_file(env: str, algo: str, overrides: dict[str, Any], preset: str) -> None:
     """ValueError, one line with the command that makes it, when the pre-trained STA a run's
     ``cea.sta_file`` names does not exist."""
-    from cea_ros.core.algos import parse_algo
+    from cea_ros.core.algos import ALGOS, parse_algo
 
-    path = (overrides.get("cea") or {}).get("sta_file", "") if parse_algo(resolve_auto(algo, env)).cea else ""
+    algo = resolve_auto(algo, env)
+    path = (overrides.get("cea") or {}).get("sta_file", "") if algo in ALGOS and parse_algo(algo).cea else ""
     if not path or Path(path).is_file():
         return
     flags = f" --preset {preset}" if preset else ""
     raise ValueError(
-        f"the STA file {path} does not exist ({resolve_auto(algo, env)} loads it pre-trained); make it with: "
+        f"the STA file {path} does not exist ({algo} loads it pre-trained); make it with: "
         f"cea-train-sta --env {env}{flags} --steps 5000 --updates 5000 --out {path}"
     )
 
@@ -282,11 +283,11 @@ def check_overrides(algo: str, overrides: dict[str, Any], where: str) -> None:
 
 
 def resolve_auto(algo: str, env: str) -> str:
-    """``auto`` as the agent will resolve it for ``env`` (rdqn-cea for discrete actions, ddpg-cea for
-    box actions); any other name unchanged."""
+    """``auto`` as the agent will resolve it for ``env`` (rdqn for discrete actions, ddpg for box
+    actions: ``cea_ros.nodes.convert.AUTO_ALGO``); any other name unchanged."""
     if algo != "auto":
         return algo
-    return "ddpg-cea" if env in ("pendulum", "lunar") else "rdqn-cea"
+    return "ddpg" if env in ("pendulum", "lunar") else "rdqn"
 
 
 def merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:

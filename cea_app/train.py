@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--algo",
         default=None,
-        help=f"auto (default: rdqn-cea for discrete, ddpg-cea for box actions), {', '.join(ALGOS)}, "
+        help=f"auto (default: rdqn for discrete, ddpg for box actions, CEA's backbones), {', '.join(ALGOS)}, "
         "or random (stand-in); with a task preset it gets that preset's tuned settings (presets/algos/)",
     )
     p.add_argument(
@@ -116,10 +116,27 @@ def resolve_run_task(args: argparse.Namespace) -> ResolvedTask:
     return dataclasses.replace(task, overrides=merge(task.overrides, parse_set(args.set)))
 
 
+def checkpoint_algo(cfg: StackConfig, given: str | None) -> str:
+    """The algo of the checkpoint a ``--live`` run serves or a ``--resume`` continues (a run recorded
+    with ``auto`` before ``auto`` meant the backbone); ValueError, one line, for a ``--algo`` that
+    contradicts it."""
+    from cea_ros.core.checkpoint import Envelope
+    from cea_ros.recording import read_checkpoint_file, resume_point
+
+    if cfg.live_checkpoint:
+        path, theirs = cfg.live_checkpoint, Envelope.unpack(read_checkpoint_file(Path(cfg.live_checkpoint))).algo
+    else:
+        info, envelope, _, _ = resume_point(Path(cfg.run_dir), Envelope.unpack)
+        path, theirs = str(info.path), envelope.algo
+    if given and given not in ("auto", theirs):
+        raise ValueError(f"--algo {given} contradicts the checkpoint's algo ({theirs} in {path}); leave it out")
+    return theirs
+
+
 def write_run_config(cfg: StackConfig, argv: list[str]) -> None:
     """RUN_DIR/config.yaml: the run's resolved task and agent settings (a ``--config`` file and a
     ROS 2 parameters file); ``--resume`` reads it back."""
-    from cea_app.presets import config_yaml
+    from cea_app.presets import config_yaml, resolve_auto
 
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -128,7 +145,8 @@ def write_run_config(cfg: StackConfig, argv: list[str]) -> None:
         f"cea-train {' '.join(argv)}\n"
         "Give it back with --config; --resume reads it; cea-bridge and cea-agent take it as --params-file."
     )
-    text = config_yaml(cfg.env, cfg.backend, cfg.algo, cfg.overrides, header, cfg.episode_seeds)
+    algo = resolve_auto(cfg.algo, cfg.env)  # recorded as what it runs
+    text = config_yaml(cfg.env, cfg.backend, algo, cfg.overrides, header, cfg.episode_seeds)
     (run_dir / RUN_CONFIG).write_text(text)
 
 
@@ -177,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         check_algo(cfg.algo)  # a bad --algo fails here, before any node starts
         if not cfg.live_checkpoint:
             check_sta_file(cfg.env, cfg.algo, cfg.overrides, cfg.preset)
+        if cfg.live_checkpoint or (cfg.resume and cfg.algo == "auto"):  # the checkpoint's algo
+            cfg = dataclasses.replace(cfg, algo=checkpoint_algo(cfg, args.algo))
         if cfg.live_checkpoint:
             check_checkpoint_file(Path(cfg.live_checkpoint))
         else:

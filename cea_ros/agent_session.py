@@ -15,7 +15,7 @@ import numpy as np
 from cea_ros.core.agent import Agent, Transition
 from cea_ros.core.checkpoint import CheckpointError, Envelope
 from cea_ros.nodes.agent_config import AgentFactory, AgentNodeConfig, check_restorable, default_agent_factory
-from cea_ros.nodes.convert import resolve_algo, space_from_spec
+from cea_ros.nodes.convert import AUTO_WHY, resolve_algo, space_from_spec
 from cea_ros.pairing import ObservationGate, TransitionAssembler
 from msgs_py.codecs import Action, Observation, Reward
 from msgs_py.errors import REJECT_KINDS, ContractError
@@ -103,6 +103,8 @@ class AgentSession:
         self.algo_name = resolve_algo(self.cfg.algo, spec) if self._factory is None else self.cfg.algo
         backend = getattr(getattr(agent, "augmenter", None), "nn_backend", None)
         search = f"; CEA nearest-neighbour search: {backend}" if backend else ""
+        if self.cfg.algo == "auto" and self._factory is None:
+            search += f"; algo auto runs {self.algo_name}: {AUTO_WHY}; --algo {self.algo_name}-cea runs CEA"
         self._info(
             f"spec received: env {spec.env}, obs {spec.obs_size}, action {spec.action_kind}; agent ready{search}"
         )

@@ -35,8 +35,9 @@ class AgentNodeConfig:
     ns: str = ""
     """Namespace of the entity's topics (the bridge's namespace); required."""
     algo: str = "auto"
-    """Which agent to build from the spec: ``auto`` (rdqn-cea for discrete actions, ddpg-cea for
-    box actions), an algo of cea_ros.core.factory.ALGOS, or ``random`` (the stand-in, for tests)."""
+    """Which agent to build from the spec: ``auto`` (rdqn for discrete actions, ddpg for box
+    actions: CEA's backbones, see convert.AUTO_ALGO), an algo of cea_ros.core.factory.ALGOS, or
+    ``random`` (the stand-in, for tests)."""
     overrides: str = ""
     """JSON object of config overrides for the algorithm (e.g. '{"lr": 0.0005, "cea": {...}}')."""
     seed: int = 0

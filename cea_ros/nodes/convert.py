@@ -22,12 +22,16 @@ def space_from_spec(spec: EnvSpec) -> SpaceSpec:
     )
 
 
-AUTO_ALGO = {"discrete": "rdqn-cea", "box": "ddpg-cea"}
-"""What ``--algo auto`` (the default) means for each action kind: the CEA agent of the paper."""
+AUTO_ALGO = {"discrete": "rdqn", "box": "ddpg"}
+"""What ``--algo auto`` (the default) means for each action kind: CEA's backbone, without CEA.
+CEA has not beaten its backbone on any task measured with new traffic every episode (Highway,
+Pendulum, Lunar lander, SUMO; docs/results.md); ``--algo rdqn-cea`` / ``ddpg-cea`` run it."""
+AUTO_WHY = "CEA has not beaten its backbone with new traffic every episode on any task measured (docs/results.md)"
+"""The one line that says why ``auto`` runs no CEA."""
 
 
 def resolve_algo(algo: str, spec: EnvSpec) -> str:
-    """``auto`` -> the CEA algorithm for the spec's action kind; any other name unchanged."""
+    """``auto`` -> the backbone for the spec's action kind (:data:`AUTO_ALGO`); any other name unchanged."""
     return AUTO_ALGO[spec.action_kind] if algo == "auto" else algo
 
 

@@ -59,7 +59,8 @@ def test_hyperparameters_per_algo_and_task() -> None:
     assert hyperparameters("rdqn", "congested")["v_min"] == -100.0
     assert hyperparameters("rdqn", "sumo-rl") == {}
     assert hyperparameters("ddpg", "traffic") == {}  # no file for the backbone: its defaults
-    assert resolve_task(_args("--preset", "traffic")).overrides["cea"]["sta"]["standardize"] is True  # auto: rdqn-cea
+    assert resolve_task(_args("--preset", "traffic", "--algo", "rdqn-cea")).overrides["cea"]["sta"]["standardize"]
+    assert "cea" not in resolve_task(_args("--preset", "traffic")).overrides  # auto: rdqn, the backbone
 
 
 def test_flags_beat_the_file_which_beats_the_preset(tmp_path: Path) -> None:
@@ -76,7 +77,8 @@ def test_flags_beat_the_file_which_beats_the_preset(tmp_path: Path) -> None:
     )
     assert on_preset.options["min_phase"] == 25 and on_preset.options["reward"] == "halting"
     assert on_preset.overrides == {"gamma": 0.95, "v_min": -50, "v_max": 0.0}
-    nested = resolve_task(_args("--preset", "traffic", "--set", 'cea.sta={"hidden": 64}')).overrides["cea"]["sta"]
+    nested = resolve_task(_args("--preset", "traffic", "--algo", "rdqn-cea", "--set", 'cea.sta={"hidden": 64}'))
+    nested = nested.overrides["cea"]["sta"]
     assert nested["hidden"] == 64 and nested["standardize"] is True  # merged key by key
 
 
@@ -230,6 +232,7 @@ def test_a_missing_pre_trained_sta_is_one_line_with_the_command_that_makes_it(tm
     with pytest.raises(ValueError, match=f"cea-train-sta --env highway --preset paper .* --out {missing}"):
         check_sta_file("highway", "rdqn-cea", {"cea": {"sta_file": missing}}, "paper")
     check_sta_file("highway", "rdqn", {"cea": {"sta_file": missing}}, "paper")  # no CEA: no STA needed
+    check_sta_file("fake", "random", {}, "")  # a stand-in
     (tmp_path / "sta.pt").write_bytes(b"x")
     check_sta_file("highway", "rdqn-cea", {"cea": {"sta_file": missing}}, "paper")
 
