@@ -18,6 +18,7 @@ scenario whose policy did not change). Needs matplotlib for the figure.
 from __future__ import annotations
 
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -38,9 +39,15 @@ def authors_returns(folder: Path) -> dict[int, np.ndarray]:
 
 
 def our_returns(folder: Path) -> dict[int, np.ndarray]:
-    """Seed -> episode returns of a grid folder's ``seed-<S>/metrics.csv``."""
+    """Seed -> episode returns of a grid folder's ``seed-<S>/metrics.csv``, finished runs only (a
+    ``summary.json`` beside it; a run still going or interrupted has none or says so)."""
     out: dict[int, np.ndarray] = {}
     for f in sorted(folder.glob("seed-*/metrics.csv")):
+        try:
+            if json.loads((f.parent / "summary.json").read_text()).get("interrupted"):
+                continue
+        except (OSError, ValueError):
+            continue
         with f.open(newline="") as fh:
             out[int(f.parent.name.removeprefix("seed-"))] = np.array([float(r["return"]) for r in csv.DictReader(fh)])
     return out
