@@ -113,11 +113,11 @@ def test_ctp_with_a_trained_sta_copies_the_true_rewards() -> None:
 
 
 # --- which rows are sources and targets --------------------------------------------------------
-def _mixed_buffer() -> ReplayBuffer:
-    """30 real rows, then 10 counterfactual rows, in a buffer of capacity 200."""
+def _mixed_buffer(low: int = 0) -> ReplayBuffer:
+    """30 real rows (states in ``low..5``), then 10 counterfactual rows, in a buffer of capacity 200."""
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(200, 2, 1, seed=0)
-    obs = rng.integers(0, 6, (30, 2)).astype(np.float32)
+    obs = rng.integers(low, 6, (30, 2)).astype(np.float32)
     act = rng.integers(0, 4, (30, 1)).astype(np.float32)
     nxt = obs + MOVES.numpy()[act[:, 0].astype(int)]
     buf.add_batch(obs, act, chest_reward(nxt), nxt, np.zeros(30, np.float32))
@@ -685,23 +685,10 @@ def test_cf_done_zero_stores_no_terminal_counterfactual() -> None:
         assert len(cf) and bool(buf.done[cf].any()) is any_done  # copy: the moves into the chest are terminal
 
 
-def _far_from_zero_buffer() -> ReplayBuffer:
-    """30 real rows whose states and next states are >= 1, then 10 counterfactual rows; capacity 200."""
-    rng = np.random.default_rng(0)
-    buf = ReplayBuffer(200, 2, 1, seed=0)
-    obs = rng.integers(2, 6, (30, 2)).astype(np.float32)
-    act = rng.integers(0, 4, (30, 1)).astype(np.float32)
-    nxt = obs + MOVES.numpy()[act[:, 0].astype(int)]
-    buf.add_batch(obs, act, chest_reward(nxt), nxt, np.zeros(30, np.float32))
-    cf = np.full((10, 2), 50.0, np.float32)
-    buf.add_batch(cf, np.zeros((10, 1), np.float32), np.full(10, 999.0, np.float32), cf, np.zeros(10, np.float32), True)
-    return buf
-
-
 def test_expand_empty_slots_takes_unfilled_slots_as_real_rows() -> None:
     # the authors' buffer takes the first size - 1 = 39 slots that are neither counterfactual nor
     # used: the 30 real rows and 9 empty (all-zero) slots, as sources and as match targets
-    buf = _far_from_zero_buffer()
+    buf = _mixed_buffer(low=2)  # states and next states >= 1
     sta = OracleSTA(GRID, lambda o, a: -o)  # every ŝ' is (0, 0): an empty slot's next state
     aug = augmenter(buf, sta, threshold_ratio=1.0, expand_empty_slots=True)
     out = aug.augment()
@@ -716,7 +703,7 @@ def test_expand_empty_slots_takes_unfilled_slots_as_real_rows() -> None:
     aug2.load_state_dict(aug.state_dict())
     assert aug2.empty_used_upto == 49 and aug2._empty_slot_sources().min() >= 49
     # off (the default): only filled, unused real rows, matched among real rows
-    buf = _far_from_zero_buffer()
+    buf = _mixed_buffer(low=2)  # states and next states >= 1
     assert augmenter(buf, OracleSTA(GRID, lambda o, a: -o), threshold_ratio=1.0).augment()["n_sources"] == 30
     assert not (buf.reward[40 : len(buf)] == 0).any()
 

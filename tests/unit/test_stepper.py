@@ -106,33 +106,33 @@ def test_lockstep_episode_flow_and_limits() -> None:
     assert len(port.out) == n
 
 
+class Seeded(FakeBackend):
+    """The fake backend, recording the seed of every reset."""
+
+    def __init__(self, episode_steps: int) -> None:
+        super().__init__(episode_steps=episode_steps)
+        self.seeds: list[int] = []
+
+    def reset(self, seed: int) -> np.ndarray:
+        self.seeds.append(seed)
+        return super().reset(seed)
+
+
 def test_episode_seeds_follow_the_start_episode() -> None:
-    seeds: list[int] = []
-
-    class Seeded(FakeBackend):
-        def reset(self, seed: int) -> np.ndarray:
-            seeds.append(seed)
-            return super().reset(seed)
-
-    stepper, port, _ = make(Seeded(episode_steps=2), seed=10, start_episode=5, max_episodes=2)
+    backend = Seeded(episode_steps=2)
+    stepper, port, _ = make(backend, seed=10, start_episode=5, max_episodes=2)
     stepper.tick()
     answer(stepper, 4)
-    assert seeds == [15, 16] and stepper.finished and stepper.episodes == 2
+    assert backend.seeds == [15, 16] and stepper.finished and stepper.episodes == 2
     assert [r.id for r in port.rewards()] == [StepId(5, 0), StepId(5, 1), StepId(6, 0), StepId(6, 1)]
 
 
 def test_fixed_episode_seeds_replay_the_run_seed() -> None:
-    seeds: list[int] = []
-
-    class Seeded(FakeBackend):
-        def reset(self, seed: int) -> np.ndarray:
-            seeds.append(seed)
-            return super().reset(seed)
-
-    stepper, _, _ = make(Seeded(episode_steps=2), seed=10, start_episode=5, max_episodes=2, episode_seeds="fixed")
+    backend = Seeded(episode_steps=2)
+    stepper, _, _ = make(backend, seed=10, start_episode=5, max_episodes=2, episode_seeds="fixed")
     stepper.tick()
     answer(stepper, 4)
-    assert seeds == [10, 10] and stepper.episodes == 2
+    assert backend.seeds == [10, 10] and stepper.episodes == 2
     with pytest.raises(ValueError, match="episode_seeds 'same' is not valid; choose one of: varied, fixed"):
         make(Seeded(episode_steps=2), episode_seeds="same")
 
