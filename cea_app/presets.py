@@ -287,7 +287,9 @@ def resolve_auto(algo: str, env: str) -> str:
     actions: ``cea_ros.nodes.convert.AUTO_ALGO``); any other name unchanged."""
     if algo != "auto":
         return algo
-    return "ddpg" if env in ("pendulum", "lunar") else "rdqn"
+    from cea_ros.nodes.convert import AUTO_ALGO
+
+    return AUTO_ALGO["box" if env in ("pendulum", "lunar") else "discrete"]
 
 
 def merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
