@@ -10,7 +10,7 @@ and is not deployable) drives the SUMO backend in a plain loop (no ROS; in locks
 actions) for one episode per evaluation seed: the same demand and SUMO seed for every controller,
 so any two are compared on identical traffic. Learning agents act greedily (no exploration, no
 learning). Per episode: ``trip_delay`` (s), ``mean_waiting_time`` (s, per-step mean),
-``arrived_total`` / ``departed_total``, ``switches_per_hour`` and ``mean_green_s``; then the mean
+``arrived_total`` / ``departed_total``, ``switches_per_hour``, ``mean_green_s`` and ``longest_green_s``; then the mean
 over the seeds. For a run folder, ``eval_curve.csv`` (one row per checkpoint) is written into it
 and ``best-delay.ckpt`` is a copy of the checkpoint with the lowest mean trip delay.
 Bad arguments, a checkpoint whose observation differs from the backend's: one line, exit 2.
@@ -40,6 +40,7 @@ from cea_app.cli import (
     take_task_from,
 )
 from cea_ros.core.controllers import CONTROLLER_NAMES, DEFAULT_MIN_PHASE_S
+from cea_ros.episode_recorder import held_one_green
 
 EVAL_SEEDS = tuple(range(10_000, 10_005))
 """Evaluation demand seeds: training runs seed episode k with ``seed + k`` for small seeds, so
@@ -52,6 +53,7 @@ SUMMARY_KEYS = (
     "departed_total",
     "switches_per_hour",
     "mean_green_s",
+    "longest_green_s",
     "return",
 )
 """Per-episode figures, averaged over the seeds in the summary row."""
@@ -95,6 +97,8 @@ def run_episode(backend: Any, act: Callable[[np.ndarray], np.ndarray], seed: int
         "return": ret,
     }
     out.update(traffic_summary(phases, steps * spec.decision_period_s, float(spec.extra.get("yellow_s", 2))))
+    for key in ("switches_per_hour", "longest_green_s"):  # the backend's own count where it keeps one
+        out[key] = float(metrics.get(key, out.get(key, float("nan"))))
     return out
 
 
@@ -334,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
             for seed in seeds:
                 row = {"controller": name, "seed": seed, **run_episode(backend, act, seed)}
                 rows.append(row)
+                stuck = held_one_green(row, f"{name}: evaluation")
+                if stuck:
+                    print(f"cea-evaluate: warning: {stuck}", file=sys.stderr)
                 if args.json:
                     print(json.dumps(row), flush=True)
             summary = summarise(name, rows)
@@ -344,7 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                 else f"{name}: delay {summary['trip_delay']:.2f} s ({summary['trip_delay_min']:.1f}-"
                 f"{summary['trip_delay_max']:.1f})  wait {summary['mean_waiting_time']:.2f} s  arrived "
                 f"{summary['arrived_total']:.0f}/{summary['departed_total']:.0f}  switches/h "
-                f"{summary['switches_per_hour']:.0f}  green {summary['mean_green_s']:.1f} s",
+                f"{summary['switches_per_hour']:.0f}  green {summary['mean_green_s']:.1f} s "
+                f"(longest {summary['longest_green_s']:.0f} s)",
                 flush=True,
             )
     except (ValueError, KeyError) as exc:

@@ -65,6 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from cea_ros.core.factory import build_agent
     from cea_ros.core.loop import train
+    from cea_ros.episode_recorder import held_one_green
     from cea_ros.recording import MetricsCsv, write_json_atomic
     from sim_bridge.backends import ENV_NAMES, BackendError, check_backend, make_backend
 
@@ -93,8 +94,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             p.error(str(exc))
         csv = MetricsCsv(args.run_dir, tuple(spec.metric_names))
         fixed = task.episode_seeds == "fixed"
+        unswitched, write_row = 0, csv.write
+
+        def on_episode(row: dict[str, Any]) -> None:
+            nonlocal unswitched
+            write_row(row)
+            stuck = held_one_green(row)
+            if stuck:
+                unswitched += 1
+                print(f"cea-train-direct: warning: {stuck}", file=sys.stderr)
+
         summary = train(
-            agent, backend, args.steps, args.seed, on_episode=csv.write, env_errors=(BackendError,), fixed_seed=fixed
+            agent,
+            backend,
+            args.steps,
+            args.seed,
+            on_episode=on_episode,
+            env_errors=(BackendError,),
+            fixed_seed=fixed,
+            episode_metrics=tuple(spec.episode_metrics),
         )
     finally:
         if csv is not None:
@@ -112,6 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config=dataclasses.asdict(config) if config is not None else {},
         threads=args.threads,
         device=args.device,
+        unswitched_episodes=unswitched,
     )
     write_json_atomic(args.run_dir / "summary.json", _finite_or_none(summary))
     print(

@@ -53,6 +53,7 @@ class EpisodeRecorder:
         self.last_row: dict[str, Any] = {}
         self.partial_episodes = 0
         self.write_errors = 0  # rows or scalars a failing disk did not take (the run goes on)
+        self.unswitched_episodes = 0  # episodes (training and evaluation) whose signal never switched
         self.last: StepId | None = None
         self._eval = eval_schedule
         self._warn = warn
@@ -124,6 +125,10 @@ class EpisodeRecorder:
             "pool_real": _number(agent_stats.get("loss_n_real")),
             "pool_cf": _number(agent_stats.get("loss_n_cf")),
         }
+        stuck = held_one_green(row, "evaluation" if self._acc_eval else "training")
+        if stuck:
+            self.unswitched_episodes += 1
+            self._warn(stuck)
         values = {k: float(v) for k, v in row.items() if k not in ("episode", "step", "pool_real", "pool_cf")}
         if self._acc_eval and self._eval_csv is not None:  # greedy evaluation: logged apart
             self._write(self._eval_csv.write, row)
@@ -170,11 +175,32 @@ class EpisodeRecorder:
             "partial_episode_steps": self.partial_steps,
             "partial_episodes_skipped": self.partial_episodes,
             "write_errors": self.write_errors,
+            "unswitched_episodes": self.unswitched_episodes,
             "mean_return": sum(self.returns) / n if n else None,
             "last_return": self.returns[-1] if n else None,
             "last_episode": self.last_row,
             "eval_episodes": self.eval_rows,
         }
+
+
+def held_one_green(row: Mapping[str, Any], kind: str = "training") -> str:
+    """The warning for an episode whose signal never switched while vehicles waited; '' otherwise.
+
+    Reads the episode row's ``switches_per_hour``, ``longest_green_s`` and ``mean_waiting_time``
+    (the SUMO backend's metrics; a row without them is never flagged)."""
+    try:
+        switches = float(row["switches_per_hour"])
+        waited = float(row.get("mean_waiting_time", 0.0))
+    except (KeyError, TypeError, ValueError):
+        return ""
+    if switches != 0.0 or not waited > 0.0 or int(row.get("length", 2)) < 2:
+        return ""
+    which = f"episode {row['episode']}" if "episode" in row else f"seed {row.get('seed')}"
+    return (
+        f"{kind} {which}: the signal never switched (one green held "
+        f"{float(row.get('longest_green_s', float('nan'))):.0f} s) while vehicles waited (mean wait {waited:.1f} s): "
+        "the policy is stuck on one phase (docs/sumo_task.md, 'A learner that never switches')"
+    )
 
 
 RECORD_TAIL = 1

@@ -58,7 +58,8 @@ class EpisodeAccumulator:
 class MetricsCsv:
     """Appends one row per finished episode to ``run_dir/metrics.csv`` (flushed per row).
 
-    An existing file is appended to (resume); its header must match.
+    An existing file is appended to (resume); its header must match, or hold a subset of the
+    columns (a run begun before a metric was added goes on without it).
     """
 
     def __init__(self, run_dir: Path, metric_names: tuple[str, ...] = (), filename: str = "metrics.csv") -> None:
@@ -69,8 +70,9 @@ class MetricsCsv:
         if exists:
             with self.path.open(newline="") as f:
                 header = tuple(next(csv.reader(f), ()))
-            if header == self.columns[: -len(POOL_COLUMNS)]:
-                self.columns = header  # a run from before the pool columns: it goes on without them
+            if header[: len(BASE_COLUMNS)] == BASE_COLUMNS and set(header) < set(self.columns):
+                # a run from before some columns (the pool's, a metric added since): it goes on without them
+                self.columns = header
             elif header != self.columns:
                 raise ValueError(
                     f"{self.path} has columns {header}, this run writes {self.columns}; "

@@ -57,6 +57,7 @@ def train(
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     env_errors: tuple[type[BaseException], ...] = (),
     fixed_seed: bool = False,
+    episode_metrics: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Run ``steps`` env steps of learning; episode ``k`` (from 0) is reset with ``seed + k``
     (``fixed_seed``: every episode with ``seed``, one scenario replayed).
@@ -64,7 +65,9 @@ def train(
     ``on_episode`` receives one dict per finished episode: ``episode`` (index from 0), ``step``
     (env steps so far, this episode included), ``return``, ``length``, ``wall_s`` (seconds since
     the loop started), ``fallbacks`` (always 0: nothing times out here) and the per-step mean of
-    every step metric under its own name. An episode still running at the end is not reported.
+    every step metric under its own name, except ``episode_metrics`` (the spec's), which take
+    their last step's value, as the trainer records them. An episode still running at the end is
+    not reported.
 
     An exception of a type in ``env_errors`` raised by ``env.step`` (a simulator crash) ends the
     episode there, as the bridge does: the failed step counts as a truncated step with reward 0
@@ -85,6 +88,7 @@ def train(
     obs = np.asarray(env.reset(seed), dtype=np.float64)
     ep_return, ep_len = 0.0, 0
     metric_sums: dict[str, float] = {}
+    last_metrics: dict[str, float] = {}
     returns: list[float] = []
     last_update: dict[str, float] = {}
     errors = 0
@@ -110,6 +114,7 @@ def train(
         ep_len += 1
         for k, v in metrics.items():
             metric_sums[k] = metric_sums.get(k, 0.0) + float(v)
+        last_metrics = metrics
         if terminated or truncated:
             last_update = _learn(agent, tr) or last_update  # learned before the next episode's act
             row: dict[str, Any] = {
@@ -121,6 +126,7 @@ def train(
                 "fallbacks": 0,
             }
             row.update({k: v / max(ep_len, 1) for k, v in metric_sums.items()})
+            row.update({k: float(last_metrics.get(k, math.nan)) for k in episode_metrics if k in metric_sums})
             pool = getattr(agent, "buffer", None)  # the replay pool, real and counterfactual rows
             if pool is not None:
                 row.update(pool_real=pool.n_real, pool_cf=pool.n_cf)

@@ -19,6 +19,7 @@ import pytest
 
 from cea_ros.core.controllers import CONTROLLER_NAMES, build_controller
 from cea_ros.core.spaces import SpaceSpec
+from cea_ros.episode_recorder import held_one_green
 from sim_bridge.backends import BackendError, SumoOptions, make_backend
 from sim_bridge.backends.sumo import (
     EPISODE_METRICS,
@@ -263,6 +264,21 @@ def test_fallback_replays_the_program_and_the_program_controller_matches(ctl_bac
         shown.append(int(np.argmax(obs[:4])))
     assert shown == cycle * 2
     assert ctl_backend.fallback_action().shape == (1,)
+    # step 41 opens the third cycle: 8 switches in 205 s; the longest green is the first (0-35 s;
+    # the next phase-0 green is 102-135 s)
+    m = ctl_backend.step(ctl_backend.fallback_action()).metrics
+    assert m["switches_per_hour"] == pytest.approx(8 * 3600 / 205) and m["longest_green_s"] == 35.0
+
+
+def test_a_signal_that_never_switches_is_counted_and_warned_about(ctl_backend: SumoBackend) -> None:
+    ctl_backend.reset(1)
+    rows = [ctl_backend.step(np.array([0.0])).metrics for _ in range(STEPS)]
+    last = rows[-1]
+    assert last["switches_per_hour"] == 0.0 and last["longest_green_s"] == STEPS * 5
+    row = {"episode": 0, "length": STEPS, "mean_waiting_time": float(np.mean([m["mean_waiting_time"] for m in rows]))}
+    row.update({k: last[k] for k in EPISODE_METRICS})
+    warning = held_one_green(row)
+    assert f"never switched (one green held {STEPS * 5} s)" in warning and "training episode 0" in warning
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)

@@ -6,7 +6,7 @@ import numpy as np
 
 from cea_ros.checkpoint_schedule import CheckpointScheduler, State
 from cea_ros.core.schedule import EvalSchedule
-from cea_ros.episode_recorder import EpisodeRecorder
+from cea_ros.episode_recorder import EpisodeRecorder, held_one_green
 from msgs_py.codecs import Reward
 
 
@@ -135,3 +135,22 @@ def test_recorder_skips_partial_episodes_and_splits_evaluation() -> None:
     assert [r["episode"] for r in csv.rows] == [e for e in range(4) if e not in evals]
     assert rec.episodes == len(csv.rows) and rec.summary()["eval_episodes"] == eval_csv.rows
     assert any(k.startswith("eval/") for _, v in tb.scalars_at for k in v)
+
+
+def test_an_episode_whose_signal_never_switched_is_warned_about_and_counted() -> None:
+    warnings: list[str] = []
+    csv = Sink()
+    rec = EpisodeRecorder(EvalSchedule(0), warnings.append)
+    rec.bind(("switches_per_hour", "longest_green_s"), csv, None, None)
+    held = {"switches_per_hour": 0.0, "longest_green_s": 10.0}
+    rec.add(rew(0, 0, -1.0, mean_waiting_time=3.0, **held), {})
+    rec.add(rew(0, 1, -1.0, True, mean_waiting_time=5.0, **held), {})
+    assert rec.unswitched_episodes == 1 and rec.summary()["unswitched_episodes"] == 1
+    assert len(warnings) == 1 and "training episode 0: the signal never switched (one green held 10 s)" in warnings[0]
+    assert "mean wait 4.0 s" in warnings[0]
+    rec.add(rew(1, 0, -1.0, mean_waiting_time=3.0, switches_per_hour=0.0), {})  # switched on the last step
+    rec.add(rew(1, 1, -1.0, True, mean_waiting_time=3.0, switches_per_hour=360.0, longest_green_s=5.0), {})
+    rec.add(rew(2, 0, 0.0, mean_waiting_time=0.0, **held), {})  # nobody waited: nothing to switch for
+    rec.add(rew(2, 1, 0.0, True, mean_waiting_time=0.0, **held), {})
+    assert rec.unswitched_episodes == 1 and len(warnings) == 1 and len(csv.rows) == 3
+    assert held_one_green({"episode": 3, "return": 1.0}) == ""  # no signal in the row: never flagged

@@ -71,6 +71,19 @@ def test_episode_rows_and_seeds():
     assert out["returns"] == [r["return"] for r in rows]
 
 
+def test_episode_metrics_take_their_last_value():
+    rows = []
+    train(
+        FixedAgent(SpaceSpec(2, "discrete", action_n=2)),
+        ChainEnv(),
+        4,
+        seed=0,
+        on_episode=rows.append,
+        episode_metrics=("t",),
+    )
+    assert rows[0]["t"] == 4.0  # the last step's, not the mean
+
+
 def test_fixed_seed_replays_one_scenario():
     env = ChainEnv()
     train(FixedAgent(SpaceSpec(2, "discrete", action_n=2)), env, 10, seed=5, fixed_seed=True)

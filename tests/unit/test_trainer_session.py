@@ -117,7 +117,7 @@ def test_a_full_disk_keeps_the_previous_checkpoint_and_the_run_goes_on(tmp_path:
     assert "removed 1 temporary file" in logs[-2] and not list((tmp_path / "checkpoints").glob(".*.tmp"))
 
 
-def test_metrics_csv_resumes_a_file_from_before_the_pool_columns_and_refuses_another(tmp_path: Path) -> None:
+def test_metrics_csv_resumes_a_file_from_before_new_columns_and_refuses_another(tmp_path: Path) -> None:
     from cea_ros.recording import MetricsCsv
 
     old = "episode,step,return,length,wall_s,fallbacks,l1\n0,10,1.0,10,0.1,0,0.5\n"
@@ -129,6 +129,9 @@ def test_metrics_csv_resumes_a_file_from_before_the_pool_columns_and_refuses_ano
     assert (tmp_path / "metrics.csv").read_text() == old + "1,20,2.0,10,0.1,0,0.25\n"
     with pytest.raises(ValueError, match="has columns"):
         MetricsCsv(tmp_path, ("other",))
+    m = MetricsCsv(tmp_path, ("l1", "switches_per_hour"))  # a metric added since the run began: left out
+    assert m.columns == tuple(old.splitlines()[0].split(","))
+    m.close()
 
 
 def test_under_a_run_token_only_the_agents_sealed_state_is_written_and_the_restore_goes_out_sealed(

@@ -16,6 +16,7 @@ from msgs_py.spec import EnvSpec
 from sim_bridge.backends import sumo_features as features
 from sim_bridge.backends.base import BackendError, StepResult
 from sim_bridge.backends.sumo.config import EPISODE_METRICS, METRIC_NAMES, VALUE_RANGES, SumoConfig, resolve_sumo_home
+from sim_bridge.backends.sumo.program import GreenClock
 from sim_bridge.backends.sumo.scenario import check_scenario_files
 from sim_bridge.backends.sumo.session import ROLLOUT_COSTS
 from sim_bridge.backends.sumo.worker import Worker, Zygote
@@ -48,6 +49,7 @@ class SumoBackend:
         self._metrics_due = False  # step_result() ran, finish_step() not yet
         self._time = float(config.begin)
         self._program = 0
+        self._clock = GreenClock(config.yellow_time)
         try:
             info = self._probe()
         except BaseException:
@@ -189,8 +191,10 @@ class SumoBackend:
         self._time = float(reply["time"])
         self._program = int(reply["program"])
         obs = np.asarray(reply["obs"], dtype=np.float64)
+        shown = int(np.argmax(obs[: self._spec.action_n]))
+        self._clock.reset(shown, self._time)
         if self._safety is not None:
-            self._safety.reset(int(np.argmax(obs[: self._spec.action_n])))
+            self._safety.reset(shown)
         return obs
 
     def _episode_route(self, seed: int) -> str:
@@ -257,6 +261,7 @@ class SumoBackend:
         # The green shown now (the phase one-hot leads the observation): the asked-for phase, the
         # old one when sumo-rl held it because min green had not passed, or the safety layer's.
         shown = int(np.argmax(obs[: self._spec.action_n]))
+        self._clock.advance(shown, self._time)
         self.calls = list(reply.get("calls", []))
         if self._safety is not None:
             self._safety.advance(shown, self.calls or None)
@@ -278,7 +283,7 @@ class SumoBackend:
         if self._done and self._current is not None:
             self._current.stop()
             self._current = None
-        return dict(reply["metrics"])
+        return {**reply["metrics"], **self._clock.metrics()}
 
     def _receive_worker(self, doing: str) -> Any:
         if self._current is None:

@@ -36,10 +36,14 @@ METRIC_NAMES = (
     "departed_total",
     "arrived_total",
     "trip_delay",
+    "switches_per_hour",
+    "longest_green_s",
 )
-"""Per-step traffic metrics, in the order of every reward message."""
+"""Per-step traffic metrics, in the order of every reward message. The last two are the episode's
+so far, from the green shown after each decision (``program.GreenClock``): a learner that holds
+one green for a whole episode shows 0 switches and a longest green as long as the episode."""
 
-EPISODE_METRICS = ("departed_total", "arrived_total", "trip_delay")
+EPISODE_METRICS = ("departed_total", "arrived_total", "trip_delay", "switches_per_hour", "longest_green_s")
 """Metrics whose episode value is the value on the episode's last step."""
 
 CONTROLLER_LABELS = ("ctl:elapsed", "ctl:program", "ctl:queue:<k>", "ctl:pressure:<k>")

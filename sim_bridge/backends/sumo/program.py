@@ -38,3 +38,49 @@ def program_action(phase: int, elapsed_s: float, slots: tuple[int, ...]) -> int:
     if not slots:
         return phase
     return (phase + 1) % len(slots) if elapsed_s >= slots[phase] else phase
+
+
+class GreenClock:
+    """Per episode, how often the signal switched and the longest time one green was held.
+
+    Fed with the green shown after each decision (``shown``) and the simulation time at its end;
+    a change of the shown green is one switch, whose yellow (``yellow_s``) opens the step it
+    happened in. A green's hold runs from its first second of green to the start of the step that
+    switched away from it (or to now, for the green still shown), so an episode whose signal never
+    switches has one hold as long as the episode."""
+
+    def __init__(self, yellow_s: float) -> None:
+        self.yellow_s = float(yellow_s)
+        self.reset(0, 0.0)
+
+    def reset(self, shown: int, time_s: float) -> None:
+        """A new episode starts at ``time_s`` with green ``shown``."""
+        self._begin = self._step_start = self._green_from = float(time_s)
+        self._time = float(time_s)
+        self._shown = int(shown)
+        self.switches = 0
+        self._longest = 0.0
+
+    def advance(self, shown: int, time_s: float) -> None:
+        """The decision that ended at ``time_s`` left green ``shown``."""
+        self._step_start, self._time = self._time, float(time_s)
+        if int(shown) != self._shown:
+            self.switches += 1
+            self._longest = max(self._longest, self._step_start - self._green_from)
+            self._green_from = self._step_start + self.yellow_s
+            self._shown = int(shown)
+
+    @property
+    def longest_green_s(self) -> float:
+        """The longest hold so far, the green shown now included."""
+        return max(self._longest, self._time - self._green_from)
+
+    @property
+    def switches_per_hour(self) -> float:
+        """Switches per hour of simulated time so far (0 before the first decision)."""
+        span = self._time - self._begin
+        return self.switches * 3600.0 / span if span > 0 else 0.0
+
+    def metrics(self) -> dict[str, float]:
+        """The two figures as the backend reports them."""
+        return {"switches_per_hour": self.switches_per_hour, "longest_green_s": self.longest_green_s}
