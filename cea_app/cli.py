@@ -25,6 +25,7 @@ SUMO_FLAGS: dict[str, str] = {
     "reward": "--reward",
     "observation": "--observation",
     "detection_m": "--detection-m",
+    "detection": "--detection",
     "action_mask": "--action-mask",
     "min_phase": "--min-phase-s",
     "max_green_s": "--max-green-s",
@@ -75,7 +76,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
     (used by the sumo env only), derived from SumoOptions: each flag's type and help are its
     field's. A flag left out is None here: the preset's, the file's or the field's default applies."""
     from cea_app.presets import task_names
-    from sim_bridge.backends import OBSERVATIONS, REWARDS, SumoOptions
+    from sim_bridge.backends import DETECTIONS, OBSERVATIONS, REWARDS, SumoOptions
     from sim_bridge.config import EPISODE_SEEDS
     from sim_bridge.scenarios.intersection import SCENARIOS
 
@@ -101,7 +102,12 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
         "replays the scenario of --seed (the paper preset's)",
     )
     g = p.add_argument_group("sumo scenario")
-    choices: dict[str, Sequence[str]] = {"reward": REWARDS, "observation": OBSERVATIONS, "scenario": tuple(SCENARIOS)}
+    choices: dict[str, Sequence[str]] = {
+        "reward": REWARDS,
+        "observation": OBSERVATIONS,
+        "detection": DETECTIONS,
+        "scenario": tuple(SCENARIOS),
+    }
     add_field_flags(g, SumoOptions, SUMO_FLAGS, choices, unset=True)
 
 
@@ -228,7 +234,7 @@ def resolve_task(args: argparse.Namespace, env: str | None = None, controller_ob
     return ResolvedTask(chosen, options, algo, overrides, preset.name if preset else "", seeds)
 
 
-TASK_KEYS = ("observation", "detection_m", "action_mask", "reward", "min_phase")
+TASK_KEYS = ("observation", "detection_m", "detection", "action_mask", "reward", "min_phase")
 """The SUMO options a trained controller is bound to (what it observes, how it may act, what it was
 rewarded for); the scenario's (demand, length, files) and the safety layer's (``max_green_s``,
 ``max_red_s``: a deployment's bound on any controller) may differ when it is evaluated."""

@@ -16,7 +16,7 @@ from sim_bridge.backends.options import (
     options_class,
     options_for,
 )
-from sim_bridge.backends.sumo_features import OBSERVATIONS, REWARDS
+from sim_bridge.backends.sumo_features import DETECTIONS, OBSERVATIONS, REWARDS
 
 if TYPE_CHECKING:
     from sim_bridge.backends.sumo import SumoConfig
@@ -125,6 +125,7 @@ __all__ = [
     "BACKENDS",
     "DEFAULT_NS",
     "ENV_NAMES",
+    "DETECTIONS",
     "OBSERVATIONS",
     "OPTIONS",
     "REWARDS",

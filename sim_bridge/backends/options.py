@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from sim_bridge.backends.sumo_features import OBSERVATIONS, REWARDS
+from sim_bridge.backends.sumo_features import DETECTIONS, OBSERVATIONS, REWARDS
 
 HIGHWAY_DURATION = 100
 """Decisions per highway episode in the paper's configuration (``duration``)."""
@@ -72,6 +72,9 @@ class SumoTask:
     vehicles and wait per lane within detection_m)."""
     detection_m: float = 150.0
     """Metres before the stop line the ``traffic`` observation sees."""
+    detection: str = "upstream"
+    """What a detector covers: ``upstream`` (the incoming lane and the lanes leading into it, up to
+    detection_m; also what the level rewards count) or ``lane`` (the incoming lane alone)."""
     action_mask: bool = False
     """Declare which phases are feasible (``mask:<k>`` components, named in the spec's action mask):
     agents then never ask for a change the minimum phase refuses."""
@@ -90,6 +93,8 @@ class SumoTask:
             isinstance(self.detection_m, (int, float)) and math.isfinite(self.detection_m) and self.detection_m > 0
         ):
             raise ValueError(f"detection_m must be > 0 m, got {self.detection_m!r}")
+        if self.detection not in DETECTIONS:
+            raise ValueError(f"detection {self.detection!r} is not one of {', '.join(DETECTIONS)}")
         for name in ("action_mask", "controller_obs", "use_libsumo"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")

@@ -19,9 +19,10 @@ and per incoming lane the queue, the approaching vehicles and their waiting time
 
 LEVEL_REWARDS = ("halting", "wait", "delay")
 """Rewards of the traffic level (Markov in the ``traffic`` observation), computed by the worker:
-``halting`` = minus the halting vehicles on the incoming lanes, / 10 per incoming lane; ``wait`` =
-minus the waiting seconds of the vehicles on the incoming lanes, / 100 per incoming lane;
-``delay`` = minus the vehicles' speed deficit on the incoming lanes, the sum of 1 - v / (the lane's
+``halting`` = minus the halting vehicles on the incoming lanes (with ``detection: upstream``, and on
+the lanes leading into them within ``detection_m``: :func:`detected_lanes`), / 10 per incoming
+lane; ``wait`` = minus the waiting seconds of the vehicles on those lanes, / 100 per incoming lane;
+``delay`` = minus the vehicles' speed deficit on those lanes, the sum of 1 - v / (the lane's
 speed limit), / 10 per incoming lane: the rate at which they accrue time loss (a halted vehicle
 counts 1, as in ``halting``; a slowed one its share)."""
 
@@ -57,26 +58,74 @@ def traffic_labels(lanes: Sequence[str]) -> list[str]:
     )
 
 
-def traffic_features(sumo: Any, lanes: Sequence[str], lengths: Sequence[float], detection_m: float) -> np.ndarray:
-    """Per incoming lane, over the vehicles within ``detection_m`` of the stop line: halting vehicles,
-    moving vehicles (both / the range's capacity) and their summed waiting time
-    (/ capacity / :data:`WAIT_SCALE_S`). Returns queue[], approach[], wait[] concatenated."""
-    n = len(lanes)
+DETECTIONS = ("upstream", "lane")
+"""What the ``traffic`` observation and the level rewards see of each incoming lane: ``upstream``,
+the lane and the lanes leading into it, up to ``detection_m`` from the stop line (never past another
+signal's lane or the net's edge); ``lane``, the signal's incoming lane alone (a lane of 9 m then
+shows one queued vehicle however long the queue behind it)."""
+
+Segment = tuple[str, float, float]
+"""A stretch a detector sees: ``(lane, metres from the stop line to the lane's end, lane length)``."""
+
+
+def detection_segments(
+    lane_api: Any, lanes: Sequence[str], detection_m: float, signal_lanes: set[str], upstream: bool = True
+) -> list[list[Segment]]:
+    """Per incoming lane, the lanes a detector of ``detection_m`` covers: the lane itself, then (with
+    ``upstream``) its predecessors, walked against the traffic while the stretch behind them is
+    shorter than ``detection_m``. A lane in ``signal_lanes`` (another signal's approach) ends the
+    walk; internal junction lanes are stepped over. ``lane_api``: libsumo's or TraCI's ``lane``."""
+    pred: dict[str, list[str]] = {}
+    if upstream:
+        for lane in lane_api.getIDList():
+            if not lane.startswith(":"):
+                for link in lane_api.getLinks(lane):
+                    pred.setdefault(link[0], []).append(lane)
+    out = []
+    for start in lanes:
+        segments: list[Segment] = []
+        todo, seen = [(start, 0.0)], {start}
+        while todo:
+            lane, offset = todo.pop(0)
+            length = float(lane_api.getLength(lane))
+            segments.append((lane, offset, length))
+            if offset + length < detection_m:
+                for p in pred.get(lane, ()):
+                    if p not in seen and p not in signal_lanes:
+                        seen.add(p)
+                        todo.append((p, offset + length))
+        out.append(segments)
+    return out
+
+
+def detected_lanes(segments: Sequence[Sequence[Segment]]) -> list[str]:
+    """Every lane some detector covers, each once, in order (the level rewards' lanes)."""
+    return list(dict.fromkeys(lane for per_lane in segments for lane, _, _ in per_lane))
+
+
+def traffic_features(sumo: Any, segments: Sequence[Sequence[Segment]], detection_m: float) -> np.ndarray:
+    """Per incoming lane, over the vehicles within ``detection_m`` of its stop line on the lanes
+    :func:`detection_segments` gave it: halting vehicles, moving vehicles (both / the range's
+    capacity) and their summed waiting time (/ capacity / :data:`WAIT_SCALE_S`). The range is
+    ``detection_m`` or the longest stretch the lanes cover, if shorter. Returns queue[], approach[],
+    wait[] concatenated."""
+    n = len(segments)
     out = np.zeros(3 * n, dtype=np.float64)
     lane_api, veh = sumo.lane, sumo.vehicle
-    for i, (lane, length) in enumerate(zip(lanes, lengths)):
-        reach = min(float(detection_m), float(length))
+    for i, per_lane in enumerate(segments):
+        reach = min(float(detection_m), max(offset + length for _, offset, length in per_lane))
         cap = max(1.0, reach / VEHICLE_SPACE_M)
         halting = moving = 0
         wait = 0.0
-        for v in lane_api.getLastStepVehicleIDs(lane):
-            if length - veh.getLanePosition(v) > reach:
-                continue
-            if veh.getSpeed(v) < HALTING_SPEED:
-                halting += 1
-                wait += veh.getWaitingTime(v)
-            else:
-                moving += 1
+        for lane, offset, length in per_lane:
+            for v in lane_api.getLastStepVehicleIDs(lane):
+                if offset + length - veh.getLanePosition(v) > reach:
+                    continue
+                if veh.getSpeed(v) < HALTING_SPEED:
+                    halting += 1
+                    wait += veh.getWaitingTime(v)
+                else:
+                    moving += 1
         out[i] = halting / cap
         out[n + i] = moving / cap
         out[2 * n + i] = wait / cap / WAIT_SCALE_S
@@ -96,9 +145,11 @@ def speed_deficit(sumo: Any, lanes: Sequence[str]) -> float:
     return deficit
 
 
-def level_reward(name: str, sumo: Any, lanes: Sequence[str]) -> float:
-    """The :data:`LEVEL_REWARDS` reward ``name`` now (see there)."""
-    n = max(1, len(lanes))
+def level_reward(name: str, sumo: Any, lanes: Sequence[str], per_lanes: int = 0) -> float:
+    """The :data:`LEVEL_REWARDS` reward ``name`` now (see there), over ``lanes`` (the incoming lanes,
+    or every :func:`detected_lanes`), per ``per_lanes`` lanes (0: ``len(lanes)``; the signal's
+    incoming lanes, so that upstream lanes add vehicles, not a divisor)."""
+    n = max(1, per_lanes or len(lanes))
     if name == "halting":
         return -float(sum(sumo.lane.getLastStepHaltingNumber(lane) for lane in lanes)) / n / HALTING_SCALE
     if name == "wait":

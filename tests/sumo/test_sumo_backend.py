@@ -381,6 +381,32 @@ def _sumo_rl_net(*parts: str) -> str:
     return str(Path(list(spec.submodule_search_locations)[0], "nets", *parts))
 
 
+def test_detectors_reach_past_a_short_approach_lane() -> None:
+    """RESCO ingolstadt1: one approach ends in two 9 m lanes; upstream detection adds the four lanes
+    that feed them, so a queue there shows in the observation and the halting reward."""
+    net, route = (_sumo_rl_net("RESCO", "ingolstadt1", f"ingolstadt1.{kind}.xml") for kind in ("net", "rou"))
+    found = {}
+    for detection in ("upstream", "lane"):
+        opts = SumoOptions(net=net, route=route, begin=57600, seconds=300, observation="traffic", reward="halting",
+                           detection=detection, detection_m=150.0)  # fmt: skip
+        b = make_backend("sumo", opts)
+        try:
+            b.reset(10_000)
+            labels, ups = b.spec.obs_labels, b.spec.extra["upstream_lanes"]
+            queue = [labels.index(f"queue:164051413_{k}") for k in (1, 2)]
+            seen = rewards = 0.0
+            for _ in range(60):  # hold the phase that leaves the short approach red
+                r = b.step(np.array([0.0]))
+                seen, rewards = max(seen, float(r.observation[queue].max())), rewards + r.reward
+            found[detection] = (labels, ups, seen, rewards)
+        finally:
+            b.close()
+    assert found["upstream"][0] == found["lane"][0]  # the same components, more road behind them
+    assert found["upstream"][1] == 4 and found["lane"][1] == 0
+    # one vehicle fills a 9 m lane's range (capacity 1): the queue behind it shows only upstream
+    assert found["lane"][2] <= 1.0 < found["upstream"][2] * (150 / 7.5) and found["upstream"][3] < found["lane"][3]
+
+
 def test_sumo_rl_single_intersection_by_path() -> None:
     net = _sumo_rl_net("single-intersection", "single-intersection.net.xml")
     route = _sumo_rl_net("single-intersection", "single-intersection.rou.xml")

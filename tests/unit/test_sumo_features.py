@@ -41,12 +41,40 @@ def fake_sumo() -> SimpleNamespace:
 
 
 def test_traffic_features_count_within_the_detection_range() -> None:
-    got = f.traffic_features(fake_sumo(), ["a", "b"], [200.0, 100.0], detection_m=100.0)
+    got = f.traffic_features(fake_sumo(), [[("a", 0.0, 200.0)], [("b", 0.0, 100.0)]], detection_m=100.0)
     cap = 100.0 / f.VEHICLE_SPACE_M  # both ranges are 100 m (lane b is just that long)
     # lane a: v2 (80 m out) and v3 (10 m out) halt inside the range; v1 (190 m out) is outside
     expect = [2 / cap, 1 / cap, 0 / cap, 0 / cap, 42 / cap / 100, 5 / cap / 100]
     np.testing.assert_allclose(got, expect)
     assert f.traffic_labels(["a", "b"]) == ["queue:a", "queue:b", "approach:a", "approach:b", "wait:a", "wait:b"]
+
+
+def test_detectors_reach_up_the_lanes_leading_in() -> None:
+    # b (100 m) is fed by u (50 m, via an internal lane), which is fed by w (80 m) and by x, another
+    # signal's approach; a (200 m) has no predecessor
+    links = {"u": [("b",)], "w": [("u",)], "x": [("u",)], ":j_0": [("b",)], "a": [], "b": [], "o": []}
+    lengths = {"a": 200.0, "b": 100.0, "u": 50.0, "w": 80.0, "x": 30.0}
+    api = SimpleNamespace(getIDList=lambda: list(links), getLinks=links.__getitem__, getLength=lengths.__getitem__)
+    segs = f.detection_segments(api, ["a", "b"], 200.0, signal_lanes={"a", "b", "x"})
+    assert segs == [[("a", 0.0, 200.0)], [("b", 0.0, 100.0), ("u", 100.0, 50.0), ("w", 150.0, 80.0)]]
+    assert f.detection_segments(api, ["a", "b"], 120.0, {"x"}) == [
+        [("a", 0.0, 200.0)],
+        [("b", 0.0, 100.0), ("u", 100.0, 50.0)],
+    ]
+    assert f.detection_segments(api, ["b"], 200.0, set(), upstream=False) == [[("b", 0.0, 100.0)]]
+    assert f.detected_lanes(segs) == ["a", "b", "u", "w"]
+    # a halting vehicle 30 m up u (130 m from b's stop line) joins b's queue within 140 m, not within 120 m
+    VEHICLES["v6"] = ("u", 20.0, 0.0, 40.0)
+    try:
+        s = fake_sumo()
+        seg_b = [segs[1]]
+        got = f.traffic_features(s, seg_b, detection_m=140.0)
+        np.testing.assert_allclose(got, [2 / (140 / 7.5), 0.0, 45 / (140 / 7.5) / 100])
+        assert f.traffic_features(s, seg_b, detection_m=120.0)[0] == pytest.approx(1 / (120 / 7.5))
+        # the level rewards add the upstream vehicles and keep dividing by the incoming lanes
+        assert f.level_reward("halting", s, f.detected_lanes(segs), 2) == pytest.approx(-4 / 2 / 10)
+    finally:
+        del VEHICLES["v6"]
 
 
 def test_level_rewards() -> None:

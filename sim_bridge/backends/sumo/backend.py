@@ -147,6 +147,8 @@ class SumoBackend:
                 "min_phase_s": cfg.yellow_time + cfg.sumo_rl_min_green,
                 "observation": cfg.observation,
                 "detection_m": cfg.detection_m,
+                "detection": cfg.detection,
+                "upstream_lanes": int(info.get("upstream_lanes", 0)),
                 "demand": "per episode (seed = episode seed)" if cfg.route_per_episode else "the route file",
                 "green_states": list(info["green_states"]),
                 "program_slots_s": list(info["slots"]),

@@ -115,6 +115,7 @@ class EpisodeSession:
             "program": self.program,
             "slots": list(self.slots),
             "obs_size": int(ts.observation_space.shape[0]),
+            "upstream_lanes": len(getattr(self, "detected", ts.lanes)) - len(ts.lanes),
         }
 
     def _phase_lanes(self) -> list[tuple[list[str], list[str]]]:
@@ -143,7 +144,12 @@ class EpisodeSession:
         self.movements = features.phase_movements(
             [[(c[0], c[1]) for c in link] for link in links], [p.state for p in self.ts.green_phases]
         )
-        self.lane_lengths = [float(self.env.sumo.lane.getLength(l)) for l in self.ts.lanes]
+        sumo = self.env.sumo
+        signal_lanes = {l for tl in sumo.trafficlight.getIDList() for l in sumo.trafficlight.getControlledLanes(tl)}
+        self.segments = features.detection_segments(
+            sumo.lane, self.ts.lanes, self.cfg.detection_m, signal_lanes, upstream=self.cfg.detection == "upstream"
+        )
+        self.detected = features.detected_lanes(self.segments)
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
         return {
             "obs": self._observation(obs),
@@ -167,7 +173,7 @@ class EpisodeSession:
             parts = [
                 obs[: n + 1],
                 np.array([elapsed]),
-                features.traffic_features(self.env.sumo, ts.lanes, self.lane_lengths, cfg.detection_m),
+                features.traffic_features(self.env.sumo, self.segments, cfg.detection_m),
             ]
         if cfg.action_mask:
             parts.append(self._feasible())
@@ -229,7 +235,7 @@ class EpisodeSession:
         obs, reward, _terminated, truncated, _ = self.env.step(int(action))
         self._truncated = bool(truncated)
         if self.cfg.reward in features.LEVEL_REWARDS:
-            reward = features.level_reward(self.cfg.reward, self.env.sumo, self.ts.lanes)
+            reward = features.level_reward(self.cfg.reward, self.env.sumo, self.detected, len(self.ts.lanes))
         return {
             "obs": self._observation(obs),
             "reward": float(reward),
