@@ -83,6 +83,18 @@ class RainbowConfig(PERConfig):
     """Store an episode cut by its time limit (truncated) as terminal, so that nothing bootstraps
     from its last state. Wrong for a time limit the state does not show; the CEA authors' scripts
     do it (``done = terminated or truncated``) and the ``paper`` preset keeps it."""
+    prob_floor: float = 0.0
+    """Raise atom probabilities below this to it, without renormalising, before their log and the
+    Q-values (0: off). The CEA authors' network clamps at 1e-3: a clamped atom passes no gradient,
+    so a row whose target sits on atoms the network has pushed below the floor (a crash, once the
+    state looks safe) teaches it nothing. A defect; the ``paper`` preset keeps it."""
+    projection_drops_exact: bool = False
+    """Project C51 targets as the CEA authors' code does: a shifted atom that lands exactly on an
+    atom (floor = ceil) loses its mass, so a terminal row with reward 0 gets an all-zero target and
+    no loss. A defect; the ``paper`` preset keeps it."""
+    per_weights_batch_mean: bool = False
+    """Weight the loss by the batch mean of the importance weights times the mean loss, as the CEA
+    authors' ``(B, 1) x (B,)`` broadcast does, instead of row by row. A defect; ``paper`` keeps it."""
     memory_size: int = 20000
     """Replay capacity in transitions, real and counterfactual together (paper: 20000)."""
     batch_size: int = 128
@@ -113,8 +125,10 @@ class RainbowConfig(PERConfig):
             raise ValueError(f"v_max ({self.v_max}) must be greater than v_min ({self.v_min})")
         _in_range("noisy_std", self.noisy_std, 0.0, math.inf, lo_open=True, hi_open=True)
         _in_range("max_grad_norm", self.max_grad_norm, 0.0, math.inf, hi_open=True)
-        if not isinstance(self.truncation_is_terminal, bool):
-            raise ValueError(f"truncation_is_terminal must be True or False, got {self.truncation_is_terminal!r}")
+        for name in ("truncation_is_terminal", "projection_drops_exact", "per_weights_batch_mean"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        _in_range("prob_floor", self.prob_floor, 0.0, 1.0 / self.atoms, hi_open=True)
         if self.batch_size > self.memory_size:
             raise ValueError(f"batch_size ({self.batch_size}) must not exceed memory_size ({self.memory_size})")
         super().__post_init__()

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from cea_ros.core.agent import Transition
 from cea_ros.core.backbone import OffPolicyAgent
@@ -43,11 +44,18 @@ _SHAPE_FIELDS = ("hidden", "atoms", "n_step", "memory_size", "per")
 
 @torch.no_grad()
 def project_distribution(
-    next_p: torch.Tensor, reward: torch.Tensor, done: torch.Tensor, discount: torch.Tensor, v_min: float, v_max: float
+    next_p: torch.Tensor,
+    reward: torch.Tensor,
+    done: torch.Tensor,
+    discount: torch.Tensor,
+    v_min: float,
+    v_max: float,
+    drops_exact: bool = False,
 ) -> torch.Tensor:
     """Project ``r + discount (1 - done) z`` (``z`` the atoms, with probabilities ``next_p``) onto
     the atoms (C51, Bellemare et al. 2017): each shifted atom's mass is split between its two
-    neighbours in proportion to closeness, after clamping to ``[v_min, v_max]``.
+    neighbours in proportion to closeness, after clamping to ``[v_min, v_max]``. ``drops_exact``:
+    a shifted atom landing exactly on an atom loses its mass (``RainbowConfig.projection_drops_exact``).
 
     ``next_p`` is ``(B, atoms)``; ``reward``, ``done``, ``discount`` are ``(B,)``. Returns ``(B, atoms)``.
     """
@@ -59,11 +67,11 @@ def project_distribution(
     pos = (tz.clamp(v_min, v_max) - v_min) / dz
     lo = pos.floor().long()
     hi = pos.ceil().long()
-    # a shifted atom that lands exactly on an atom would get no mass (hi - pos = pos - lo = 0)
-    same = lo == hi
-    down = same & (hi > 0)
-    lo = lo - down.long()
-    hi = hi + (same & ~down & (lo < atoms - 1)).long()
+    if not drops_exact:  # a shifted atom that lands exactly on an atom would get no mass (hi - pos = pos - lo = 0)
+        same = lo == hi
+        down = same & (hi > 0)
+        lo = lo - down.long()
+        hi = hi + (same & ~down & (lo < atoms - 1)).long()
     proj = torch.zeros(n * atoms, device=dev)
     offset = (torch.arange(n, device=dev) * atoms)[:, None]
     proj.index_add_(0, (lo + offset).view(-1), (next_p * (hi.float() - pos)).view(-1))
@@ -115,7 +123,21 @@ class RainbowAgent(OffPolicyAgent):
 
     # ----------------------------------------------------------------- acting and recording
     def _q_values(self, obs: torch.Tensor, noisy: bool = True) -> torch.Tensor:
-        return (self.online(obs, noisy).exp() * self.support).sum(-1)
+        return (self._log_probs(self.online, obs, noisy).exp() * self.support).sum(-1)
+
+    def _log_probs(self, net: RainbowNet, obs: torch.Tensor, noisy: bool = True) -> torch.Tensor:
+        """``net``'s log-probabilities of every action's atoms, ``(B, actions, atoms)``, floored at
+        ``prob_floor`` when it is set (then not normalised)."""
+        if not self.config.prob_floor:
+            return net(obs, noisy)
+        return torch.log(F.softmax(net.logits(obs, noisy), dim=-1).clamp(min=self.config.prob_floor))
+
+    def _log_probs_of(self, net: RainbowNet, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The same for one action per row, ``(B, atoms)``."""
+        if not self.config.prob_floor:
+            return net.log_probs_of(obs, actions)
+        z = net.logits(obs)[torch.arange(len(obs), device=obs.device), actions]
+        return torch.log(F.softmax(z, dim=-1).clamp(min=self.config.prob_floor))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
@@ -196,11 +218,11 @@ class RainbowAgent(OffPolicyAgent):
         disc = torch.cat([t(v[3]) for v in views])
         proj = self._projected_target(rew, nxt, done, disc)
         m = len(obs)
-        logp = self.online.log_probs_of(obs, act)
+        logp = self._log_probs_of(self.online, obs, act)
         elem = torch.zeros(m, device=dev)
         for k in range(len(views)):
             elem = elem - (proj[k * m : (k + 1) * m] * logp).sum(-1)
-        loss = (weights * elem).mean()
+        loss = weights.mean() * elem.mean() if cfg.per_weights_batch_mean else (weights * elem).mean()
         if not torch.isfinite(loss):
             self.skipped_steps += 1
             return {}
@@ -221,12 +243,13 @@ class RainbowAgent(OffPolicyAgent):
     ) -> torch.Tensor:
         """Double-Q C51 target: next action by the online net (among the actions feasible in the
         next state), its distribution by the target net."""
-        q_next = (self.online(nxt).exp() * self.support).sum(-1)
+        cfg = self.config
+        q_next = self._q_values(nxt)
         if self.space.action_mask:  # the argmax ranges over the actions feasible in s' only
             q_next = q_next.masked_fill(~torch.as_tensor(self.space.feasible(nxt.cpu().numpy())), -torch.inf)
         next_action = q_next.argmax(dim=1)
-        next_p = self.target.log_probs_of(nxt, next_action).exp()
-        return project_distribution(next_p, rew, done, disc, self.config.v_min, self.config.v_max)
+        next_p = self._log_probs_of(self.target, nxt, next_action).exp()
+        return project_distribution(next_p, rew, done, disc, cfg.v_min, cfg.v_max, cfg.projection_drops_exact)
 
     # ------------------------------------------------------------------------- persistence
     def _space_state(self) -> dict[str, Any]:

@@ -207,6 +207,7 @@ def test_the_paper_preset_runs_highway_as_the_authors_scripts_do(tmp_path: Path)
     assert (task.env, task.episode_seeds, task.preset) == ("highway", "fixed", "paper")
     o = task.overrides
     assert (o["n_step"], o["warmup"], o["truncation_is_terminal"]) == (1, 256, True)
+    assert (o["prob_floor"], o["projection_drops_exact"], o["per_weights_batch_mean"]) == (0.001, True, True)
     assert o["cea"]["threshold_ratio"] == 0.2 and o["cea"]["cf_done"] == "zero" and o["cea"]["expand_empty_slots"]
     assert o["cea"]["sta_file"] == str(sta_cache_dir() / "paper-highway.pt")
     assert "cea" not in resolve_task(_args("--env", "highway", "--preset", "paper", "--algo", "rdqn")).overrides

@@ -53,6 +53,30 @@ def test_projection_by_hand():
     torch.testing.assert_close(got, expect)
 
 
+def test_the_authors_projection_drops_a_shifted_atom_that_lands_on_an_atom():
+    p = torch.zeros(3, 5)
+    p[:, 2] = 1.0
+    r, disc = torch.tensor([0.0, 1.0, 0.5]), torch.ones(3)
+    got = project_distribution(p, r, torch.tensor([1.0, 0.0, 0.0]), disc, 0.0, 4.0, drops_exact=True)
+    expect = torch.tensor([[0, 0, 0, 0, 0], [0, 0, 0, 0, 0], [0, 0, 0.5, 0.5, 0]])  # a crash worth 0 teaches nothing
+    torch.testing.assert_close(got, expect)
+
+
+def test_the_authors_probability_floor_and_batch_mean_weights():
+    cfg = RainbowConfig(**{**SMALL.__dict__, "prob_floor": 0.05, "per_weights_batch_mean": True, "per": True})
+    agent = RainbowAgent(SPACE, cfg, seed=0)
+    obs = torch.as_tensor(np.random.default_rng(0).normal(size=(4, 3)) * 20, dtype=torch.float32)
+    with torch.no_grad():
+        p = torch.softmax(agent.online.logits(obs), dim=-1)
+        logp = agent._log_probs(agent.online, obs)
+    assert (p < 0.05).any()  # some atoms are floored
+    torch.testing.assert_close(logp, torch.log(p.clamp(min=0.05)))  # not renormalised
+    torch.testing.assert_close(agent._q_values(obs), (p.clamp(min=0.05) * agent.support).sum(-1))
+    assert run(agent, 30)  # it learns, with the batch-mean weights
+    with pytest.raises(ValueError, match="prob_floor"):
+        RainbowConfig(prob_floor=0.5)  # above 1 / atoms: every atom would be floored
+
+
 def test_projection_keeps_mass():
     g = torch.Generator().manual_seed(0)
     p = torch.rand(6, 11, generator=g)
@@ -306,6 +330,9 @@ def test_a_truncated_step_is_terminal_only_when_asked(as_terminal):
         ("target_update", 0, "target_update"),
         ("warmup", -1, "warmup"),
         ("truncation_is_terminal", 1, "truncation_is_terminal"),
+        ("projection_drops_exact", 1, "projection_drops_exact"),
+        ("per_weights_batch_mean", "yes", "per_weights_batch_mean"),
+        ("prob_floor", -0.1, "prob_floor"),
     ],
 )
 def test_config_rejects(field, value, match):

@@ -21,6 +21,9 @@ paper:
   warmup: 256                    # they learn once the buffer holds 2 x batch_size rows
   beta_anneal_steps: 150         # their PER beta reaches ~1 about 150 updates in (an approximation)
   truncation_is_terminal: true   # done = terminated or truncated (a defect, kept)
+  prob_floor: 0.001              # their dist.clamp(min=1e-3) before the log: no gradient below it (a defect, kept)
+  projection_drops_exact: true   # their C51 projection loses an atom that lands exactly on an atom (a defect, kept)
+  per_weights_batch_mean: true   # their (B, 1) x (B,) broadcast: mean(weights) x mean(loss) (a defect, kept)
   cea:
     interval_steps: 256          # a round every 2 x batch_size steps while the buffer is not full
     rows_per_round: 0            # every real row not used before (their batch_size argument is unused)
