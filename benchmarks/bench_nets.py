@@ -120,8 +120,8 @@ def classical_cell(name: str, case: NetCase, controller: str, min_phase: int, se
     if (cell / "result.json").exists():
         return
     cmd = [sys.executable, "-m", "cea_app.evaluate", "--controller", controller, "--seeds", seeds, "--json"]
-    if controller != "program":
-        cmd += ["--controller-min-phase-s", str(min_phase)]
+    if controller != "program":  # the task's own minimum phase too: the controller cannot go below it
+        cmd += ["--controller-min-phase-s", str(min_phase), "--min-phase-s", str(min_phase)]
     log = cell / "eval.log"
     log.unlink(missing_ok=True)
     _run(cmd + case.flags(), log)

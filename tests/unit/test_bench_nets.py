@@ -44,3 +44,25 @@ def test_bad_arguments_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--nets manhattan: valid are " + ", ".join(NETS) in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_classical_cell_sets_the_tasks_minimum_phase_with_the_controllers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import benchmarks.bench_nets as bn
+
+    ran: list[list[str]] = []
+
+    def fake_run(cmd: list[str], log: Path) -> None:
+        ran.append(cmd)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text('{"summary": true, "trip_delay": 15.0}\n')
+
+    monkeypatch.setattr(bn, "_run", fake_run)
+    bn.classical_cell("project", bn.NETS["project"], "max-pressure", 10, "10000", tmp_path)
+    bn.classical_cell("project", bn.NETS["project"], "program", 0, "10000", tmp_path)
+    mp, program = ran
+    # below the preset's 20 s minimum phase only when the task's own minimum phase goes down with it
+    assert mp[mp.index("--controller-min-phase-s") + 1] == "10" and mp[mp.index("--min-phase-s") + 1] == "10"
+    assert "--min-phase-s" not in program and "--demand-per-episode" in program
+    assert json.loads((tmp_path / "project" / "max-pressure-10s" / "result.json").read_text())["trip_delay"] == 15.0
