@@ -9,7 +9,7 @@ Nets: sumo-rl's ``single-intersection``, ``2way-single-intersection`` (its vhvh 
 the project's intersection (new demand every episode). Per net, greedy evaluation with
 ``cea-evaluate`` on the evaluation seeds (default 10000-10002, never trained on):
 
-- the signal's program, and max-pressure and longest-queue at each minimum phase of
+- the signal's program as it was timed, and max-pressure and longest-queue at each minimum phase of
   ``--min-phases`` (the table shows each at its best, chosen on the evaluation seeds: the
   yardstick at its strongest);
 - our learners (``--learners``: rdqn, rdqn-cea, any algo) trained with the ``traffic`` preset for
@@ -122,6 +122,10 @@ def classical_cell(name: str, case: NetCase, controller: str, min_phase: int, se
     cmd = [sys.executable, "-m", "cea_app.evaluate", "--controller", controller, "--seeds", seeds, "--json"]
     if controller != "program":  # the task's own minimum phase too: the controller cannot go below it
         cmd += ["--controller-min-phase-s", str(min_phase), "--min-phase-s", str(min_phase)]
+    else:  # as the signal was timed: not held to the preset's minimum phase (yellow + min green only)
+        from sim_bridge.backends.sumo.config import SumoConfig
+
+        cmd += ["--min-phase-s", str(SumoConfig.yellow_time + SumoConfig.min_green)]
     log = cell / "eval.log"
     log.unlink(missing_ok=True)
     _run(cmd + case.flags(), log)

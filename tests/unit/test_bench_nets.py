@@ -64,5 +64,5 @@ def test_a_classical_cell_sets_the_tasks_minimum_phase_with_the_controllers(
     mp, program = ran
     # below the preset's 20 s minimum phase only when the task's own minimum phase goes down with it
     assert mp[mp.index("--controller-min-phase-s") + 1] == "10" and mp[mp.index("--min-phase-s") + 1] == "10"
-    assert "--min-phase-s" not in program and "--demand-per-episode" in program
+    assert program[program.index("--min-phase-s") + 1] == "7" and "--demand-per-episode" in program  # as timed
     assert json.loads((tmp_path / "project" / "max-pressure-10s" / "result.json").read_text())["trip_delay"] == 15.0
