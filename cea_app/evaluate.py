@@ -113,6 +113,7 @@ def load_checkpoint_agent(path: Path, spec: Any) -> Any:
     ValueError if it was trained on another observation."""
     from cea_ros.core.checkpoint import Envelope
     from cea_ros.core.factory import build_agent
+    from cea_ros.nodes.agent_config import detector_mismatch
     from cea_ros.nodes.convert import space_from_spec
     from msgs_py.spec import EnvSpec
 
@@ -125,14 +126,9 @@ def load_checkpoint_agent(path: Path, spec: Any) -> Any:
             f"gives {spec.obs_size} ({spec.extra.get('observation', 'default')}, mask {bool(spec.action_mask)}); "
             "pass the training run's --observation/--action-mask/--net flags"
         )
-    ups = (int(theirs.extra.get("upstream_lanes", 0)), int(spec.extra.get("upstream_lanes", 0)))
-    if ups[0] != ups[1]:  # same labels, other lanes behind them (a checkpoint from before --detection)
-        raise ValueError(
-            f"{path} was trained with {ups[0]} upstream lane(s) in its detectors "
-            f"(detection {theirs.extra.get('detection', 'lane')}) and the backend has {ups[1]} "
-            f"(detection {spec.extra.get('detection', 'lane')}); pass --detection "
-            f"{theirs.extra.get('detection', 'lane')}"
-        )
+    why = detector_mismatch(theirs, spec)  # same labels, other lanes behind them
+    if why:
+        raise ValueError(f"{path}: {why}")
     agent_state = state.agent
     overrides = {k: v for k, v in agent_state["config"].items() if k != "per"}
     if agent_state.get("augmenter") is not None:  # the STA comes from the checkpoint, not its file

@@ -129,8 +129,23 @@ def default_agent_factory(algo: str, spec: EnvSpec, overrides: dict[str, Any] | 
     return lambda space, seed: build_agent(name, space, seed, opts)
 
 
+def detector_mismatch(theirs: EnvSpec, spec: EnvSpec) -> str:
+    """Why a SUMO controller trained on ``theirs`` would misread ``spec``'s observation although the
+    labels match: its detectors covered another number of upstream lanes (a checkpoint from before
+    ``--detection``, or another ``--detection``). Empty when they agree."""
+    had, has = int(theirs.extra.get("upstream_lanes", 0)), int(spec.extra.get("upstream_lanes", 0))
+    if had == has:
+        return ""
+    was = theirs.extra.get("detection", "lane")
+    return (
+        f"it was trained with {had} upstream lane(s) in its detectors (detection {was}) and the bridge has "
+        f"{has} (detection {spec.extra.get('detection', 'lane')}); pass --detection {was}"
+    )
+
+
 def check_restorable(envelope: Envelope, spec: EnvSpec, algo: str) -> None:
-    """CheckpointError naming both sides unless the checkpoint is of ``algo`` on this spec's spaces."""
+    """CheckpointError naming both sides unless the checkpoint is of ``algo`` on this spec's spaces
+    (and, for SUMO, the same detectors)."""
     theirs = EnvSpec.from_json(envelope.spec_json)
     if space_from_spec(theirs) != space_from_spec(spec):
         raise CheckpointError(
@@ -138,5 +153,8 @@ def check_restorable(envelope: Envelope, spec: EnvSpec, algo: str) -> None:
             f"{theirs.action_n or theirs.action_size}) but the bridge speaks {spec.env} "
             f"(obs {spec.obs_size}, action {spec.action_kind} {spec.action_n or spec.action_size})"
         )
+    why = detector_mismatch(theirs, spec)
+    if why:
+        raise CheckpointError(f"the checkpoint does not fit this bridge: {why}")
     if envelope.algo != algo:
         raise CheckpointError(f"the checkpoint is of algo {envelope.algo!r}, this agent runs {algo!r}")

@@ -101,3 +101,23 @@ def test_switches_per_hour_and_mean_green() -> None:
     assert s["switches_per_hour"] == pytest.approx(3 * 3600 / 50)
     assert s["mean_green_s"] == pytest.approx((50 - 6) / 4)
     assert traffic_summary([1], 0.0, 2.0)["switches_per_hour"] == 0.0
+
+
+def test_a_controller_trained_on_other_detectors_is_refused_by_the_agent_and_the_evaluation() -> None:
+    from cea_ros.core.checkpoint import CheckpointError, Envelope
+    from cea_ros.nodes.agent_config import check_restorable, detector_mismatch
+    from msgs_py.spec import EnvSpec
+
+    def spec(**extra: object) -> EnvSpec:
+        return EnvSpec(env="sumo", obs_labels=("a", "b"), action_kind="discrete", action_n=2, extra=dict(extra))
+
+    old, now = spec(), spec(detection="upstream", upstream_lanes=4)  # a checkpoint from before --detection
+    assert detector_mismatch(old, spec(detection="upstream", upstream_lanes=0)) == ""  # no lane added: the same
+    why = detector_mismatch(old, now)
+    assert why == (
+        "it was trained with 0 upstream lane(s) in its detectors (detection lane) and the bridge has 4 "
+        "(detection upstream); pass --detection lane"
+    )
+    with pytest.raises(CheckpointError, match="does not fit this bridge: it was trained with 0 upstream"):
+        check_restorable(Envelope("random", old.to_json(), {}), now, "random")
+    check_restorable(Envelope("random", now.to_json(), {}), now, "random")
