@@ -25,10 +25,14 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c "import random; print(random.randin
 
 # pip compiles the .pyc files here: keep it (this machine sets PYTHONDONTWRITEBYTECODE=1, so with
 # --no-compile every import compiled torch from source again, and the tests took 708 s, not 470).
+# A download cut off mid-file (PyPI or a proxy) fails pip at once: each pip call gets three tries,
+# and the wheels already fetched stay in pip's cache for the next one.
+RETRY = for try in 1 2 3; do $(1) && break; [ $$try = 3 ] && exit 1; \
+	echo "install: pip failed (try $$try of 3); trying again in 15 s"; sleep 15; done
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[$(EXTRAS)]'
+	$(call RETRY,$(PY) -m pip install --quiet --upgrade pip)
+	$(call RETRY,$(PY) -m pip install --quiet -e '.[$(EXTRAS)]')
 	touch $@
 
 # The optional AMX kernel of the nearest-neighbour search (cea_ros/core/nn_amx.py). A failed build
