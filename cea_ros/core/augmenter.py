@@ -407,7 +407,7 @@ class CounterfactualAugmenter:
         if c.expand_empty_slots and len(src):
             self.empty_used_upto = max(self.empty_used_upto, int(src.max()) + 1)
         if len(kept):
-            reward = b.reward[tgt].copy()
+            reward = b.reward[q_src if c.cf_reward == "source" else tgt].copy()
             if c.cf_reward == "linear":
                 coef = self.reward_model()
                 if coef is not None:

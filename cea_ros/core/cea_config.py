@@ -15,7 +15,7 @@ from typing import Any
 DISTANCES = ("l2", "l1")
 ESTIMATORS = ("auto", "grid", "mc")
 INITS = ("uniform", "stratified", "grid")
-CF_REWARDS = ("ctp", "linear")
+CF_REWARDS = ("ctp", "linear", "source")
 """Valid ``CEAConfig.cf_reward`` values."""
 CF_DONES = ("copy", "zero")
 """Valid ``CEAConfig.cf_done`` values."""
@@ -148,7 +148,10 @@ class CEAConfig:
     """Reward of a kept counterfactual row: ``ctp`` copies the matched real transition's (the
     paper); ``linear`` computes it from ``ŝ'`` with a least-squares fit of reward on next state over
     the buffer's real rows, refitted each round (for rewards that are a function of the next
-    state; ``cea-cf-fidelity`` measures both)."""
+    state; ``cea-cf-fidelity`` measures both); ``source``: the source row's own reward, the reward of
+    the action actually taken from that state (for rewards that depend on the state more than on
+    the action: on Pendulum CTP's copy is off by about 0.46 a step, the source's by 0.002;
+    benchmarks/bench_cf_gym.py measures both)."""
     cf_done: str = "copy"
     """Done flag of a kept counterfactual row: ``copy`` the matched real transition's (CTP, as for
     the reward), or ``zero``: never terminal (the CEA authors' Rainbow scripts)."""

@@ -676,6 +676,28 @@ def test_linear_cf_reward_computes_the_reward_of_the_predicted_next_state() -> N
         cea_config_from_overrides({"cf_reward": "oracle"})
 
 
+def test_source_cf_reward_is_the_reward_of_the_row_each_counterfactual_came_from() -> None:
+    # every real row's reward is unique: a counterfactual row's reward names the row it came from,
+    # which must be the real row with the same state (CTP would copy its neighbour's instead)
+    buf = ReplayBuffer(400, 2, 1)
+    rng = np.random.default_rng(1)
+    s = rng.uniform(0, 5, (60, 2)).astype(np.float32)
+    a = rng.integers(0, 4, 60)
+    buf.add_batch(
+        s,
+        a[:, None].astype(np.float32),
+        np.arange(60, dtype=np.float32),
+        s + MOVES.numpy()[a],
+        np.zeros(60, np.float32),
+    )
+    augmenter(buf, OracleSTA(GRID, grid_moves), threshold_ratio=0.5, cf_reward="source").augment()
+    cf = np.flatnonzero(buf.is_cf[: len(buf)])
+    assert len(cf) == 90
+    for row in cf:
+        source = int(np.flatnonzero((buf.obs[:60] == buf.obs[row]).all(1))[0])
+        assert buf.reward[row] == buf.reward[source] and buf.action[row, 0] != buf.action[source, 0]
+
+
 # --- the CEA authors' buffer, reproduced on request ---------------------------------------------
 def test_cf_done_zero_stores_no_terminal_counterfactual() -> None:
     for cf_done, any_done in (("copy", True), ("zero", False)):
