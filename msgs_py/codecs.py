@@ -7,6 +7,9 @@ is filled with the labels below for readers, and ignored on decode — only ``da
 - reward:      ``[episode, step, reward, terminated, truncated, fallback, sim_time,
   action_0 .. action_{k-1}, metric_0 .. metric_{m-1}]``
 - action:      ``[episode, step, action_0 .. action_{k-1}]``
+- reset:       ``[after_episode, seed]`` (a client that drives the episodes: begin the next
+  episode now, reset with ``seed``; -1 for after_episode: whichever is the newest, for seed: the
+  bridge's own)
 
 ``n`` = observation size, ``k`` = action size (1 for discrete: the index), ``m`` = number of
 ``metric_names`` in the spec. Flags are 0.0 or 1.0; ids are non-negative integers.
@@ -35,6 +38,7 @@ from msgs_py.spec import EnvSpec
 OBS_HEADER = ("episode", "step", "sim_time", "final")
 REWARD_HEADER = ("episode", "step", "reward", "terminated", "truncated", "fallback", "sim_time")
 ACTION_HEADER = ("episode", "step")
+RESET_HEADER = ("after_episode", "seed")
 
 
 @dataclass(frozen=True, order=True)
@@ -305,6 +309,34 @@ def decode_action(
         check_step(got, expected, previous, what)
     values, clipped = _validate_action_values(d[len(ACTION_HEADER) :].copy(), spec, clip, what)
     return Action(got.episode, got.step, values, clipped)
+
+
+# ---------------------------------------------------------------- reset
+
+
+@dataclass(frozen=True)
+class ResetRequest:
+    """Begin the next episode now (the one in progress, if any, is abandoned), reset with ``seed``
+    (None: the bridge's own, seed + episode). ``after_episode``: the newest episode the client has
+    seen begin, so that a request sent before another client's is recognised as stale; None: the
+    client has seen none (its first request)."""
+
+    after_episode: int | None = None
+    seed: int | None = None
+
+
+def encode_reset(r: ResetRequest, stream: str = "") -> Float64MultiArray:
+    """``/<ns>/reset`` (tagged with ``stream`` if given: the spec's); None is sent as -1."""
+    values = [-1 if v is None else v for v in (r.after_episode, r.seed)]
+    return _pack([("header:" + ",".join(RESET_HEADER), values)], stream)
+
+
+def decode_reset(msg: Float64MultiArray) -> ResetRequest:
+    """Validate and decode ``/<ns>/reset``; -1 is None."""
+    what = "reset"
+    d = _data(msg, len(RESET_HEADER), what)
+    after, seed = (None if x == -1 else _uint(x, f"{name} (or -1)", what) for x, name in zip(d, RESET_HEADER))
+    return ResetRequest(after, seed)
 
 
 # ---------------------------------------------------------------- clock and stats

@@ -118,6 +118,12 @@ class Topics:
         return f"{self.ns}/action"
 
     @property
+    def reset(self) -> str:
+        """std_msgs/Float64MultiArray, client -> bridge: begin the next episode now, with a seed
+        (taken by a bridge whose ``episode_start`` is ``request``)."""
+        return f"{self.ns}/reset"
+
+    @property
     def stats(self) -> str:
         """diagnostic_msgs/DiagnosticArray, every node, about 1 Hz."""
         return f"{self.ns}/stats"

@@ -8,6 +8,10 @@ from msgs_py.spec import check_stream
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES
 
 MODES = ("lockstep", "live")
+EPISODE_STARTS = ("auto", "request")
+"""When an episode begins: ``auto`` (the first once the agent is there, each next one when the one
+before ends) or ``request`` (on a reset request on ``/<ns>/reset``: a client that drives the
+episodes, as a Gymnasium env over the contract does; cea_ros.envs)."""
 EPISODE_SEEDS = ("varied", "fixed")
 """How episodes are seeded: ``varied`` (episode k from seed + k: new traffic every episode) or
 ``fixed`` (every episode from the run's seed: one scenario replayed, as the CEA authors' Rainbow
@@ -34,6 +38,9 @@ class BridgeConfig:
     wait for a lifecycle manager (``ros2 lifecycle set /bridge configure``, then ``activate``)."""
     mode: str = "lockstep"
     """``lockstep`` (wait for each action) or ``live`` (decide on a deadline)."""
+    episode_start: str = "auto"
+    """``auto`` (episodes follow each other) or ``request`` (each begins on a reset request on
+    ``/<ns>/reset``, which may carry its seed and abandons the episode in progress)."""
     max_steps: int = 0
     """Stop after this many decisions (0 = run until shut down)."""
     max_episodes: int = 0
@@ -78,6 +85,10 @@ class BridgeConfig:
             )
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r} is not valid; choose one of: {', '.join(MODES)}")
+        if self.episode_start not in EPISODE_STARTS:
+            raise ValueError(
+                f"episode_start {self.episode_start!r} is not valid; choose one of: {', '.join(EPISODE_STARTS)}"
+            )
         for name in ("max_steps", "max_episodes", "start_episode"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 = no limit), got {getattr(self, name)}")

@@ -62,13 +62,17 @@ class BridgeNode(ManagedNode):
         """Start the simulator, publish the spec and make the topics and timers."""
         given, self._given_backend = self._given_backend, None
         self.backend = given if given is not None else make_backend(self.cfg.env, self._options)
-        self.spec = dataclasses.replace(self.backend.spec, stream=self.cfg.stream)
+        spec = self.backend.spec
+        extra = {**spec.extra, "episode_start": "request"} if self.cfg.episode_start == "request" else spec.extra
+        self.spec = dataclasses.replace(spec, stream=self.cfg.stream, extra=extra)
         self._spec_pub = self.create_publisher(String, self.topics.spec, SPEC_QOS)
         self._obs_pub = self.create_publisher(Float64MultiArray, self.topics.observation, HOT_QOS)
         self._rew_pub = self.create_publisher(Float64MultiArray, self.topics.reward, REWARD_QOS)
         self._stats_pub = self.create_publisher(DiagnosticArray, self.topics.stats, STATS_QOS)
         self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
         self.create_subscription(Float64MultiArray, self.topics.action, self._on_action, HOT_QOS)
+        if self.cfg.episode_start == "request":
+            self.create_subscription(Float64MultiArray, self.topics.reset, self._on_reset, HOT_QOS)
         absent = (
             f"no agent on {self.topics.action} (or fewer than {self.cfg.min_reward_readers} "
             f"readers of {self.topics.reward})"
@@ -164,6 +168,19 @@ class BridgeNode(ManagedNode):
             s.tick_if_late()
             return
         s.on_action(act)
+
+    def _on_reset(self, msg: Float64MultiArray) -> None:
+        s = self.stepper
+        if not self.active:
+            s.drop_reset("ahead", "the bridge is not active (lifecycle)")
+            return
+        try:
+            codecs.check_stream_tag(msg, self.spec.stream, "reset")
+            req = codecs.decode_reset(msg)
+        except ContractError as exc:
+            s.drop_reset(exc.kind, exc.reason)
+            return
+        s.on_reset(req)
 
     def _on_tick(self) -> None:
         if self.active:

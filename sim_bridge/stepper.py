@@ -21,7 +21,7 @@ from typing import Protocol, cast
 
 import numpy as np
 
-from msgs_py.codecs import Action, Observation, Reward, StepId
+from msgs_py.codecs import Action, Observation, ResetRequest, Reward, StepId
 from msgs_py.errors import REJECT_KINDS
 from node_common.window import RecentWindow
 from sim_bridge.backends.base import BackendError, SimBackend, SplitStepBackend, StepResult
@@ -85,7 +85,10 @@ class Stepper:
         self.clipped = 0
         self.infeasible = 0  # actions the spec's action_mask marked infeasible (the simulator holds)
         self.sim_faults = 0
+        self.resets = 0  # reset requests taken (episode_start request)
+        self.abandoned = 0  # episodes a reset request ended before their end
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
+        self.reset_drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.finished = False
         self.started = False
         self.stopped = False  # shut down before its limits (the stats say so)
@@ -149,6 +152,39 @@ class Stepper:
         self._action_wait_ms.add((self._now() - self._asked_at) * 1e3)
         self._apply(act.values, fallback=False)
 
+    def on_reset(self, req: ResetRequest) -> None:
+        """A reset request (``episode_start`` request): end the episode in progress (its closing
+        observation goes out, marked final) and begin the next with ``req.seed``. Dropped as
+        ``stale`` when ``req.after_episode`` is older than the newest episode begun (a request
+        overtaken by another's), as ``ahead`` when newer or when this bridge begins its episodes
+        by itself."""
+        if self.halted or self.finished:
+            return
+        if self.cfg.episode_start != "request":
+            self.drop_reset("ahead", "this bridge begins its episodes by itself (episode_start auto)")
+            return
+        newest = self._episode if self.started else None
+        if req.after_episode is not None and req.after_episode != newest:
+            kind = "stale" if newest is not None and req.after_episode < newest else "ahead"
+            self.drop_reset(kind, f"a reset after episode {req.after_episode}; the newest begun is {newest}")
+            return
+        if not self.started:
+            self.started = True
+            self._t_first = self._now()
+        self._finish_step()  # a split step's pending reward goes out first
+        if self._expected is not None:  # the episode in progress ends here
+            sid, self._expected = self._expected, None
+            self.abandoned += 1
+            self._return = 0.0
+            self._port.closing(Observation(sid.episode, sid.step, self.backend.sim_time(), True, self._last_obs))
+        self.resets += 1
+        self._begin_episode(req.seed)
+
+    def drop_reset(self, kind: str, reason: str) -> None:
+        """Count and log a reset request that was not taken."""
+        self.reset_drops[kind] += 1
+        self._port.log("warning", f"dropped reset ({kind}): {reason}", throttle="drop-reset")
+
     def drop(self, kind: str, reason: str) -> None:
         """Count and log an action message that was not taken (``kind``: one of REJECT_KINDS)."""
         self.drops[kind] += 1
@@ -210,7 +246,14 @@ class Stepper:
         """Current counters (the content of the stats topic)."""
         state = "finished" if self.finished else "stopped" if self.stopped else None
         d: dict[str, float | int | str] = {
-            "state": state or ("running" if self.started else "waiting_for_agent"),
+            "state": state
+            or (
+                "running"
+                if self.started
+                else "waiting_for_reset"
+                if self.cfg.episode_start == "request"
+                else "waiting_for_agent"
+            ),
             "steps": self.total_steps,
             "episodes": self.episodes,
             "last_return": "" if self.last_return is None else round(self.last_return, 6),
@@ -220,11 +263,14 @@ class Stepper:
             "clipped": self.clipped,
             "infeasible": self.infeasible,
             "sim_faults": self.sim_faults,
+            "resets": self.resets,
+            "abandoned": self.abandoned,
             "run_s": round(max(self._t_last - self._t_first, 0.0), 6),
             "action_wait_ms_p50": round(self._action_wait_ms.quantile(0.5), 4),
             "action_wait_ms_p99": round(self._action_wait_ms.quantile(0.99), 4),
         }
         d.update({f"dropped_{k}": v for k, v in self.drops.items()})
+        d.update({f"dropped_reset_{k}": v for k, v in self.reset_drops.items() if v})
         overrides: dict[str, int] = getattr(self.backend, "safety_overrides", {})
         d.update({f"safety_{k}": v for k, v in overrides.items()})
         return d
@@ -232,6 +278,8 @@ class Stepper:
     # ------------------------------------------------------------ episode flow
 
     def _maybe_start(self) -> None:
+        if self.cfg.episode_start == "request":
+            return  # the first reset request starts the run
         waited = self._now() - self._created_at
         present = self._agent_present()
         if not present and waited < self.cfg.wait_for_agent_s:
@@ -242,10 +290,10 @@ class Stepper:
         self._t_first = self._now()
         self._begin_episode()
 
-    def _begin_episode(self) -> None:
+    def _begin_episode(self, seed: int | None = None) -> None:
         for attempt in range(3):
             try:
-                first = self.backend.reset(self.episode_seed(self._episode + 1))
+                first = self.backend.reset(self.episode_seed(self._episode + 1) if seed is None else seed)
                 break
             except BackendError as exc:
                 self.sim_faults += 1
@@ -345,7 +393,8 @@ class Stepper:
             self._port.log("info", f"done: {self.total_steps} steps, {self.episodes} episodes")
             return
         if rew.done:
-            self._begin_episode()
+            if self.cfg.episode_start == "auto":
+                self._begin_episode()
         else:
             self._ask(Observation(rew.episode, rew.step + 1, rew.sim_time, False, self._last_obs))
 

@@ -258,3 +258,18 @@ def test_stream_tags_ride_in_the_layout_and_a_foreign_one_is_named() -> None:
         assert err.value.kind == "foreign" and "this run's is" in err.value.reason
     with pytest.raises(ContractError, match="letters, digits"):
         dataclasses.replace(spec, stream="a b")
+
+
+def test_reset_round_trip_with_none_as_minus_one_and_bad_values_rejected() -> None:
+    from msgs_py.codecs import ResetRequest, decode_reset, encode_reset, stream_of
+
+    for req in (ResetRequest(), ResetRequest(4, 123), ResetRequest(None, 0), ResetRequest(0, None)):
+        msg = encode_reset(req, "run1")
+        assert decode_reset(msg) == req and stream_of(msg) == "run1"
+    assert list(encode_reset(ResetRequest()).data) == [-1.0, -1.0]
+    for data in ([-2.0, 1.0], [0.5, 1.0], [1.0], [1.0, float("nan")]):
+        msg = encode_reset(ResetRequest(0, 0))
+        msg.data = array.array("d", data)
+        with pytest.raises(ContractError) as exc:
+            decode_reset(msg)
+        assert exc.value.kind == "malformed"

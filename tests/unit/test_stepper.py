@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pytest
 
-from msgs_py.codecs import Action, Observation, Reward, StepId
+from msgs_py.codecs import Action, Observation, ResetRequest, Reward, StepId
 from sim_bridge.backends.base import BackendError
 from sim_bridge.backends.fake import FakeBackend
 from sim_bridge.config import BridgeConfig
@@ -298,3 +298,61 @@ def test_a_flood_of_bad_actions_runs_a_starved_watchdog() -> None:
     # re-sent at 0.5, 1.0, 1.5 s, the fallback at 2 s, the next step re-sent at 2.5 s
     assert stepper.resends == 4 and stepper.fallbacks == 1 and stepper.expected != asked
     assert stepper.drops["ahead"] == 290
+
+
+# --- episodes begun on request (episode_start request: a client such as the Gymnasium env) ------
+class SeedLog(FakeBackend):
+    """The fake backend, remembering the seed of every reset."""
+
+    def __init__(self) -> None:
+        super().__init__(episode_steps=3)
+        self.seeds: list[int] = []
+
+    def reset(self, seed: int) -> np.ndarray:
+        self.seeds.append(seed)
+        return super().reset(seed)
+
+
+def test_a_reset_request_begins_each_episode_with_its_seed_and_none_begins_without_one() -> None:
+    backend = SeedLog()
+    stepper, port, clock = make(backend, episode_start="request", seed=7)
+    clock.t += 60.0
+    stepper.tick()  # the agent is there: an auto bridge would start now, this one waits
+    assert stepper.expected is None and stepper.stats()["state"] == "waiting_for_reset"
+    stepper.on_reset(ResetRequest(None, 123))
+    assert stepper.expected == StepId(0, 0) and backend.seeds == [123]
+    answer(stepper, 3)  # the episode ends: no next one until asked
+    assert stepper.expected is None and stepper.episodes == 1 and port.kinds()[-1] == "closing"
+    stepper.on_reset(ResetRequest(0))  # no seed: the bridge's own, seed + episode
+    assert stepper.expected == StepId(1, 0) and backend.seeds == [123, 8]
+
+
+def test_a_reset_mid_episode_closes_it_and_a_resent_or_early_one_is_dropped() -> None:
+    stepper, port, _ = make(SeedLog(), episode_start="request")
+    stepper.on_reset(ResetRequest(None, 5))
+    stepper.on_reset(ResetRequest(0, 5))
+    answer(stepper, 1)
+    stepper.on_reset(ResetRequest(0, 5))  # overtaken by the one after episode 0: stale
+    stepper.on_reset(ResetRequest(3, 5))  # after an episode not yet begun: ahead
+    assert stepper.expected == StepId(1, 1) and stepper.reset_drops["stale"] == 1 and stepper.reset_drops["ahead"] == 1
+    stepper.on_reset(ResetRequest(1, 6))
+    assert ("closing", StepId(1, 1)) in port.out and stepper.expected == StepId(2, 0)
+    assert stepper.abandoned == 2 and stepper.resets == 3 and stepper.episodes == 0  # abandoned is not finished
+    assert stepper.stats()["dropped_reset_stale"] == 1
+
+
+def test_a_bridge_that_begins_its_own_episodes_drops_reset_requests() -> None:
+    stepper, _, _ = make()
+    stepper.tick()
+    stepper.on_reset(ResetRequest(0, 5))
+    assert stepper.expected == StepId(0, 0) and stepper.reset_drops["ahead"] == 1
+
+
+def test_a_split_step_pending_at_a_reset_gets_its_reward_first() -> None:
+    stepper, port, _ = make(SplitFakeBackend(episode_steps=5), episode_start="request")
+    stepper.on_reset(ResetRequest(None, 1))
+    answer(stepper, 2)  # step 1's reward waits for the next action
+    assert [r.step for r in port.rewards()] == [0]
+    stepper.on_reset(ResetRequest(0, 2))
+    assert [r.step for r in port.rewards()] == [0, 1]
+    assert ("closing", StepId(0, 2)) in port.out and stepper.expected == StepId(1, 0)
