@@ -327,7 +327,7 @@ class ResetRequest:
 
 def encode_reset(r: ResetRequest, stream: str = "") -> Float64MultiArray:
     """``/<ns>/reset`` (tagged with ``stream`` if given: the spec's); None is sent as -1."""
-    values = [-1 if v is None else v for v in (r.after_episode, r.seed)]
+    values = [-1.0 if v is None else float(v) for v in (r.after_episode, r.seed)]
     return _pack([("header:" + ",".join(RESET_HEADER), values)], stream)
 
 
