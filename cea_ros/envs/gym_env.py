@@ -54,7 +54,8 @@ class ContractEnv(gym.Env):
         _bridge: Callable[[Any], Any] | None = None,
     ) -> None:
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
+
+        from node_common.runtime import make_executor
 
         self.topics = Topics.of(namespace)
         self.timeout_s = timeout_s
@@ -66,7 +67,7 @@ class ContractEnv(gym.Env):
         self._bridge: Any = None
         try:
             self._node = rclpy.create_node(f"gym_env_{uuid.uuid4().hex[:8]}", context=self._ctx)
-            self._executor = SingleThreadedExecutor(context=self._ctx)
+            self._executor = make_executor("events", self._ctx)  # a fifth of the single-threaded one's cost
             self._executor.add_node(self._node)
             if _bridge is not None:
                 self._bridge = _bridge(self._ctx)
@@ -111,7 +112,9 @@ class ContractEnv(gym.Env):
         """An env with its own bridge node for ``env`` (``fake``, ``cartpole``, ``pendulum``,
         ``lunar``, ``highway``, ``sumo``), in this process, on a stream of its own. ``bridge``: more
         of the bridge's parameters (``ns``, ``episode_seeds``, ...); it never falls back or re-sends,
-        since it only steps while the env waits for it."""
+        since it only steps while the env waits for it, and it publishes a step's reward before the
+        next observation (``overlap_metrics`` off; a running SUMO bridge with it on sends the reward
+        one watchdog tick, 25 ms, later)."""
         from sim_bridge.node import BridgeNode
 
         stream = f"gym-{uuid.uuid4().hex[:12]}"
@@ -124,6 +127,7 @@ class ContractEnv(gym.Env):
             "min_reward_readers": 0,
             "resend_after_s": 1e9,
             "fallback_after_s": 1e9,
+            "overlap_metrics": False,  # the reward first: a step needs both, not the next action
         }
 
         def make(ctx: Any) -> Any:
