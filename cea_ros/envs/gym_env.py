@@ -100,6 +100,10 @@ class ContractEnv(gym.Env):
             self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
         self._newest: int | None = None  # the newest episode seen begin
         self._at: StepId | None = None  # the step whose action is awaited (None: no episode in progress)
+        self._after: int | None = None  # the newest episode when the pending reset was sent
+        self._pending: StepId | None = None  # the step whose action was sent, its reply not yet in
+        self._first: tuple[np.ndarray, dict] = (np.zeros(0, np.float32), {})
+        self._last_reply: tuple[np.ndarray, float, bool, bool, dict] | None = None
 
     @classmethod
     def with_bridge(
@@ -130,12 +134,13 @@ class ContractEnv(gym.Env):
             "overlap_metrics": False,  # the reward first: a step needs both, not the next action
         }
 
-        def make(ctx: Any) -> Any:
-            return BridgeNode(config=params, backend_options=backend_options, context=ctx)
-
         from sim_bridge.config import BridgeConfig
 
         ns = BridgeConfig(**{k: v for k, v in params.items() if k in ("env", "ns")}).namespace
+
+        def make(ctx: Any) -> Any:  # in the namespace: several in one process log apart (ns.bridge)
+            return BridgeNode(config=params, backend_options=backend_options, context=ctx, namespace=ns)
+
         return cls(ns, stream=stream, timeout_s=timeout_s, _bridge=make)
 
     @property
@@ -155,46 +160,67 @@ class ContractEnv(gym.Env):
         """Begin an episode (the one in progress is abandoned), reset with ``seed`` (None: the
         bridge's own, its seed + episode); its first observation and info."""
         super().reset(seed=seed)  # gymnasium's own check: a non-negative int
-        self._spin_until(
-            lambda: self._reset_pub.get_subscription_count() > 0,
-            f"no bridge reads {self.topics.reset} (is it started with -p episode_start:=request?)",
-        )
-        after, self._at = self._newest, None
-        self._obs.clear()
-        self._rewards.clear()
-        self._reset_pub.publish(codecs.encode_reset(ResetRequest(after, seed), self._stream))
-
-        def first() -> Observation | None:
-            for o in self._obs.values():
-                if o.step == 0 and not o.final and (after is None or o.episode > after):
-                    return o
-            return None
-
-        self._spin_until(lambda: first() is not None, f"no first observation on {self.topics.observation}")
-        obs = first()
-        assert obs is not None
-        self._newest, self._at = obs.episode, obs.id
-        return self._observe(obs), self._info(obs)
+        self._send_reset(seed)
+        self._spin_until(lambda: self._reset_reply() is not None, f"no first observation on {self.topics.observation}")
+        return self._first
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Publish ``action`` for the awaited step; the next observation, the reward, terminated,
         truncated and info (``fallback``: the bridge applied its own action, ``metrics``)."""
+        sid = self._send_action(action)
+        self._spin_until(lambda: self._step_reply() is not None, f"no reward for {sid} on {self.topics.reward}")
+        assert self._last_reply is not None
+        return self._last_reply
+
+    # A request and its reply apart, so that several envs can have theirs in flight at once
+    # (ContractParallelEnv): send, then spin each until every reply is in.
+
+    def _send_reset(self, seed: int | None) -> None:
+        self._spin_until(
+            lambda: self._reset_pub.get_subscription_count() > 0,
+            f"no bridge reads {self.topics.reset} (is it started with -p episode_start:=request?)",
+        )
+        self._after, self._at, self._pending = self._newest, None, None
+        self._obs.clear()
+        self._rewards.clear()
+        self._reset_pub.publish(codecs.encode_reset(ResetRequest(self._after, seed), self._stream))
+
+    def _reset_reply(self) -> tuple[np.ndarray, dict] | None:
+        """The first observation the reset asked for, once it is in (None before)."""
+        if self._at is not None:
+            return self._first
+        for o in self._obs.values():
+            if o.step == 0 and not o.final and (self._after is None or o.episode > self._after):
+                self._newest, self._at = o.episode, o.id
+                self._first = (self._observe(o), self._info(o))
+                break
+        else:
+            return None
+        return self._first
+
+    def _send_action(self, action: Any) -> StepId:
         if self._at is None:
             raise RuntimeError("no episode in progress: call reset() first (after one ends too)")
         values = self._action_values(action)
-        sid = self._at
-        msg = codecs.encode_action(Action(sid.episode, sid.step, values), self._stream)
+        sid = self._pending = self._at
+        self._action_pub.publish(codecs.encode_action(Action(sid.episode, sid.step, values), self._stream))
+        return sid
+
+    def _step_reply(self) -> tuple[np.ndarray, float, bool, bool, dict] | None:
+        """The step's outcome once its reward and next observation are in (None before)."""
+        sid = self._pending
+        if sid is None:
+            return self._last_reply
         nxt = StepId(sid.episode, sid.step + 1)
-        self._action_pub.publish(msg)
-        self._spin_until(
-            lambda: sid in self._rewards and nxt in self._obs, f"no reward for {sid} on {self.topics.reward}"
-        )
+        if sid not in self._rewards or nxt not in self._obs:
+            return None
         rew, obs = self._rewards.pop(sid), self._obs.pop(nxt)
         self._obs.pop(sid, None)
-        self._at = None if rew.done else nxt
+        self._pending, self._at = None, None if rew.done else nxt
         info = self._info(obs)
         info.update(fallback=rew.fallback, metrics=rew.metrics)
-        return self._observe(obs), rew.reward, rew.terminated, rew.truncated, info
+        self._last_reply = (self._observe(obs), rew.reward, rew.terminated, rew.truncated, info)
+        return self._last_reply
 
     def close(self) -> None:
         """Stop the bridge started here (if any) and the env's ROS context; twice is harmless."""
