@@ -3,11 +3,13 @@
     cea-evaluate --controller max-pressure --json
     cea-evaluate --checkpoint runs/rdqn-s0 --observation traffic --action-mask --json
     cea-evaluate --lookahead 48 --action-mask --min-phase-s 20 --demand-per-episode
+    cea-evaluate --preset traffic --policy examples/sb3_policy.py:make --policy-arg sb3.pt   # your own
 
 Each controller (a classical one, a checkpoint file, every ``checkpoints/step-*.ckpt`` of a run
-folder, or the clairvoyant ``--lookahead`` reference, which plans on forked copies of the simulation
-and is not deployable) drives the SUMO backend in a plain loop (no ROS; in lockstep the stack gives the same
-actions) for one episode per evaluation seed: the same demand and SUMO seed for every controller,
+folder, a policy of your own (``--policy``: SB3's, RLlib's, any callable), or the clairvoyant
+``--lookahead`` reference, which plans on forked copies of the simulation and is not deployable)
+drives the SUMO backend in a plain loop (no ROS; in lockstep the stack gives the same actions) for
+one episode per evaluation seed: the same demand and SUMO seed for every controller,
 so any two are compared on identical traffic. Learning agents act greedily (no exploration, no
 learning). Per episode: ``trip_delay`` (s), ``mean_waiting_time`` (s, per-step mean),
 ``arrived_total`` / ``departed_total``, ``switches_per_hour``, ``mean_green_s`` and ``longest_green_s``; then the mean
@@ -100,6 +102,44 @@ def run_episode(backend: Any, act: Callable[[np.ndarray], np.ndarray], seed: int
     for key in ("switches_per_hour", "longest_green_s"):  # the backend's own count where it keeps one
         out[key] = float(metrics.get(key, out.get(key, float("nan"))))
     return out
+
+
+def load_policy(target: str, spec: Any, arg: str = "") -> Callable[[np.ndarray], np.ndarray]:
+    """A policy of the user's own: ``FILE.py:NAME`` or ``MODULE:NAME`` names a factory, called as
+    ``NAME(spec, arg)`` with the task's :class:`~msgs_py.spec.EnvSpec`, that returns a callable from an
+    observation (float64 vector) to an action (an index, or a box vector). ValueError, one line, for
+    a target that cannot be loaded or a factory that does not return a callable."""
+    import importlib
+    import importlib.util
+
+    where, _, name = target.rpartition(":")
+    if not where or not name:
+        raise ValueError(f"--policy {target}: want FILE.py:NAME or MODULE:NAME (NAME(spec, arg) returns the policy)")
+    try:
+        if where.endswith(".py"):
+            spec_ = importlib.util.spec_from_file_location(Path(where).stem, where)
+            if spec_ is None or spec_.loader is None or not Path(where).is_file():
+                raise ValueError(f"--policy {target}: no such file {where}")
+            module = importlib.util.module_from_spec(spec_)
+            spec_.loader.exec_module(module)
+        else:
+            module = importlib.import_module(where)
+        factory = getattr(module, name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"--policy {target}: {type(exc).__name__}: {exc}") from None
+    try:
+        policy = factory(spec, arg)
+    except Exception as exc:  # the user's code: its own words, in one line
+        raise ValueError(f"--policy {target}: {name}(spec, arg) failed: {type(exc).__name__}: {exc}") from None
+    if not callable(policy):
+        raise ValueError(f"--policy {target}: {name}(spec, arg) returned {type(policy).__name__}, not a callable")
+    discrete = spec.action_kind == "discrete"
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        a = np.asarray(policy(obs), dtype=np.float64).reshape(-1)
+        return np.array([float(int(a[0]))]) if discrete else a
+
+    return act
 
 
 def load_checkpoint_policy(path: Path, spec: Any) -> Callable[[np.ndarray], np.ndarray]:
@@ -241,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
     who.add_argument("--controller", choices=CONTROLLER_NAMES, help="a classical controller")
     who.add_argument("--checkpoint", help="a checkpoint file, or a run folder (every step checkpoint)")
     who.add_argument(
+        "--policy",
+        metavar="FILE.py:NAME",
+        help="a policy of your own: NAME(spec, arg) returns a callable from an observation to an action "
+        "(FILE.py or MODULE; an SB3 policy: examples/sb3_policy.py:make)",
+    )
+    who.add_argument(
         "--lookahead",
         type=int,
         metavar="H",
@@ -261,6 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=",".join(map(str, EVAL_SEEDS)),
         help="evaluation seeds, 1-7, 42,43 or both (default the fixed evaluation seeds 10000-10004)",
     )
+    p.add_argument("--policy-arg", default="", help="the string --policy's factory gets (e.g. a weights file)")
     add_rollout_args(p)
     p.add_argument(
         "--lookahead-depth",
@@ -329,6 +376,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             depth = f"x{args.lookahead_depth}" if args.lookahead_depth > 1 else ""
             policies = [(f"lookahead-{args.lookahead}{depth}", None, act)]
+        elif args.policy:
+            policies = [(args.policy, None, load_policy(args.policy, backend.spec, args.policy_arg))]
         elif args.controller:
             agent = build_controller(
                 args.controller, space_from_spec(backend.spec), 0, min_phase_s=args.controller_min_phase_s

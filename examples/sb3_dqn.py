@@ -9,7 +9,9 @@
 Every decision goes out on ``/<ns>/action`` and comes back on ``/<ns>/reward`` and
 ``/<ns>/observation``, as for our own agent node; the bridge is ours (``cea_ros.envs.ContractEnv``).
 At the end the greedy policy runs ``--eval-episodes`` episodes on seeds 10000+ (never trained on)
-and the script prints their mean return, and with SUMO their mean trip delay.
+and the script prints their mean return, and with SUMO their mean trip delay. ``--save-policy``
+keeps the Q-network's weights for ``cea-evaluate --policy examples/sb3_policy.py:make``, which
+compares it with our controllers and the classical ones on identical traffic.
 """
 
 from __future__ import annotations
@@ -32,6 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-episodes", type=int, default=3)
     p.add_argument("--save", default="", help="where to save the SB3 model (.zip); empty: not saved")
+    p.add_argument(
+        "--save-policy",
+        default="",
+        help="where to save the Q-network's weights alone (.pt), for cea-evaluate --policy examples/sb3_policy.py:make",
+    )
     args = p.parse_args(argv)
     try:
         from stable_baselines3 import DQN
@@ -54,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
         model.learn(total_timesteps=args.steps)
         if args.save:
             model.save(args.save)
+        if args.save_policy:
+            import torch
+
+            torch.save(model.policy.state_dict(), args.save_policy)
         returns, delays = [], []
         for k in range(args.eval_episodes):
             obs, _ = env.reset(seed=10_000 + k)

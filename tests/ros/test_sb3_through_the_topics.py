@@ -35,3 +35,23 @@ def test_the_sb3_example_trains_and_evaluates_greedily(capfd: pytest.CaptureFixt
     spec.loader.exec_module(example)
     assert example.main(["--env", "cartpole", "--steps", "300", "--eval-episodes", "2"]) == 0
     assert "sb3_dqn: greedy mean return" in capfd.readouterr().out
+
+
+def test_the_saved_q_network_acts_as_the_model_did_under_cea_evaluate_policy(tmp_path: Path) -> None:
+    import numpy as np
+    import torch
+    from stable_baselines3 import DQN
+
+    from cea_app.evaluate import load_policy
+
+    env = ContractEnv.with_bridge("fake", backend_options={"episode_steps": 25})
+    try:
+        model = DQN("MlpPolicy", env, seed=0, learning_starts=50, verbose=0)
+        model.learn(total_timesteps=200)
+        torch.save(model.policy.state_dict(), tmp_path / "policy.pt")
+        act = load_policy(f"{ROOT / 'examples' / 'sb3_policy.py'}:make", env.contract_spec, str(tmp_path / "policy.pt"))
+        for obs in np.random.default_rng(0).normal(size=(50, 4)):
+            expected = model.predict(obs.astype(np.float32), deterministic=True)[0]
+            assert act(obs).tolist() == [float(expected)]
+    finally:
+        env.close()
