@@ -23,6 +23,7 @@ authentication: anyone who reads a topic can copy the tag (see the README on SRO
 from __future__ import annotations
 
 import array
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -133,14 +134,21 @@ def check_stream_tag(msg: Float64MultiArray, expected: str, what: str) -> None:
         raise ContractError("foreign", f"{what} of stream {theirs!r}; this run's is {ours!r}")
 
 
+@functools.lru_cache(maxsize=256)
+def _layout(shape: tuple[tuple[str, int], ...], stream: str) -> tuple[MultiArrayDimension, ...]:
+    """The ``layout.dim`` of a message of this shape and stream: built once (a hot topic's labels and
+    sizes never change), shared read-only by every message of that shape."""
+    dims = [MultiArrayDimension(label=label, size=n, stride=n) for label, n in shape]
+    if stream:
+        dims.append(MultiArrayDimension(label=STREAM_LABEL + stream, size=0, stride=0))
+    return tuple(dims)
+
+
 def _pack(sections: list[tuple[str, list[float] | np.ndarray]], stream: str = "") -> Float64MultiArray:
     msg = Float64MultiArray()
     parts = [np.asarray(v, dtype=np.float64).ravel() for _, v in sections]
     flat = np.concatenate(parts) if parts else np.zeros(0)
-    msg.layout.dim = [
-        MultiArrayDimension(label=label, size=len(p), stride=len(p)) for (label, _), p in zip(sections, parts)
-    ]
-    tag_stream(msg, stream)
+    msg.layout.dim = list(_layout(tuple((label, len(p)) for (label, _), p in zip(sections, parts)), stream))
     msg.layout.data_offset = 0
     msg.data = array.array("d", flat.tobytes())  # bulk copy; per-element assignment is slow
     return msg
