@@ -3,6 +3,8 @@
     pip install -e '.[bench]'
     python benchmarks/bench_peer.py --steps 20000 --seed 0 --out runs/peer-sb3-s0 --demand-per-episode
     python benchmarks/bench_peer.py --steps 20000 --seed 0 --out runs/peer-single-s0 --net NET --route ROUTE
+    python benchmarks/bench_peer.py --steps 20000 --seed 0 --out runs/peer-topics-s0 --net NET --route ROUTE \
+        --through-topics                      # the same SB3 DQN on our bridge, through the ROS 2 topics
 
 What a new user of sumo-rl would run: SB3's DQN (learning rate 1e-3, target update every 500 steps,
 epsilon 0.05 -> 0.01, batch 32, learning from the first step, one gradient step per decision: the
@@ -12,7 +14,9 @@ intersection, the paper's task (sumo-rl's observation and diff-waiting-time rewa
 every ``--checkpoint-every`` decisions with the training wall time so far (``checkpoints.csv``);
 then each is evaluated greedily with ``cea-evaluate``'s episode runner on the evaluation
 seeds (the same demand and figures as every controller there): ``eval_curve.csv``, with the
-training wall time beside each delay, for the time-to-quality figure.
+training wall time beside each delay, for the time-to-quality figure. ``--through-topics`` trains
+the same DQN on our SUMO bridge with the same task instead, every decision over the ROS 2 topics
+(``cea_ros.envs.ContractEnv``; episode k seeded seed + k by the bridge, as here by the wrapper).
 """
 
 from __future__ import annotations
@@ -46,6 +50,11 @@ def build_parser() -> OneLineParser:
     p.add_argument("--route", default="", help="SUMO .rou.xml (required with --net)")
     p.add_argument("--begin", type=int, default=None, help="episode start, s (default 1000; 0 with --net)")
     p.add_argument("--seconds", type=int, default=None, help="episode length, s (default 2000)")
+    p.add_argument(
+        "--through-topics",
+        action="store_true",
+        help="train on our SUMO bridge through the ROS 2 topics (cea_ros.envs.ContractEnv), same task",
+    )
     p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--seeds", default="", help="evaluation seeds (default: evaluate.py's 10000-10004)")
     p.add_argument(
@@ -144,6 +153,13 @@ def _train(args: Any, out: Path) -> None:
 
     torch.set_num_threads(1)
     cfg = scenario_config(**_scenario(args), demand_per_episode=args.demand_per_episode)
+    if args.through_topics:  # our bridge, sumo-rl's task: its observation and reward, 5 s, yellow 2, green 5
+        from cea_ros.envs import ContractEnv
+
+        options = {k: v for k, v in _scenario(args).items() if v not in (None, "")}
+        options.update(observation="default", reward="diff-waiting-time", action_mask=False)
+        options.update(demand_per_episode=args.demand_per_episode)
+        train_env: Any = ContractEnv.with_bridge("sumo", backend_options=options, seed=args.seed)
     env = SumoEnvironment(
         net_file=cfg.net,
         route_file=cfg.route_files[0],
@@ -193,9 +209,11 @@ def _train(args: Any, out: Path) -> None:
                 )
             return True
 
+    if not args.through_topics:
+        train_env = PerEpisodeDemand(env)
     model = DQN(
         "MlpPolicy",
-        PerEpisodeDemand(env),
+        train_env,
         learning_rate=1e-3,
         learning_starts=0,
         train_freq=1,
@@ -209,6 +227,7 @@ def _train(args: Any, out: Path) -> None:
     )
     model.learn(total_timesteps=args.steps, callback=Saver())
     env.close()
+    train_env.close()
     with open(out / "checkpoints.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["step", "wall_s", "file"])
         w.writeheader()
