@@ -17,8 +17,18 @@ def test_a_stored_action_reaches_the_env_as_it_takes_it() -> None:
 
 
 def test_pendulum_rows_are_all_checked_against_a_copy_that_replays_exactly(capsys: pytest.CaptureFixture[str]) -> None:
-    # 800 steps: the default CEA's first round runs at step 768 (every 256 steps once the STA is trained)
-    assert main(["--env", "pendulum", "--algo", "ddpg-cea", "--seed", "1", "--steps", "800", "--batches", "5"]) == 0
+    # a small STA pre-training and a round every 64 steps: three rounds in 300 steps
+    fast = [
+        "--set",
+        "cea.pretrain_transitions=100",
+        "--set",
+        "cea.pretrain_updates=200",
+        "--set",
+        "cea.interval_steps=64",
+    ]
+    assert (
+        main(["--env", "pendulum", "--algo", "ddpg-cea", "--seed", "1", "--steps", "300", "--batches", "5", *fast]) == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["rounds"] >= 1 and out["rows_added"] > 0
     # every row's source is a state the env was in (Pendulum has no all-zero state)
