@@ -66,7 +66,7 @@ class Flooder:
         from std_msgs.msg import Float64MultiArray, String
 
         from msgs_py.codecs import decode_stats
-        from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
+        from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_READER_QOS, STATS_QOS, Topics
 
         t = Topics.of("fake")
         self.ctx = Context()
@@ -75,7 +75,7 @@ class Flooder:
         self.stats: dict[str, dict[str, str]] = {}
         self.node.create_subscription(DiagnosticArray, t.stats, lambda m: self.stats.update(decode_stats(m)), STATS_QOS)
         self.spec: EnvSpec | None = None  # latched: heard as soon as the bridge is discovered
-        self.node.create_subscription(String, t.spec, self._on_spec, SPEC_QOS)
+        self.node.create_subscription(String, t.spec, self._on_spec, SPEC_READER_QOS)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
 

@@ -20,7 +20,18 @@ SPEC_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
-"""Latched: a late joiner receives the current spec."""
+"""Latched: a late joiner receives the current spec (the bridge's writer keeps one)."""
+
+SPEC_READER_QOS = QoSProfile(
+    depth=16,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+"""A spec reader's: a late joiner gets every writer's latched spec at once, and with a history of 1
+they push each other out before the callback takes them (measured: 68 of 90 latched specs from 6
+writers missed by 15 late joiners; none with 16). A node on a namespace with a second stack or a
+forged spec then lost its own for good."""
 
 HOT_QOS = QoSProfile(
     depth=HOT_DEPTH,

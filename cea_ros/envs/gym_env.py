@@ -28,7 +28,7 @@ from msgs_py import codecs
 from msgs_py.codecs import Action, Observation, ResetRequest, Reward, StepId
 from msgs_py.errors import REJECT_KINDS, ContractError
 from msgs_py.spec import EnvSpec
-from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, Topics
+from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_READER_QOS, Topics
 
 REQUEST = "request"
 """``spec.extra["episode_start"]`` of a bridge that takes reset requests."""
@@ -76,7 +76,7 @@ class ContractEnv(gym.Env):
             self._spec: EnvSpec | None = None
             self._obs: dict[StepId, Observation] = {}
             self._rewards: dict[StepId, Reward] = {}
-            self._node.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
+            self._node.create_subscription(String, self.topics.spec, self._on_spec, SPEC_READER_QOS)
             self._node.create_subscription(Float64MultiArray, self.topics.observation, self._on_obs, HOT_QOS)
             self._node.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
             self._action_pub = self._node.create_publisher(Float64MultiArray, self.topics.action, HOT_QOS)

@@ -31,7 +31,7 @@ from msgs_py import codecs
 from msgs_py.codecs import Action
 from msgs_py.errors import ContractError
 from msgs_py.seal import RunSeal
-from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
+from msgs_py.topics import HOT_QOS, REWARD_QOS, SPEC_READER_QOS, STATE_QOS, STATS_QOS, Topics
 from node_common.logs import KeyedLog
 from node_common.params import declare_config
 from node_common.roles import RoleWatch
@@ -82,7 +82,7 @@ class AgentNode(Node):
             restore_topic=self.topics.agent_restore,
             seal=RunSeal.from_file(self.cfg.run_token_file, self.topics.ns, self.cfg.stream),
         )
-        self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
+        self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_READER_QOS)
         self.create_subscription(Float64MultiArray, self.topics.observation, self._on_observation, HOT_QOS)
         self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
         self._act_pub: Publisher | None = None  # created once the agent is built: a lockstep bridge

@@ -22,7 +22,7 @@ from cea_ros.trainer_session import TrainerSession
 from msgs_py import codecs
 from msgs_py.errors import ContractError
 from msgs_py.seal import RunSeal
-from msgs_py.topics import REWARD_QOS, SPEC_QOS, STATE_QOS, STATS_QOS, Topics
+from msgs_py.topics import REWARD_QOS, SPEC_READER_QOS, STATE_QOS, STATS_QOS, Topics
 from node_common.lifecycle import ManagedNode
 from node_common.logs import KeyedLog
 from node_common.params import declare_config
@@ -51,7 +51,7 @@ class TrainerNode(ManagedNode):
         log = self.get_logger()
         seal = RunSeal.from_file(self.cfg.run_token_file, self.topics.ns, self.cfg.stream)
         self.session = TrainerSession(self.cfg, warn=log.warning, error=log.error, info=log.info, seal=seal)
-        self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_QOS)
+        self.create_subscription(String, self.topics.spec, self._on_spec, SPEC_READER_QOS)
         self.create_subscription(Float64MultiArray, self.topics.reward, self._on_reward, REWARD_QOS)
         self.create_subscription(DiagnosticArray, self.topics.stats, self._on_stats, STATS_QOS)
         self._save = self.create_client(Trigger, self.topics.agent_save)

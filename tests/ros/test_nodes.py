@@ -707,3 +707,31 @@ def test_under_a_run_token_a_stranger_cannot_read_the_state_or_restore_its_own(r
     finally:
         teardown(ex, agent, stranger, trainer, bridge)
     assert agent.session.transitions != 999 and agent.stats()["refused_restore"] == 1
+
+
+def test_a_late_agent_hears_its_own_spec_among_other_stacks_latched_specs(ros_context) -> None:
+    # Five other stacks' bridges latch their specs on the namespace: a late joiner receives all six
+    # at once. With a reader history of 1 they pushed each other out and the agent, bound to its
+    # stream, could miss its own for good (the run then hung: the intermittent e2e failure).
+    bridges = [
+        BridgeNode(
+            FakeBackend(),
+            {"ns": NS, "wait_for_agent_s": 600.0, "min_reward_readers": 99, "stream": s},
+            context=ros_context,
+        )  # fmt: skip
+        for s in ("other-1", "other-2", "mine", "other-3", "other-4", "other-5")
+    ]
+    ex = make_executor(ros_context, *bridges)
+    try:
+        spin_for(ex, 0.5)
+        for _ in range(5):
+            agent = AgentNode(None, {"ns": NS, "algo": "random", "stream": "mine"}, context=ros_context)
+            ex.add_node(agent)
+            try:
+                assert spin_until(ex, lambda: agent.session.spec is not None, 5), "the agent never heard its spec"
+                assert agent.session.spec.stream == "mine"
+            finally:
+                ex.remove_node(agent)
+                agent.destroy_node()
+    finally:
+        teardown(ex, *bridges)
