@@ -728,7 +728,7 @@ def test_a_late_agent_hears_its_own_spec_among_other_stacks_latched_specs(ros_co
             agent = AgentNode(None, {"ns": NS, "algo": "random", "stream": "mine"}, context=ros_context)
             ex.add_node(agent)
             try:
-                assert spin_until(ex, lambda: agent.session.spec is not None, 5), "the agent never heard its spec"
+                assert spin_until(ex, lambda a=agent: a.session.spec is not None, 5), "the agent never heard its spec"
                 assert agent.session.spec.stream == "mine"
             finally:
                 ex.remove_node(agent)
