@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     root = _sumo_rl_nets()
     net, route = str(root / case.net), str(root / case.route)
 
-    from cea_ros.envs import ContractEnv
+    from cea_app.envs import ContractEnv
     from sim_bridge.backends.sumo.config import resolve_sumo_home
 
     resolve_sumo_home()

@@ -16,7 +16,7 @@ then each is evaluated greedily with ``cea-evaluate``'s episode runner on the ev
 seeds (the same demand and figures as every controller there): ``eval_curve.csv``, with the
 training wall time beside each delay, for the time-to-quality figure. ``--through-topics`` trains
 the same DQN on our SUMO bridge with the same task instead, every decision over the ROS 2 topics
-(``cea_ros.envs.ContractEnv``; episode k seeded seed + k by the bridge, as here by the wrapper).
+(``cea_app.envs.ContractEnv``; episode k seeded seed + k by the bridge, as here by the wrapper).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def build_parser() -> OneLineParser:
     p.add_argument(
         "--through-topics",
         action="store_true",
-        help="train on our SUMO bridge through the ROS 2 topics (cea_ros.envs.ContractEnv), same task",
+        help="train on our SUMO bridge through the ROS 2 topics (cea_app.envs.ContractEnv), same task",
     )
     p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--seeds", default="", help="evaluation seeds (default: evaluate.py's 10000-10004)")
@@ -154,7 +154,7 @@ def _train(args: Any, out: Path) -> None:
     torch.set_num_threads(1)
     cfg = scenario_config(**_scenario(args), demand_per_episode=args.demand_per_episode)
     if args.through_topics:  # our bridge, sumo-rl's task: its observation and reward, 5 s, yellow 2, green 5
-        from cea_ros.envs import ContractEnv
+        from cea_app.envs import ContractEnv
 
         options = {k: v for k, v in _scenario(args).items() if v not in (None, "")}
         options.update(observation="default", reward="diff-waiting-time", action_mask=False)

@@ -4,7 +4,7 @@
     python examples/rllib_ppo.py --env cartpole --agents 2 --iterations 5
     python examples/rllib_ppo.py --env sumo --preset traffic --agents 2 --env-runners 2 --iterations 10
 
-Each RLlib env runner builds a ``cea_ros.envs.ContractParallelEnv``: ``--agents`` bridges, one
+Each RLlib env runner builds a ``cea_app.envs.ContractParallelEnv``: ``--agents`` bridges, one
 namespace each (``<env>_0``, ``<env>_1``, ...), in its own process and ROS context, on streams of
 their own, so runners on one machine and one ROS domain do not hear each other. Every agent maps to
 one shared policy. Per iteration the script prints the wall time, the decisions sampled and their
@@ -27,7 +27,7 @@ def make_env(config: dict[str, Any]) -> Any:
     """The RLlib env: a ContractParallelEnv of in-process bridges, wrapped for RLlib."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
-    from cea_ros.envs import ContractParallelEnv
+    from cea_app.envs import ContractParallelEnv
 
     names = [f"{config['env']}_{i}" for i in range(int(config["agents"]))]
     env = ContractParallelEnv.with_bridges(config["env"], names, backend_options=config.get("options") or None)

@@ -7,7 +7,7 @@
     python examples/sb3_dqn.py --attach /sumo --steps 20000
 
 Every decision goes out on ``/<ns>/action`` and comes back on ``/<ns>/reward`` and
-``/<ns>/observation``, as for our own agent node; the bridge is ours (``cea_ros.envs.ContractEnv``).
+``/<ns>/observation``, as for our own agent node; the bridge is ours (``cea_app.envs.ContractEnv``).
 At the end the greedy policy runs ``--eval-episodes`` episodes on seeds 10000+ (never trained on)
 and the script prints their mean return, and with SUMO their mean trip delay. ``--save-policy``
 keeps the Q-network's weights for ``cea-evaluate --policy examples/sb3_policy.py:make``, which
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         from stable_baselines3 import DQN
     except ImportError:
         p.error("Stable-Baselines3 is not installed: pip install -e '.[sb3]'")
-    from cea_ros.envs import ContractEnv
+    from cea_app.envs import ContractEnv
 
     env: Any
     if args.attach:

@@ -11,7 +11,7 @@ MODES = ("lockstep", "live")
 EPISODE_STARTS = ("auto", "request")
 """When an episode begins: ``auto`` (the first once the agent is there, each next one when the one
 before ends) or ``request`` (on a reset request on ``/<ns>/reset``: a client that drives the
-episodes, as a Gymnasium env over the contract does; cea_ros.envs)."""
+episodes, as a Gymnasium env over the contract does; cea_app.envs)."""
 EPISODE_SEEDS = ("varied", "fixed")
 """How episodes are seeded: ``varied`` (episode k from seed + k: new traffic every episode) or
 ``fixed`` (every episode from the run's seed: one scenario replayed, as the CEA authors' Rainbow

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from cea_ros.envs import ContractEnv
+from cea_app.envs import ContractEnv
 
 
 @pytest.mark.parametrize("name", ["fake", "cartpole", "pendulum"])

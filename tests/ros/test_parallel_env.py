@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from cea_ros.envs import ContractParallelEnv
+from cea_app.envs import ContractParallelEnv
 
 
 def test_pettingzoos_own_parallel_api_test_passes_over_two_bridges() -> None:

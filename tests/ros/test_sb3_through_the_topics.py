@@ -1,4 +1,4 @@
-"""Stable-Baselines3 trains through the topic contract (cea_ros.envs.ContractEnv), and the example runs."""
+"""Stable-Baselines3 trains through the topic contract (cea_app.envs.ContractEnv), and the example runs."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from cea_ros.envs import ContractEnv
+from cea_app.envs import ContractEnv
 
 pytest.importorskip("stable_baselines3", reason="the [sb3] extra (the test extra installs it)")
 ROOT = Path(__file__).resolve().parents[2]

@@ -2,7 +2,7 @@
 ``gymnasium.Env`` for one namespace of a bridge whose episodes begin on request, and
 ``ContractParallelEnv``, a PettingZoo ``ParallelEnv`` with one agent per namespace."""
 
-from cea_ros.envs.gym_env import ContractEnv
-from cea_ros.envs.parallel_env import ContractParallelEnv
+from cea_app.envs.gym_env import ContractEnv
+from cea_app.envs.parallel_env import ContractParallelEnv
 
 __all__ = ["ContractEnv", "ContractParallelEnv"]

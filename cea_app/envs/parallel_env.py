@@ -5,7 +5,7 @@
     obs, infos = env.reset(seed=0)
     obs, rewards, terminations, truncations, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
 
-Each agent is a :class:`~cea_ros.envs.gym_env.ContractEnv`; a step sends every agent's action
+Each agent is a :class:`~cea_app.envs.gym_env.ContractEnv`; a step sends every agent's action
 first and then waits for every reply, so bridges in other processes step at the same time. An
 agent whose episode ended leaves ``agents`` until the next ``reset``; ``reset(seed=s)`` resets
 agent i with ``s + i``. Agents' spaces may differ (their own specs).
@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from cea_ros.envs.gym_env import ContractEnv
+from cea_app.envs.gym_env import ContractEnv
 
 
 class ContractParallelEnv(ParallelEnv):
