@@ -160,20 +160,6 @@ def _train(args: Any, out: Path) -> None:
         options.update(observation="default", reward="diff-waiting-time", action_mask=False)
         options.update(demand_per_episode=args.demand_per_episode)
         train_env: Any = ContractEnv.with_bridge("sumo", backend_options=options, seed=args.seed)
-    env = SumoEnvironment(
-        net_file=cfg.net,
-        route_file=cfg.route_files[0],
-        begin_time=cfg.begin,
-        num_seconds=cfg.seconds,
-        delta_time=5,
-        yellow_time=2,
-        min_green=5,
-        single_agent=True,
-        sumo_seed=args.seed,
-        sumo_warnings=False,
-        add_system_info=False,
-        add_per_agent_info=False,
-    )
 
     class PerEpisodeDemand(gym.Wrapper):
         """Episode k runs on the demand (and SUMO seed) ``seed + k``, written before its reset."""
@@ -209,7 +195,21 @@ def _train(args: Any, out: Path) -> None:
                 )
             return True
 
-    if not args.through_topics:
+    if not args.through_topics:  # sumo-rl's own env, built only when it is the one trained on
+        env = SumoEnvironment(
+            net_file=cfg.net,
+            route_file=cfg.route_files[0],
+            begin_time=cfg.begin,
+            num_seconds=cfg.seconds,
+            delta_time=5,
+            yellow_time=2,
+            min_green=5,
+            single_agent=True,
+            sumo_seed=args.seed,
+            sumo_warnings=False,
+            add_system_info=False,
+            add_per_agent_info=False,
+        )
         train_env = PerEpisodeDemand(env)
     model = DQN(
         "MlpPolicy",
@@ -226,7 +226,6 @@ def _train(args: Any, out: Path) -> None:
         verbose=0,
     )
     model.learn(total_timesteps=args.steps, callback=Saver())
-    env.close()
     train_env.close()
     with open(out / "checkpoints.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["step", "wall_s", "file"])

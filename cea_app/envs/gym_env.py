@@ -272,14 +272,6 @@ class ContractEnv(gym.Env):
                 raise TimeoutError(f"{what} within {self.timeout_s:g} s")
             self._executor.spin_once(timeout_sec=0.05)
 
-    def _take(self, msg: Float64MultiArray, what: str) -> bool:
-        try:
-            codecs.check_stream_tag(msg, self._stream, what)
-        except ContractError as exc:
-            self.drops[exc.kind] += 1
-            return False
-        return True
-
     def _on_spec(self, msg: String) -> None:
         try:
             spec = codecs.decode_spec(msg)
@@ -292,27 +284,23 @@ class ContractEnv(gym.Env):
             self.drops["foreign"] += 1
 
     def _on_obs(self, msg: Float64MultiArray) -> None:
-        if self._spec is None or not self._take(msg, "observation"):
-            return
-        try:
-            obs = codecs.decode_observation(msg, self._spec)
-        except ContractError as exc:
-            self.drops[exc.kind] += 1
-            return
-        if self._at is not None and obs.id < self._at:
-            self.drops["stale"] += 1  # a re-sent copy of a step already answered
-            return
-        self._obs[obs.id] = obs
+        self._keep(msg, "observation", codecs.decode_observation, self._obs)
 
     def _on_reward(self, msg: Float64MultiArray) -> None:
-        if self._spec is None or not self._take(msg, "reward"):
+        self._keep(msg, "reward", codecs.decode_reward, self._rewards)
+
+    def _keep(self, msg: Float64MultiArray, what: str, decode: Callable[..., Any], into: dict[StepId, Any]) -> None:
+        """Decode a hot message of this run into ``into`` by its id; count what is not taken (another
+        stream, malformed, a re-sent copy of a step already answered)."""
+        if self._spec is None:
             return
         try:
-            rew = codecs.decode_reward(msg, self._spec)
+            codecs.check_stream_tag(msg, self._stream, what)
+            item = decode(msg, self._spec)
         except ContractError as exc:
             self.drops[exc.kind] += 1
             return
-        if self._at is not None and rew.id < self._at:
+        if self._at is not None and item.id < self._at:
             self.drops["stale"] += 1
             return
-        self._rewards[rew.id] = rew
+        into[item.id] = item
