@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, cast
 
-from sim_bridge.backends.base import BackendError, SimBackend, StepResult
+from sim_bridge.backends.base import BackendError, NetworkBackend, SimBackend, StepResult
 from sim_bridge.backends.options import (
     OPTIONS,
     FakeOptions,
@@ -63,6 +63,8 @@ def _sumo_config(o: SumoOptions) -> SumoConfig:
 def _sumo(o: Any) -> SimBackend:
     from sim_bridge.backends.sumo import SumoBackend
 
+    if cast(SumoOptions, o).signals != "one":
+        raise ValueError("signals 'all' makes a network of entities: make_network_backend builds it")
     return SumoBackend(_sumo_config(cast(SumoOptions, o)))
 
 
@@ -121,6 +123,17 @@ def make_backend(env: str, options: Options | dict[str, Any] | None = None) -> S
     return BACKENDS[env](options_for(env, options))
 
 
+def make_network_backend(env: str, options: Options | dict[str, Any] | None = None) -> NetworkBackend:
+    """The network backend of ``env`` (sumo with ``signals`` ``all``: every signal of its net);
+    ValueError, one line, for an env or options that make no network."""
+    o = options_for(env, options)
+    if not isinstance(o, SumoOptions) or o.signals != "all":
+        raise ValueError(f"a network needs --env sumo with --signals all (every signal of the net), not --env {env}")
+    from sim_bridge.backends.sumo.network import SumoNetworkBackend
+
+    return SumoNetworkBackend(_sumo_config(o))
+
+
 __all__ = [
     "BACKENDS",
     "DEFAULT_NS",
@@ -133,12 +146,14 @@ __all__ = [
     "FakeOptions",
     "GymOptions",
     "HighwayOptions",
+    "NetworkBackend",
     "Options",
     "SumoOptions",
     "SimBackend",
     "StepResult",
     "check_backend",
     "make_backend",
+    "make_network_backend",
     "options_class",
     "options_for",
 ]

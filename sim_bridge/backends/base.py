@@ -98,3 +98,35 @@ class SplitStepBackend(SimBackend, Protocol):
         """The metrics of the step whose result came last. Raises :class:`BackendError` when the
         simulator failed meanwhile (the episode is then over)."""
         ...
+
+
+@runtime_checkable
+class NetworkBackend(Protocol):
+    """A simulator of several entities stepped together (every signal of a SUMO net): each entity
+    has its own namespace and spec; one step takes one action from each. Only the bridge calls these."""
+
+    @property
+    def specs(self) -> dict[str, EnvSpec]:
+        """Each entity's spec by its namespace (relative; the bridge puts its own before it)."""
+        ...
+
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        """Start a new episode from ``seed``; each entity's first observation by namespace."""
+        ...
+
+    def step(self, actions: dict[str, np.ndarray]) -> dict[str, StepResult]:
+        """Apply every entity's action (ValueError when one is missing) for one decision period;
+        each entity's result by namespace. Raises :class:`BackendError` when the simulator fails."""
+        ...
+
+    def fallback_action(self, ns: str) -> np.ndarray:
+        """The action entity ``ns`` gets when its agent does not answer in time."""
+        ...
+
+    def sim_time(self) -> float:
+        """Simulated seconds since the start of the current episode's simulation."""
+        ...
+
+    def close(self) -> None:
+        """Free the simulator. Safe to call twice."""
+        ...

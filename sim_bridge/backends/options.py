@@ -13,6 +13,11 @@ from typing import Any
 
 from sim_bridge.backends.sumo_features import DETECTIONS, OBSERVATIONS, REWARDS
 
+SIGNALS = ("one", "all")
+"""Which signals of a SUMO net the bridge controls: ``one`` (a net with exactly one traffic light;
+its entity is the bridge's namespace) or ``all`` (every traffic light of the net, each in its own
+namespace: a network)."""
+
 HIGHWAY_DURATION = 100
 """Decisions per highway episode in the paper's configuration (``duration``)."""
 
@@ -83,8 +88,13 @@ class SumoTask:
     learning agents."""
     use_libsumo: bool = True
     """libsumo in the worker process (fast); False: a sumo subprocess over TraCI."""
+    signals: str = "one"
+    """``one`` (the net's only traffic light) or ``all`` (every traffic light: a network, one
+    namespace per signal); see :data:`SIGNALS`."""
 
     def __post_init__(self) -> None:
+        if self.signals not in SIGNALS:
+            raise ValueError(f"signals {self.signals!r} is not one of {', '.join(SIGNALS)}")
         if self.reward not in REWARDS:
             raise ValueError(f"reward {self.reward!r} is not one of {', '.join(REWARDS)}")
         if self.observation not in OBSERVATIONS:

@@ -6,8 +6,10 @@ measures, and why: docs/sumo_task.md ("How the backend runs SUMO").
 
 Modules: ``config`` (SumoConfig, scenario_config, the reward and metric names), ``scenario`` (the
 scenario files: XML checks, the signal's program, tripinfo), ``program`` (the program on the
-decision grid), ``session`` (one episode inside the worker), ``worker`` (the zygote and worker
-processes), ``backend`` (SumoBackend).
+decision grid), ``signal`` (one signal inside the worker), ``session`` (one episode inside the
+worker), ``worker`` (the zygote and worker processes), ``processes`` (what the backends share),
+``spec`` (a signal's spec), ``backend`` (SumoBackend: one signal), ``network`` (SumoNetworkBackend:
+every signal of a net, one namespace each).
 """
 
 from sim_bridge.backends.sumo.backend import SumoBackend
@@ -23,6 +25,7 @@ from sim_bridge.backends.sumo.config import (
     resolve_sumo_home,
     scenario_config,
 )
+from sim_bridge.backends.sumo.network import SumoNetworkBackend, neighbours, signal_namespaces
 from sim_bridge.backends.sumo.program import is_green, program_action, program_slots
 from sim_bridge.backends.sumo.scenario import check_scenario_files, read_program, traffic_lights, trip_delay
 from sim_bridge.backends.sumo.session import ROLLOUT_COSTS
@@ -38,13 +41,16 @@ __all__ = [
     "VALUE_RANGES",
     "SumoBackend",
     "SumoConfig",
+    "SumoNetworkBackend",
     "check_scenario_files",
     "is_green",
+    "neighbours",
     "program_action",
     "program_slots",
     "read_program",
     "resolve_sumo_home",
     "scenario_config",
+    "signal_namespaces",
     "traffic_lights",
     "trip_delay",
 ]

@@ -2,61 +2,40 @@
 
 from __future__ import annotations
 
-import json
-import shutil
-import tempfile
-import weakref
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from msgs_py.spec import EnvSpec
-from sim_bridge.backends import sumo_features as features
 from sim_bridge.backends.base import BackendError, StepResult
-from sim_bridge.backends.sumo.config import EPISODE_METRICS, METRIC_NAMES, VALUE_RANGES, SumoConfig, resolve_sumo_home
+from sim_bridge.backends.sumo.config import SumoConfig
+from sim_bridge.backends.sumo.processes import SumoProcesses
 from sim_bridge.backends.sumo.program import GreenClock
-from sim_bridge.backends.sumo.scenario import check_scenario_files
 from sim_bridge.backends.sumo.session import ROLLOUT_COSTS
-from sim_bridge.backends.sumo.worker import Worker, Zygote
+from sim_bridge.backends.sumo.spec import signal_labels, signal_spec
 from sim_bridge.safety import SignalSafety
 
 
-class SumoBackend:
+class SumoBackend(SumoProcesses):
     """A single SUMO traffic light behind the SimBackend protocol (see the module docstring)."""
 
-    steps_out_of_process = True
-    """SUMO runs in a worker process: waiting for it releases the GIL (run_stack gives the bridge
-    its own thread then)."""
-
     def __init__(self, config: SumoConfig) -> None:
-        resolve_sumo_home()
-        self.config = config
-        check_scenario_files(config)
-        self._own_work_dir = not config.work_dir
-        if config.work_dir:
-            Path(config.work_dir).mkdir(parents=True, exist_ok=True)
-        self._work_dir = Path(config.work_dir or tempfile.mkdtemp(prefix="cea-sumo-"))
-        if self._own_work_dir:  # removed even if close() is never called
-            weakref.finalize(self, shutil.rmtree, str(self._work_dir), True)
-        self._next_index = 0
-        self._zygote: Zygote | None = None
-        self._current: Worker | None = None
-        self._spare: Worker | None = None
-        self._done = True
+        if config.signals != "one":
+            raise ValueError("SumoBackend controls one signal; a net's every signal is SumoNetworkBackend's")
+        super().__init__(config)
         self._result_due = False  # start_step() ran, step_result() not yet
         self._metrics_due = False  # step_result() ran, finish_step() not yet
         self._time = float(config.begin)
         self._program = 0
         self._clock = GreenClock(config.yellow_time)
         try:
-            info = self._probe()
+            info = self._probe_signal()
         except BaseException:
             self.close()
             raise
         self._info = info
-        self._spec = self._build_spec(info)
+        self._spec = signal_spec(config, info)
         self.calls: list[
             bool
         ] = []  # per green phase after the last step: a vehicle halts on a lane it serves (with max_red_s)
@@ -70,92 +49,15 @@ class SumoBackend:
             self._spare = self._spawn()
 
     # -- construction -------------------------------------------------------------------------
-    def _spawn(self) -> Worker:
-        if self._zygote is None or not self._zygote.alive():
-            if self._zygote is not None:
-                self._zygote.stop()
-            self._zygote = Zygote(self.config, self._work_dir)
-        worker = Worker(self.config, self._zygote, self._work_dir, self._next_index)
-        self._next_index += 1
-        return worker
-
-    def _probe(self) -> dict[str, Any]:
-        """Load the scenario once in a throw-away worker: catches what only SUMO can check."""
-        worker = self._spawn()
-        try:
-            worker.wait_ready(self.config.timeout_s)
-            reply = worker.request(("reset", 0), self.config.timeout_s, "loading the scenario")
-        except BackendError as exc:
-            raise ValueError(
-                f"SUMO cannot load net {self.config.net!r} with route {self.config.route!r}: "
-                f"{str(exc).split(': ', 1)[-1]}"
-            ) from None
-        finally:
-            worker.stop()
+    def _probe_signal(self) -> dict[str, Any]:
+        """The signal's facts from a throw-away worker's reset (its observation size checked)."""
+        reply = self._probe()
         info = dict(reply["describe"])
-        if len(self._labels(info)) != len(reply["obs"]):
+        if len(signal_labels(self.config, info)) != len(reply["obs"]):
             raise ValueError(
                 f"unexpected observation size {len(reply['obs'])} from sumo-rl for net {self.config.net!r}"
             )
         return info
-
-    def _labels(self, info: dict[str, Any]) -> list[str]:
-        """The observation's labels, in order (see the module docstring and sumo_features)."""
-        n, lanes, cfg = len(info["green_states"]), info["lanes"], self.config
-        labels = [f"phase:{k}" for k in range(n)] + ["min_green"]
-        if cfg.observation == "traffic":
-            labels += ["elapsed"] + features.traffic_labels(lanes)
-        else:
-            labels += [f"density:{lane}" for lane in lanes] + [f"queue:{lane}" for lane in lanes]
-        if cfg.action_mask:
-            labels += [f"mask:{k}" for k in range(n)]
-        if cfg.controller_obs:
-            labels += ["ctl:elapsed", "ctl:program"]
-            labels += [f"ctl:queue:{k}" for k in range(n)] + [f"ctl:pressure:{k}" for k in range(n)]
-        return labels
-
-    def _build_spec(self, info: dict[str, Any]) -> EnvSpec:
-        n = len(info["green_states"])
-        if n < 2:
-            raise ValueError(
-                f"traffic light {info['ts_id']!r} in {self.config.net!r} has {n} green phase(s); at least 2 are needed"
-            )
-        labels = self._labels(info)
-        cfg = self.config
-        mask = tuple(labels.index(f"mask:{k}") for k in range(n)) if cfg.action_mask else ()
-        return EnvSpec(
-            env="sumo",
-            obs_labels=tuple(labels),
-            action_kind="discrete",
-            action_n=n,
-            action_determined=tuple(range(n)),
-            action_mask=mask,
-            reward_name=cfg.reward,
-            metric_names=METRIC_NAMES,
-            episode_metrics=EPISODE_METRICS,
-            decision_period_s=float(cfg.delta_time),
-            extra={
-                "namespace": info["ts_id"],
-                "ts_id": info["ts_id"],
-                "value_range": list(VALUE_RANGES.get(cfg.reward, (-100.0, 100.0))),
-                "net": cfg.net,
-                "route": cfg.route,
-                "begin_s": cfg.begin,
-                "seconds": cfg.seconds,
-                "yellow_s": cfg.yellow_time,
-                "min_green_s": cfg.min_green,
-                "min_phase_s": cfg.yellow_time + cfg.sumo_rl_min_green,
-                "observation": cfg.observation,
-                "detection_m": cfg.detection_m,
-                "detection": cfg.detection,
-                "upstream_lanes": int(info.get("upstream_lanes", 0)),
-                "demand": "per episode (seed = episode seed)" if cfg.route_per_episode else "the route file",
-                "green_states": list(info["green_states"]),
-                "program_slots_s": list(info["slots"]),
-                "fallback": "the signal's own program (hold the green for its program slot, then the next)",
-                "simulator": "libsumo" if cfg.use_libsumo else "traci",
-            },
-        )
 
     # -- protocol ------------------------------------------------------------------------------
     @property
@@ -168,27 +70,9 @@ class SumoBackend:
         """Id of the controlled traffic light (the entity's namespace)."""
         return str(self._info["ts_id"])
 
-    @property
-    def worker_pid(self) -> int | None:
-        """Process id of the worker running the current episode (diagnostics, fault tests)."""
-        return self._current.pid if self._current is not None else None
-
     def reset(self, seed: int) -> np.ndarray:
         """Start a new episode in a fresh worker process, SUMO seeded with ``seed``."""
-        if self._current is not None:
-            self._current.stop()
-            self._current = None
-        spare, self._spare = self._spare, None
-        try:
-            reply = self._start(spare, seed) if spare is not None else None
-        except BackendError:  # the spare died while waiting (e.g. killed): use a new worker
-            reply = None
-        if reply is None:
-            reply = self._start(self._spawn(), seed)
-
-        if self.config.prestart:
-            self._spare = self._spawn()
-        self._done = False
+        reply = self._new_episode(seed)
         self._metrics_due = self._result_due = False
         self._time = float(reply["time"])
         self._program = int(reply["program"])
@@ -198,28 +82,6 @@ class SumoBackend:
         if self._safety is not None:
             self._safety.reset(shown)
         return obs
-
-    def _episode_route(self, seed: int) -> str:
-        """With ``route_per_episode``: write this episode's demand (seeded ``seed``); else ''."""
-        if not self.config.route_per_episode:
-            return ""
-        from sim_bridge.scenarios.intersection import IntersectionConfig, write_routes
-
-        scenario = IntersectionConfig(**{**json.loads(self.config.route_per_episode), "seed": int(seed)})
-        return str(write_routes(scenario, self._work_dir / f"route-{self._next_index}-{int(seed)}.rou.xml"))
-
-    def _start(self, worker: Worker, seed: int) -> dict[str, Any]:
-        self._current = worker
-        for old in self._work_dir.glob("route-*.rou.xml"):  # the previous episodes' demand
-            old.unlink(missing_ok=True)
-        route = self._episode_route(seed)
-        try:
-            worker.wait_ready(self.config.timeout_s)
-            return worker.request(("reset", int(seed), route), self.config.timeout_s, "while resetting")
-        except BackendError:
-            worker.stop()
-            self._current = None
-            raise
 
     def step(self, action: np.ndarray) -> StepResult:
         """One decision: ``delta_time`` simulated seconds with green phase ``action[0]``."""
@@ -282,26 +144,13 @@ class SumoBackend:
             raise BackendError("finish_step() without a step_result() before it")
         self._metrics_due = False
         reply = self._receive_worker(f"at t={self._time:.0f} s (metrics)")
-        if self._done and self._current is not None:
-            self._current.stop()
-            self._current = None
+        if self._done:
+            self._end_worker()
         return {**reply["metrics"], **self._clock.metrics()}
 
-    def _receive_worker(self, doing: str) -> Any:
-        if self._current is None:
-            raise BackendError(f"the SUMO worker is gone {doing}")
-        try:
-            return self._current.receive(self.config.timeout_s, doing)
-        except BackendError:
-            self._lose_worker()
-            raise
-
     def _lose_worker(self) -> None:
-        self._done = True
+        super()._lose_worker()
         self._metrics_due = self._result_due = False
-        if self._current is not None:
-            self._current.stop()
-            self._current = None
 
     def outcomes(self, actions: np.ndarray) -> list[StepResult]:
         """Ground truth for counterfactuals: the result each action would have from the current
@@ -390,18 +239,6 @@ class SumoBackend:
     def sim_time(self) -> float:
         """Simulated seconds since the episode began (SUMO's clock minus ``begin``)."""
         return self._time - self.config.begin
-
-    def close(self) -> None:
-        """Stop the workers and remove the temporary work folder. Safe to call twice."""
-        for worker in (self._current, self._spare):
-            if worker is not None:
-                worker.stop()
-        self._current = self._spare = None
-        if self._zygote is not None:
-            self._zygote.stop()
-            self._zygote = None
-        if self._own_work_dir and self._work_dir.exists():
-            shutil.rmtree(self._work_dir, ignore_errors=True)
 
 
 def _continuation_arrays(net: dict[str, Any], obs_size: int, action_n: int) -> dict[str, Any]:

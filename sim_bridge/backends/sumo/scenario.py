@@ -48,8 +48,9 @@ def traffic_lights(net: str) -> list[str]:
     return ids
 
 
-def check_scenario_files(config: SumoConfig) -> str:
-    """Validate the net and route files; return the traffic light's id. ValueError on bad input."""
+def check_scenario_files(config: SumoConfig) -> list[str]:
+    """Validate the net and route files; return the ids of the traffic lights to control (one, or
+    with ``signals`` ``all`` every one of the net). ValueError on bad input."""
     tag = _xml_root_tag(config.net, "net", "--net", "SUMO network (.net.xml)")
     if tag != "net":
         raise ValueError(f"net file {config.net!r} has root <{tag}>, not <net>; pass --net a SUMO .net.xml file")
@@ -60,12 +61,14 @@ def check_scenario_files(config: SumoConfig) -> str:
         if tag not in ("routes", "additional"):
             raise ValueError(f"route file {route!r} has root <{tag}>, not <routes>; pass --route a SUMO .rou.xml file")
     lights = traffic_lights(config.net)
-    if len(lights) != 1:
+    if not lights:
+        raise ValueError(f"net file {config.net!r} has no traffic light; there is nothing to control")
+    if config.signals == "one" and len(lights) != 1:
         raise ValueError(
-            f"net file {config.net!r} has {len(lights)} traffic lights ({', '.join(lights[:5]) or 'none'}); "
-            "this backend controls exactly one signal"
+            f"net file {config.net!r} has {len(lights)} traffic lights ({', '.join(lights[:5])}); "
+            "pass --signals all to control every one of them (one namespace each)"
         )
-    return lights[0]
+    return lights
 
 
 def trip_delay(tripinfo: str | Path) -> tuple[float, int]:

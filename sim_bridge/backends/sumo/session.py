@@ -12,8 +12,8 @@ import numpy as np
 
 from sim_bridge.backends import sumo_features as features
 from sim_bridge.backends.sumo.config import HALTING_SPEED, SUMO_RL_REWARDS, SumoConfig
-from sim_bridge.backends.sumo.program import program_action, program_slots
-from sim_bridge.backends.sumo.scenario import read_program, trip_delay
+from sim_bridge.backends.sumo.scenario import trip_delay
+from sim_bridge.backends.sumo.signal import SignalView
 
 ROLLOUT_COSTS = ("halted", "delay")
 """What a rollout counts, every simulated second: ``halted``, the vehicles halted on the signal's
@@ -34,7 +34,8 @@ def network_costs(net: dict[str, Any], obs: np.ndarray) -> np.ndarray:
 
 
 class EpisodeSession:
-    """One episode of sumo-rl inside the worker process."""
+    """One episode of sumo-rl inside the worker process: one signal (``signals`` ``one``), or
+    every signal of a network (``all``; replies then carry each signal's part under ``signals``)."""
 
     def __init__(self, cfg: SumoConfig, tripinfo: str) -> None:
         from sumo_rl import SumoEnvironment  # imported by the zygote, with libsumo or TraCI chosen
@@ -48,6 +49,7 @@ class EpisodeSession:
 
         self.cfg = cfg
         self.tripinfo = tripinfo
+        self.network = cfg.signals == "all"
         extra = [
             "--tripinfo-output",
             tripinfo,
@@ -66,16 +68,18 @@ class EpisodeSession:
             delta_time=cfg.delta_time,
             yellow_time=cfg.yellow_time,
             min_green=cfg.sumo_rl_min_green,
-            single_agent=True,
+            single_agent=not self.network,
             reward_fn=cfg.reward if cfg.reward in SUMO_RL_REWARDS else "queue",
             add_system_info=False,
             add_per_agent_info=False,
             sumo_warnings=cfg.sumo_warnings,
             additional_sumo_cmd=" ".join(extra),
         )
-        self.ts_id = self.env.ts_ids[0]
-        self.program = read_program(cfg.net, self.ts_id)
-        self.slots: tuple[int, ...] = ()
+        ids = list(self.env.ts_ids) if self.network else [self.env.ts_ids[0]]
+        self.views = {ts: SignalView(self.env, ts, cfg) for ts in ids}
+        self.ts_id = ids[0]
+        self.view = self.views[self.ts_id]
+        """The signal of a single-signal episode (the first of a network)."""
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
         self.closed = False
         self._truncated = False
@@ -100,128 +104,47 @@ class EpisodeSession:
 
     @property
     def ts(self) -> Any:
-        return self.env.traffic_signals[self.ts_id]
+        return self.view.ts
 
     def describe(self) -> dict[str, Any]:
-        """Facts the parent needs for the spec (valid after reset)."""
-        ts = self.ts
-        links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
-        return {
-            "ts_id": self.ts_id,
-            "lanes": list(ts.lanes),
-            "out_lanes": list(ts.out_lanes),
-            "green_states": [p.state for p in ts.green_phases],
-            "links": [[(c[0], c[1]) for c in link] for link in links],
-            "program": self.program,
-            "slots": list(self.slots),
-            "obs_size": int(ts.observation_space.shape[0]),
-            "upstream_lanes": len(getattr(self, "detected", ts.lanes)) - len(ts.lanes),
-        }
+        """Facts the parent needs for the spec of the (first) signal (valid after reset)."""
+        return self.view.describe()
 
-    def _phase_lanes(self) -> list[tuple[list[str], list[str]]]:
-        links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
-        out = []
-        for p in self.ts.green_phases:
-            ins: dict[str, None] = {}
-            outs: dict[str, None] = {}
-            for i, link in enumerate(links):
-                if i < len(p.state) and p.state[i] in "Gg":
-                    for conn in link:
-                        ins[conn[0]] = None
-                        outs[conn[1]] = None
-            out.append((list(ins), list(outs)))
-        return out
+    def _single(self, what: str) -> None:
+        if self.network:
+            raise ValueError(f"{what} controls one signal; this episode runs every signal of the net")
 
     def reset(self, seed: int, route: str = "") -> dict[str, Any]:
         if route:
             self.env._route = route  # sumo-rl starts SUMO with this route file at reset
-        obs, _ = self.env.reset(seed=int(seed))
-        self.slots = program_slots(self.program, self.cfg.delta_time, self.cfg.yellow_time, self.cfg.sumo_rl_min_green)
-        if len(self.slots) != self.ts.num_green_phases:
-            self.slots = ()  # program and sumo-rl disagree on the greens: the fallback holds
-        self.phase_lanes = self._phase_lanes()
-        links = self.env.sumo.trafficlight.getControlledLinks(self.ts_id)
-        self.movements = features.phase_movements(
-            [[(c[0], c[1]) for c in link] for link in links], [p.state for p in self.ts.green_phases]
-        )
-        sumo = self.env.sumo
-        signal_lanes = {l for tl in sumo.trafficlight.getIDList() for l in sumo.trafficlight.getControlledLanes(tl)}
-        self.segments = features.detection_segments(
-            sumo.lane, self.ts.lanes, self.cfg.detection_m, signal_lanes, upstream=self.cfg.detection == "upstream"
-        )
-        self.detected = features.detected_lanes(self.segments)
+        reply = self.env.reset(seed=int(seed))
+        raw = reply if self.network else {self.ts_id: reply[0]}
+        for view in self.views.values():
+            view.reset()
         self.departed = self.arrived = self.departed_total = self.arrived_total = 0
-        return {
-            "obs": self._observation(obs),
-            "program": self._program(),
-            "time": self.env.sim_step,
-            "describe": self.describe(),
-            "calls": self._calls() if self.cfg.max_red_s else [],
+        signals = {
+            ts: {
+                "obs": v.observation(raw[ts]),
+                "program": v.program_phase(),
+                "describe": v.describe(),
+                "calls": v.calls() if self.cfg.max_red_s else [],
+            }
+            for ts, v in self.views.items()
         }
-
-    def _program(self) -> int:
-        ts = self.ts
-        return program_action(int(ts.green_phase), float(ts.time_since_last_phase_change), self.slots)
-
-    def _observation(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float64)
-        cfg, ts = self.cfg, self.ts
-        parts = [obs]
-        if cfg.observation == "traffic":  # the one-hot and min-green flag of sumo-rl, then ours
-            n = ts.num_green_phases
-            elapsed = min(1.0, float(ts.time_since_last_phase_change) / features.ELAPSED_SCALE_S)
-            parts = [
-                obs[: n + 1],
-                np.array([elapsed]),
-                features.traffic_features(self.env.sumo, self.segments, cfg.detection_m),
-            ]
-        if cfg.action_mask:
-            parts.append(self._feasible())
-        if cfg.controller_obs:
-            parts.append(self._controller_features())
-        return np.concatenate(parts) if len(parts) > 1 else obs
-
-    def _calls(self) -> list[bool]:
-        """Per green phase: a vehicle halts on a lane it serves (the safety layer's call)."""
-        lane = self.env.sumo.lane
-        return [any(lane.getLastStepHaltingNumber(l) > 0 for l in ins) for ins, _ in self.phase_lanes]
-
-    def _feasible(self) -> np.ndarray:
-        """1.0 for each phase that would be shown after the next decision if asked for."""
-        ts = self.ts
-        mask = np.zeros(ts.num_green_phases)
-        if ts.time_since_last_phase_change < self.cfg.yellow_time + self.cfg.sumo_rl_min_green:
-            mask[int(ts.green_phase)] = 1.0
-        else:
-            mask[:] = 1.0
-        return mask
-
-    def _controller_features(self) -> np.ndarray:
-        lane = self.env.sumo.lane
-        halting: dict[str, int] = {}
-
-        def h(l: str) -> int:
-            if l not in halting:
-                halting[l] = lane.getLastStepHaltingNumber(l)
-            return halting[l]
-
-        queues = [float(sum(h(l) for l in ins)) for ins, _ in self.phase_lanes]
-        pressures = features.movement_pressures(h, self.movements)
-        extra = [float(self.ts.time_since_last_phase_change), float(self._program())]
-        return np.concatenate([extra, queues, pressures])
+        if self.network:
+            return {"time": self.env.sim_step, "signals": signals}
+        return {**signals[self.ts_id], "time": self.env.sim_step}
 
     def _metrics(self) -> dict[str, float]:
         sumo = self.env.sumo
         vehicles = sumo.vehicle.getIDList()
         speeds = [sumo.vehicle.getSpeed(v) for v in vehicles]
         waits = [sumo.vehicle.getAccumulatedWaitingTime(v) for v in vehicles]
-        lanes = self.ts.lanes
-        lane_halting = sum(sumo.lane.getLastStepHaltingNumber(l) for l in lanes)
         return {
             "mean_waiting_time": float(np.mean(waits)) if waits else 0.0,
             "mean_speed": float(np.mean(speeds)) if speeds else 0.0,
             "total_stopped": float(sum(1 for s in speeds if s < HALTING_SPEED)),
-            "mean_stopped": float(lane_halting) / max(1, len(lanes)),
+            "mean_stopped": self.view.mean_stopped(),
             "departed": float(self.departed),
             "arrived": float(self.arrived),
             "departed_total": float(self.departed_total),
@@ -229,27 +152,41 @@ class EpisodeSession:
             "trip_delay": 0.0,
         }
 
-    def step(self, action: int) -> dict[str, Any]:
-        """The first part of a step's reply: what the agent needs (see :meth:`step_metrics`)."""
+    def step(self, action: int | dict[str, int]) -> dict[str, Any]:
+        """The first part of a step's reply: what the agents need (see :meth:`step_metrics`).
+        ``action``: the signal's green phase, or (a network) each signal's by its id."""
         self.departed = self.arrived = 0
-        obs, reward, _terminated, truncated, _ = self.env.step(int(action))
+        if self.network:
+            if not isinstance(action, dict) or set(action) != set(self.views):
+                raise ValueError(f"a network step needs one action per signal: {', '.join(self.views)}")
+            obs, rewards, dones, _ = self.env.step({ts: int(a) for ts, a in action.items()})
+            truncated = bool(dones["__all__"])
+        else:
+            if isinstance(action, dict):
+                raise ValueError("this episode controls one signal: step(action) takes its phase")
+            one, reward, _terminated, truncated, _ = self.env.step(int(action))
+            obs, rewards = {self.ts_id: one}, {self.ts_id: reward}
         self._truncated = bool(truncated)
-        if self.cfg.reward in features.LEVEL_REWARDS:
-            reward = features.level_reward(self.cfg.reward, self.env.sumo, self.detected, len(self.ts.lanes))
-        return {
-            "obs": self._observation(obs),
-            "reward": float(reward),
-            "truncated": bool(truncated),
-            "program": self._program(),
-            "time": float(self.env.sim_step),
-            "calls": self._calls() if self.cfg.max_red_s else [],
+        signals = {
+            ts: {
+                "obs": v.observation(obs[ts]),
+                "reward": v.reward(float(rewards[ts])),
+                "program": v.program_phase(),
+                "calls": v.calls() if self.cfg.max_red_s else [],
+            }
+            for ts, v in self.views.items()
         }
+        if self.network:
+            return {"signals": signals, "truncated": bool(truncated), "time": float(self.env.sim_step)}
+        return {**signals[self.ts_id], "truncated": bool(truncated), "time": float(self.env.sim_step)}
 
     def step_metrics(self) -> dict[str, Any]:
         """The second part: the traffic metrics of the step just taken (and at the episode's end
         the trip delay, which needs SUMO closed). Computed after the first part was sent, while
-        the parent publishes the observation and the agent decides."""
+        the parent publishes the observation and the agent decides. A network's metrics are the
+        whole net's; ``signals`` holds each signal's own (``mean_stopped``)."""
         metrics = self._metrics()
+        per_signal = {ts: {"mean_stopped": v.mean_stopped()} for ts, v in self.views.items()} if self.network else {}
         if self._truncated:
             self.close()  # SUMO writes the tripinfo of unfinished/undeparted vehicles at close
             metrics["trip_delay"] = trip_delay(self.tripinfo)[0]
@@ -257,7 +194,7 @@ class EpisodeSession:
                 os.unlink(self.tripinfo)
             except OSError:
                 pass
-        return {"metrics": metrics}
+        return {"metrics": metrics, "signals": per_signal} if self.network else {"metrics": metrics}
 
     def _in_fork(self, work: Callable[[], Any], what: str) -> Any:
         """``work()`` run in a forked copy of this process (SUMO runs in-process with libsumo: the
@@ -304,27 +241,19 @@ class EpisodeSession:
         forked copy (:meth:`_in_fork`). (SUMO's own saveState / loadState was tried first: each
         reload added vehicles, 348 -> 830 after 60.)"""
 
+        self._single("probing outcomes")
+
         def probe(a: int) -> dict[str, Any]:
             reply = self.step(a)
             return {**reply, "obs": np.asarray(reply["obs"]).tolist()}
 
         return [self._in_fork(functools.partial(probe, a), f"the probe of action {a}") for a in actions]
 
-    def _longest_queue(self, min_phase_s: float) -> int:
-        """Longest-queue's phase for now (the rollouts' continuation)."""
-        ts = self.ts
-        current = int(ts.green_phase)
-        if ts.time_since_last_phase_change < max(min_phase_s, self.cfg.yellow_time + self.cfg.sumo_rl_min_green):
-            return current
-        lane = self.env.sumo.lane
-        queues = [sum(lane.getLastStepHaltingNumber(l) for l in ins) for ins, _ in self.phase_lanes]
-        return current if queues[current] >= max(queues) else int(np.argmax(queues))
-
     def _network_phase(self, obs: np.ndarray, net: dict[str, Any]) -> int:
         """The continuation network's phase for ``obs`` (see :meth:`rollout_costs`): where every
         phase is feasible, the least predicted cost; else the current phase."""
         current = int(self.ts.green_phase)
-        if not self._feasible().all():
+        if not self.view.feasible().all():
             return current
         return int(np.argmin(network_costs(net, obs)))
 
@@ -345,6 +274,7 @@ class EpisodeSession:
         where every phase is feasible it forks again for each phase and keeps the least cost
         (a tree of ``depth`` choices, ``action_n ** depth`` rollouts). The copies know the demand
         to come."""
+        self._single("a rollout")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 decision, got {horizon}")
         if depth < 1:
@@ -363,13 +293,13 @@ class EpisodeSession:
             for left in range(steps - 1, 0, -1):
                 if self.env.sim_step >= end:
                     break
-                if depth > 1 and self._feasible().all():
+                if depth > 1 and self.view.feasible().all():
                     rest = [branch(b, left, depth - 1) for b in range(self.ts.num_green_phases)]
                     return self.cost_s + min(rest)
                 if continuation is None:
-                    phase = self._longest_queue(min_phase_s)
+                    phase = self.view.longest_queue(min_phase_s)
                 else:
-                    phase = self._network_phase(self._observation(raw), continuation)
+                    phase = self._network_phase(self.view.observation(raw), continuation)
                 raw = self.env.step(phase)[0]
             return self.cost_s
 
