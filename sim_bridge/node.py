@@ -220,8 +220,27 @@ class BridgeNode(ManagedNode):
             super().destroy_node()
 
 
+def wants_network(**node_kwargs: Any) -> bool:
+    """Whether this process's parameters for the bridge (``--ros-args -p``, a parameters file) ask
+    for a network (``signals:=all``): read by a throw-away node of the bridge's name."""
+    from rclpy.node import Node
+
+    probe = Node(
+        "bridge",
+        allow_undeclared_parameters=True,
+        automatically_declare_parameters_from_overrides=True,
+        **node_kwargs,
+    )
+    try:
+        return bool(probe.has_parameter("signals") and probe.get_parameter("signals").value == "all")
+    finally:
+        probe.destroy_node()
+
+
 def main(args: list[str] | None = None) -> int:
-    """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished."""
+    """Run a bridge node alone: ``cea-bridge --ros-args -p env:=cartpole``; exits when finished.
+    With ``-p env:=sumo -p signals:=all`` it is a network bridge (``network_node``), one namespace
+    per signal."""
 
     def on_exit(node: BridgeNode, spin_until: Any) -> None:
         if node.configured and not node.finished:  # tell the trainer, which then takes its final checkpoint
@@ -231,9 +250,16 @@ def main(args: list[str] | None = None) -> int:
             node.publish_stats()
             spin_until(lambda: False, 0.5)
 
+    def build() -> Any:
+        if wants_network():
+            from sim_bridge.network_node import NetworkBridgeNode
+
+            return NetworkBridgeNode()
+        return BridgeNode()
+
     return run_node_main(
         "cea-bridge",
-        BridgeNode,
+        build,
         args,
         finished=lambda n: n.finished,
         on_exit=on_exit,

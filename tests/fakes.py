@@ -50,3 +50,42 @@ class SplitFakeBackend(FakeBackend):
             self.fail_finish_at_step = 0
             raise BackendError(f"fake fault while computing the metrics of step {self._metrics_t}")
         return metrics
+
+
+class FakeNetworkBackend:
+    """Test stand-in: a network of fake entities stepped together (``NetworkBackend``), each a
+    :class:`FakeBackend` of its own episode length limit; entity ``k``'s fallback is action 0
+    and it is seeded ``seed + k``. Records every step's actions; can fail once at a step."""
+
+    def __init__(self, names: tuple[str, ...] = ("a", "b", "c"), episode_steps: int = 5, fail_at_step: int = 0) -> None:
+        self._entities = {ns: FakeBackend(episode_steps=episode_steps) for ns in names}
+        self.fail_at_step = fail_at_step
+        self.steps: list[dict[str, int]] = []
+        self._t = 0
+
+    @property
+    def specs(self) -> dict[str, object]:
+        return {ns: e.spec for ns, e in self._entities.items()}
+
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        self._t = 0
+        return {ns: e.reset(seed + k) for k, (ns, e) in enumerate(self._entities.items())}
+
+    def step(self, actions: dict[str, np.ndarray]) -> dict[str, StepResult]:
+        if set(actions) != set(self._entities):
+            raise ValueError(f"one action per entity: {sorted(self._entities)}")
+        self._t += 1
+        self.steps.append({ns: int(a[0]) for ns, a in actions.items()})
+        if self._t == self.fail_at_step:
+            self.fail_at_step = 0
+            raise BackendError(f"fake network fault injected at step {self._t}")
+        return {ns: self._entities[ns].step(a) for ns, a in actions.items()}
+
+    def fallback_action(self, ns: str) -> np.ndarray:
+        return self._entities[ns].fallback_action()
+
+    def sim_time(self) -> float:
+        return float(self._t)
+
+    def close(self) -> None:
+        pass

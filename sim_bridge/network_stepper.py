@@ -1,0 +1,379 @@
+"""The step protocol of a network bridge without ROS: many entities (a net's signals), one simulator.
+
+Every entity has its own namespace, spec and topics, exactly as a single entity's bridge; the step
+ids are shared (all entities decide step t of episode e together). Lockstep: the simulator steps
+once every entity's action for the step has arrived. An entity whose action does not come is
+re-sent its observation after ``resend_after_s`` and falls back alone after ``fallback_after_s``
+(the step goes on with its fallback action, counted for that entity). Live: the step happens at
+the deadline with the actions there; the missing ones fall back. A reset request on any entity's
+topic (``episode_start`` request) resets the whole network.
+
+The :class:`NetworkStepper` is driven by :meth:`NetworkStepper.on_action` and
+:meth:`NetworkStepper.tick` with an injected clock and publishes through a :class:`NetworkPort`;
+the bridge node is that port (tests/unit/test_network_stepper.py drives it with a fake clock).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from msgs_py.codecs import Action, Observation, ResetRequest, Reward, StepId
+from msgs_py.errors import REJECT_KINDS
+from msgs_py.spec import EnvSpec
+from node_common.window import RecentWindow
+from sim_bridge.backends.base import BackendError, NetworkBackend, StepResult
+from sim_bridge.config import BridgeConfig
+
+
+class NetworkPort(Protocol):
+    """Where a network stepper's output goes, per entity (the bridge node publishes it)."""
+
+    def ask(self, ns: str, obs: Observation) -> None:
+        """Publish entity ``ns``'s observation whose action is now awaited (kept for re-sends)."""
+        ...
+
+    def closing(self, ns: str, obs: Observation) -> None:
+        """Publish entity ``ns``'s closing observation of an episode."""
+        ...
+
+    def reward(self, ns: str, rew: Reward) -> None:
+        """Publish entity ``ns``'s reward of a step (kept for re-sends)."""
+        ...
+
+    def resend(self, ns: str) -> None:
+        """Publish entity ``ns``'s last asked observation again, and its last reward."""
+        ...
+
+    def done(self) -> None:
+        """The run reached its limits: publish the stats now."""
+        ...
+
+    def log(self, level: str, msg: str, throttle: str = "") -> None:
+        """Log ``msg`` at ``level``; with a ``throttle`` key at most once a second per key."""
+        ...
+
+
+@dataclass
+class EntityCounts:
+    """One entity's counters (its stats topic shows them beside the network's)."""
+
+    fallbacks: int = 0
+    timeouts: int = 0
+    resends: int = 0
+    clipped: int = 0
+    infeasible: int = 0
+    drops: dict[str, int] = field(default_factory=lambda: {k: 0 for k in REJECT_KINDS})
+    reset_drops: dict[str, int] = field(default_factory=lambda: {k: 0 for k in REJECT_KINDS})
+    last_return: float | None = None
+    action_wait_ms: RecentWindow = field(default_factory=lambda: RecentWindow(1000))
+
+
+class NetworkStepper:
+    """Owns the episode flow of a network simulator (see the module docstring). Counters are public."""
+
+    def __init__(
+        self,
+        backend: NetworkBackend,
+        cfg: BridgeConfig,
+        port: NetworkPort,
+        agents_present: Callable[[], bool],
+        now: Callable[[], float] = time.monotonic,
+        absent: str = "no agents",
+    ) -> None:
+        if cfg.mode == "live" and not cfg.realtime and cfg.live_deadline_s <= 0:
+            raise ValueError("live_deadline_s must be > 0")
+        self.backend = backend
+        self.cfg = cfg
+        self.specs: dict[str, EnvSpec] = dict(backend.specs)
+        self.namespaces = list(self.specs)
+        self._port = port
+        self._agents_present = agents_present
+        self._now = now
+        self._absent = absent
+        self.counts = {ns: EntityCounts() for ns in self.namespaces}
+        self.total_steps = 0
+        self.episodes = 0
+        self.sim_faults = 0
+        self.resets = 0
+        self.abandoned = 0
+        self.finished = self.started = self.stopped = self.halted = False
+        self.clock_s = 0.0
+        self._episode = cfg.start_episode - 1
+        self._expected: StepId | None = None
+        self._previous: StepId | None = None
+        self._actions: dict[str, Action] = {}
+        self._last_obs = {ns: np.zeros(s.obs_size) for ns, s in self.specs.items()}
+        self._returns = {ns: 0.0 for ns in self.namespaces}
+        self._asked_at = self._sent_at = 0.0
+        self._created_at = self._ticked_at = now()
+        self._t_first = self._t_last = 0.0
+
+    @property
+    def tick_s(self) -> float:
+        """Period at which :meth:`tick` should be called."""
+        period = min(s.decision_period_s for s in self.specs.values())
+        if self.cfg.mode == "live" and self.cfg.realtime:
+            return period
+        return min(self.cfg.resend_after_s, self.cfg.live_deadline_s, 0.05) / 2
+
+    @property
+    def expected(self) -> StepId | None:
+        """The step whose actions are awaited now (None: none is)."""
+        return None if self.finished else self._expected
+
+    @property
+    def previous(self) -> StepId | None:
+        """The last step applied."""
+        return self._previous
+
+    def waiting_for(self) -> list[str]:
+        """The entities whose action for :attr:`expected` has not arrived."""
+        return [ns for ns in self.namespaces if ns not in self._actions] if self._expected is not None else []
+
+    # ------------------------------------------------------------ inputs
+
+    def on_action(self, ns: str, act: Action) -> None:
+        """Entity ``ns``'s action, decoded against :attr:`expected` (the caller checked its id)."""
+        if self.halted or self.expected is None:
+            return
+        c, spec = self.counts[ns], self.specs[ns]
+        if ns in self._actions and not (self.cfg.mode == "live" and self.cfg.realtime):
+            self.drop(ns, "duplicate", f"action for {self._expected} was already taken")
+            return
+        c.clipped += int(act.clipped)
+        if spec.action_mask and self._last_obs[ns][spec.action_mask[int(act.values[0])]] < 0.5:
+            c.infeasible += 1
+            self._port.log(
+                "warning",
+                f"{ns}: action {int(act.values[0])} for {self._expected} is infeasible (the spec's "
+                "action_mask): the simulator holds",
+                throttle=f"infeasible:{ns}",
+            )
+        self._actions[ns] = act  # live realtime: the newest wins until the tick
+        if self.cfg.mode == "live" and self.cfg.realtime:
+            return
+        c.action_wait_ms.add((self._now() - self._asked_at) * 1e3)
+        if self.cfg.mode == "lockstep" and len(self._actions) == len(self.namespaces):
+            self._apply()
+
+    def on_reset(self, ns: str, req: ResetRequest) -> None:
+        """A reset request on entity ``ns``'s topic: the whole network's episode ends (each
+        entity's closing observation goes out) and the next begins with ``req.seed``; dropped
+        (counted for ``ns``) as the single-entity bridge drops one (``Stepper.on_reset``)."""
+        if self.halted or self.finished:
+            return
+        if self.cfg.episode_start != "request":
+            self.drop_reset(ns, "ahead", "this bridge begins its episodes by itself (episode_start auto)")
+            return
+        newest = self._episode if self.started else None
+        if req.after_episode is not None and req.after_episode != newest:
+            kind = "stale" if newest is not None and req.after_episode < newest else "ahead"
+            self.drop_reset(ns, kind, f"a reset after episode {req.after_episode}; the newest begun is {newest}")
+            return
+        if not self.started:
+            self.started = True
+            self._t_first = self._now()
+        if self._expected is not None:
+            sid, self._expected = self._expected, None
+            self.abandoned += 1
+            for other in self.namespaces:
+                self._returns[other] = 0.0
+                self._port.closing(
+                    other, Observation(sid.episode, sid.step, self.backend.sim_time(), True, self._last_obs[other])
+                )
+        self.resets += 1
+        self._begin_episode(req.seed)
+
+    def drop(self, ns: str, kind: str, reason: str) -> None:
+        """Count and log an action message of entity ``ns`` that was not taken."""
+        self.counts[ns].drops[kind] += 1
+        self._port.log("warning", f"{ns}: dropped action ({kind}): {reason}", throttle=f"drop:{ns}")
+
+    def drop_reset(self, ns: str, kind: str, reason: str) -> None:
+        """Count and log a reset request on entity ``ns``'s topic that was not taken."""
+        self.counts[ns].reset_drops[kind] += 1
+        self._port.log("warning", f"{ns}: dropped reset ({kind}): {reason}", throttle=f"drop-reset:{ns}")
+
+    def tick_if_late(self) -> None:
+        """Run the watchdog if its timer is late (after a dropped action of a flood; see Stepper)."""
+        if not (self.cfg.mode == "live" and self.cfg.realtime) and self._now() - self._ticked_at >= 2 * self.tick_s:
+            self.tick()
+
+    def tick(self) -> None:
+        """The watchdog: start when the agents are there, re-send, fall back, decide on deadlines."""
+        self._ticked_at = now = self._now()
+        if self.finished or self.halted:
+            return
+        if not self.started:
+            self._maybe_start()
+            return
+        if self._expected is None:
+            return
+        if self.cfg.mode == "live":
+            if self.cfg.realtime or now - self._asked_at >= self.cfg.live_deadline_s:
+                for ns in self.waiting_for():
+                    self.counts[ns].timeouts += int(not self.cfg.realtime)
+                self._apply()
+            return
+        if now - self._asked_at >= self.cfg.fallback_after_s:
+            late = self.waiting_for()
+            self._port.log(
+                "warning",
+                f"no action for {self._expected} from {', '.join(late)} after {self.cfg.fallback_after_s} s; "
+                "they fall back",
+            )
+            self._apply()
+        elif now - self._sent_at >= self.cfg.resend_after_s:
+            self._sent_at = now
+            for ns in self.waiting_for():
+                self.counts[ns].timeouts += 1
+                self.counts[ns].resends += 1
+                self._port.resend(ns)
+
+    def halt(self) -> None:
+        """Take no more steps (before a shutdown)."""
+        self.halted = True
+
+    def episode_seed(self, episode: int) -> int:
+        """The reset seed of episode id ``episode``: seed + id, or seed when fixed."""
+        return self.cfg.seed if self.cfg.episode_seeds == "fixed" else self.cfg.seed + episode
+
+    def stats(self, ns: str) -> dict[str, float | int | str]:
+        """Entity ``ns``'s stats topic: the network's counters and its own."""
+        c = self.counts[ns]
+        state = "finished" if self.finished else "stopped" if self.stopped else None
+        waiting = "waiting_for_reset" if self.cfg.episode_start == "request" else "waiting_for_agent"
+        d: dict[str, float | int | str] = {
+            "state": state or ("running" if self.started else waiting),
+            "steps": self.total_steps,
+            "episodes": self.episodes,
+            "last_return": "" if c.last_return is None else round(c.last_return, 6),
+            "resends": c.resends,
+            "timeouts": c.timeouts,
+            "fallbacks": c.fallbacks,
+            "clipped": c.clipped,
+            "infeasible": c.infeasible,
+            "sim_faults": self.sim_faults,
+            "resets": self.resets,
+            "abandoned": self.abandoned,
+            "run_s": round(max(self._t_last - self._t_first, 0.0), 6),
+            "action_wait_ms_p50": round(c.action_wait_ms.quantile(0.5), 4),
+            "action_wait_ms_p99": round(c.action_wait_ms.quantile(0.99), 4),
+            "network_entities": len(self.namespaces),
+            "network_fallbacks": sum(x.fallbacks for x in self.counts.values()),
+        }
+        d.update({f"dropped_{k}": v for k, v in c.drops.items()})
+        d.update({f"dropped_reset_{k}": v for k, v in c.reset_drops.items() if v})
+        overrides: dict[str, dict[str, int]] = getattr(self.backend, "safety_overrides", {})
+        d.update({f"safety_{k}": v for k, v in overrides.get(ns, {}).items()})
+        return d
+
+    # ------------------------------------------------------------ episode flow
+
+    def _maybe_start(self) -> None:
+        if self.cfg.episode_start == "request":
+            return
+        waited = self._now() - self._created_at
+        present = self._agents_present()
+        if not present and waited < self.cfg.wait_for_agent_s:
+            return
+        if not present:
+            self._port.log("warning", f"{self._absent} after {waited:.1f} s; starting anyway")
+        self.started = True
+        self._t_first = self._now()
+        self._begin_episode()
+
+    def _begin_episode(self, seed: int | None = None) -> None:
+        for attempt in range(3):
+            try:
+                first = self.backend.reset(self.episode_seed(self._episode + 1) if seed is None else seed)
+                break
+            except BackendError as exc:
+                self.sim_faults += 1
+                self._port.log("error", f"simulator reset failed (attempt {attempt + 1}/3): {exc}")
+        else:
+            self._port.log("error", "simulator could not be reset three times; the bridge stops")
+            self.finished = True
+            return
+        self._episode += 1
+        self._last_obs = {ns: np.asarray(first[ns], dtype=np.float64) for ns in self.namespaces}
+        self._ask(StepId(self._episode, 0))
+
+    def _ask(self, sid: StepId) -> None:
+        self._expected = sid
+        self._actions = {}
+        self._asked_at = self._sent_at = self._now()
+        t = self.backend.sim_time()
+        for ns in self.namespaces:
+            self._port.ask(ns, Observation(sid.episode, sid.step, t, False, self._last_obs[ns]))
+
+    def _apply(self) -> None:
+        """Step the simulator with every entity's action (the fallback for those missing)."""
+        assert self._expected is not None
+        sid, self._expected = self._expected, None
+        actions: dict[str, np.ndarray] = {}
+        fell: set[str] = set()
+        for ns in self.namespaces:
+            act = self._actions.get(ns)
+            if act is None:
+                fell.add(ns)
+                self.counts[ns].fallbacks += 1
+                actions[ns] = self.backend.fallback_action(ns)
+            else:
+                actions[ns] = np.asarray(act.values, dtype=np.float64)
+        self._actions = {}
+        try:
+            results = self.backend.step(actions)
+            info = ""
+        except BackendError as exc:
+            self.sim_faults += 1
+            info = str(exc)
+            self._port.log("error", f"simulator fault at {sid}: {exc}; episode ends as truncated, restarting")
+            results = {ns: StepResult(self._last_obs[ns], 0.0, False, True, {}, info=info) for ns in self.namespaces}
+        self.total_steps += 1
+        self._t_last = self._now()
+        self._previous = sid
+        self.clock_s += min(s.decision_period_s for s in self.specs.values())
+        t = self.backend.sim_time()
+        done = False
+        for ns in self.namespaces:
+            res = results[ns]
+            self._last_obs[ns] = np.asarray(res.observation, dtype=np.float64)
+            executed = actions[ns] if res.executed_action is None else res.executed_action
+            rew = Reward(
+                sid.episode,
+                sid.step,
+                float(res.reward),
+                bool(res.terminated),
+                bool(res.truncated),
+                ns in fell,
+                t,
+                np.asarray(executed, dtype=np.float64),
+                dict(res.metrics),
+            )
+            self._returns[ns] += rew.reward
+            self._port.reward(ns, rew)
+            if rew.done:
+                self.counts[ns].last_return, self._returns[ns] = self._returns[ns], 0.0
+            done = done or rew.done
+        if done:
+            self.episodes += 1
+            for ns in self.namespaces:
+                self._port.closing(ns, Observation(sid.episode, sid.step + 1, t, True, self._last_obs[ns]))
+        if (self.cfg.max_steps and self.total_steps >= self.cfg.max_steps) or (
+            self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes
+        ):
+            self.finished = True
+            self._port.done()
+            self._port.log("info", f"done: {self.total_steps} steps, {self.episodes} episodes")
+            return
+        if done:
+            if self.cfg.episode_start == "auto":
+                self._begin_episode()
+        else:
+            self._ask(StepId(sid.episode, sid.step + 1))
