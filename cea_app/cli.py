@@ -35,6 +35,7 @@ SUMO_FLAGS: dict[str, str] = {
     "use_libsumo": "--traci",
     "scenario_dir": "--scenario-dir",
     "scenario": "--scenario",
+    "signals": "--signals",
 }
 """SumoOptions field -> its command-line flag (``--traci`` sets ``use_libsumo`` False). The flags'
 types, defaults and help come from the dataclass; the fields not listed here are not flags."""
@@ -77,6 +78,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
     field's. A flag left out is None here: the preset's, the file's or the field's default applies."""
     from cea_app.presets import task_names
     from sim_bridge.backends import DETECTIONS, OBSERVATIONS, REWARDS, SumoOptions
+    from sim_bridge.backends.options import SIGNALS
     from sim_bridge.config import EPISODE_SEEDS
     from sim_bridge.scenarios.intersection import SCENARIOS
 
@@ -107,6 +109,7 @@ def add_sumo_args(p: argparse.ArgumentParser) -> None:
         "observation": OBSERVATIONS,
         "detection": DETECTIONS,
         "scenario": tuple(SCENARIOS),
+        "signals": SIGNALS,
     }
     add_field_flags(g, SumoOptions, SUMO_FLAGS, choices, unset=True)
 

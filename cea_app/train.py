@@ -35,6 +35,7 @@ from cea_app.stack import (
     role_conflicts,
     run_in_process,
     run_processes,
+    stack_entities,
     start_episode,
 )
 from cea_ros.core.algos import ALGOS
@@ -201,8 +202,8 @@ def main(argv: list[str] | None = None) -> int:
             check_checkpoint_file(Path(cfg.live_checkpoint))
         else:
             check_backend(cfg.env, cfg.backend)  # and missing scenario files
-        if cfg.resume:
-            start_episode(cfg, Path(cfg.run_dir))  # no usable checkpoint: say so now
+        if cfg.resume:  # no usable checkpoint: say so now (a network: its first entity's)
+            start_episode(cfg, stack_entities(cfg, Path(cfg.run_dir))[0][1])
     except ValueError as exc:
         print(f"cea-train: error: {exc}", file=sys.stderr)
         return 2
@@ -243,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         mark_summary(Path(cfg.run_dir), {"recording_incomplete": problem})
         print(f"cea-train: error: {problem}", file=sys.stderr)
         return 1
-    n_eval = args.final_eval if args.final_eval is not None else (2 if cfg.env == "sumo" else 0)
+    n_eval = args.final_eval if args.final_eval is not None else (2 if cfg.env == "sumo" and not cfg.is_network else 0)
     if n_eval and not cfg.live_checkpoint and cfg.algo != "random":
         return final_evaluation(cfg, n_eval)
     return 0

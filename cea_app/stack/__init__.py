@@ -7,7 +7,7 @@ record check, the final greedy evaluation).
 """
 
 from cea_app.stack.composed import run_in_process
-from cea_app.stack.config import DEFAULT_STEPS, StackConfig, check_checkpoint_file, start_episode
+from cea_app.stack.config import DEFAULT_STEPS, StackConfig, check_checkpoint_file, stack_entities, start_episode
 from cea_app.stack.outcome import final_evaluation, mark_summary, recording_problem, role_conflicts
 from cea_app.stack.processes import run_processes
 from cea_app.stack.progress import Progress
@@ -25,5 +25,6 @@ __all__ = [
     "role_conflicts",
     "run_in_process",
     "run_processes",
+    "stack_entities",
     "start_episode",
 ]

@@ -19,6 +19,7 @@ from cea_app.stack.config import (
     bridge_params,
     issue_run_token,
     new_stream,
+    stack_entities,
     trainer_params,
 )
 from cea_app.stack.progress import Progress
@@ -31,10 +32,14 @@ def run_in_process(
     progress: bool = True,
     ros_args: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Run the three nodes in one process and executor; returns the summary (also in summary.json).
+    """Run the nodes in one process and executor; returns the summary (also in summary.json).
 
-    ``agent_factory(space, seed) -> Agent`` replaces the algorithm named by ``cfg.algo``
-    (baselines and tests use it). The summary's ``episodes_rows`` lists every finished episode.
+    One entity: the bridge, the agent and the trainer. A network (``--signals all``): the network
+    bridge and, per entity (signal), an agent and a trainer of its own (independent learners,
+    agent k seeded seed + k), each recording into ``RUN_DIR/<entity>``; the summary then has each
+    entity's under ``entities``. ``agent_factory(space, seed) -> Agent`` replaces the algorithm
+    named by ``cfg.algo`` (baselines and tests use it). The summary's ``episodes_rows`` lists
+    every finished episode (a network's: the first entity's, whose metrics are the net's).
     """
     import rclpy
     from rclpy.parameter import Parameter
@@ -42,9 +47,12 @@ def run_in_process(
 
     from cea_ros.nodes.agent_node import AgentNode
     from cea_ros.nodes.trainer_node import TrainerNode
+    from sim_bridge.network_node import NetworkBridgeNode
     from sim_bridge.node import BridgeNode
 
     run_dir = cfg.resolved_run_dir()
+    entities = stack_entities(cfg, run_dir)
+    network = cfg.is_network
     sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, cfg.sim_time)]
     bar = Progress(cfg.steps, progress)
     # Our own signal handling: the loop stops between two callbacks (rclpy's handler would shut
@@ -58,16 +66,26 @@ def run_in_process(
         signal_handler_options=SignalHandlerOptions.NO,
     )  # Jazzy: init() is no context manager
     try:
-        token, stream = issue_run_token(run_dir), new_stream()
-        trainer = TrainerNode(trainer_params(cfg, run_dir, token, stream), parameter_overrides=sim_time)
-        agent = AgentNode(agent_factory, agent_params(cfg, token, stream), parameter_overrides=sim_time)
+        stream = new_stream()
+        trainers, agents = [], []
+        for k, (ns, folder) in enumerate(entities):
+            folder.mkdir(parents=True, exist_ok=True)
+            token = issue_run_token(folder)
+            named = {"namespace": ns} if network else {}  # one agent and trainer per entity, apart by name
+            t_params = {**trainer_params(cfg, folder, token, stream), "ns": ns}
+            trainers.append(TrainerNode(t_params, parameter_overrides=sim_time, **named))
+            a_params = {**agent_params(cfg, token, stream), "ns": ns, "seed": cfg.seed + k}
+            agents.append(AgentNode(agent_factory, a_params, parameter_overrides=sim_time, **named))
+        trainer, agent = trainers[0], agents[0]
         if cfg.live_checkpoint:
             return run_live(cfg, trainer, agent, bar, stop, run_dir)
-        bridge = BridgeNode(
-            config=bridge_params(cfg, trainer.session.next_episode, stream), backend_options=cfg.backend
-        )
+        b_params = bridge_params(cfg, trainer.session.next_episode, stream)
+        if network:
+            bridge: Any = NetworkBridgeNode(config={**b_params, "ns": cfg.ns}, backend_options=cfg.backend)
+        else:
+            bridge = BridgeNode(config=b_params, backend_options=cfg.backend)
         ex = make_executor(cfg.executor)
-        for n in (trainer, agent):
+        for n in (*trainers, *agents):
             ex.add_node(n)
         # A simulator in another process (SUMO): the bridge spins on a thread of its own, so that
         # while it waits for the simulator (the GIL is released then) the agent learns and the
@@ -96,8 +114,8 @@ def run_in_process(
             while (
                 not bridge.finished
                 and not bridge.role_failure
-                and not agent.role_failure
-                and not trainer.role_failure
+                and not any(a.role_failure for a in agents)
+                and not any(t.role_failure for t in trainers)
                 and not stop
                 and (bridge_thread.is_alive() or not threaded)
             ):
@@ -117,44 +135,71 @@ def run_in_process(
             if bridge_errors:
                 raise bridge_errors[0]
             bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
-            deadline = time.monotonic() + 2.0  # let the trainer read the last rewards
-            while trainer.run_steps < bridge.stepper.total_steps and time.monotonic() < deadline:
+            deadline = time.monotonic() + 2.0  # let the trainers read the last rewards
+            while any(t.run_steps < bridge.stepper.total_steps for t in trainers) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
             if not bridge.finished:
                 bridge.stepper.stopped = True
-            bridge.publish_stats()  # "finished" / "stopped": the trainer asks for its final checkpoint
+            bridge.publish_stats()  # "finished" / "stopped": the trainers ask for their final checkpoints
             deadline = time.monotonic() + 60.0
-            while not trainer.done and time.monotonic() < deadline:
+            while not all(t.done for t in trainers) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
         finally:
             interrupted = stop[0] if stop else ""
             bar.close()
-            # The latest counters, in the same shape as the stats topic gives them.
-            trainer.session.node_stats.update(
-                {n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, agent)}
-            )
-            summary = trainer.finalize(
-                {
-                    "interrupted": interrupted,
-                    "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
-                    "bridge": bridge.stats(),
-                    "agent": agent.stats(),
-                    "episodes_rows": trainer.rows,
-                }
-            )
+            summaries = []
+            for t, a in zip(trainers, agents, strict=True):
+                # The latest counters, in the same shape as the stats topic gives them.
+                t.session.node_stats.update(
+                    {n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, a)}
+                )
+                summaries.append(
+                    t.finalize(
+                        {
+                            "interrupted": interrupted,
+                            "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                            "bridge": bridge.stats(),
+                            "agent": a.stats(),
+                            "episodes_rows": t.rows,
+                        }
+                    )
+                )
+            summary = network_summary(run_dir, entities, summaries) if network else summaries[0]
             halt.set()
             if threaded:
                 bridge_thread.join()
                 bridge_ex.shutdown()
             sys.setswitchinterval(switch)
             ex.shutdown()
-            for node in (bridge, agent, trainer):
+            for node in (bridge, *agents, *trainers):
                 node.destroy_node()
     finally:
         rclpy.try_shutdown()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     return summary
+
+
+def network_summary(run_dir: Path, entities: list[tuple[str, Path]], summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    """A network run's summary (written to ``run_dir/summary.json``): the first entity's counts and
+    rows (its episode metrics are the net's), the mean of the entities' mean returns, each
+    entity's summary under ``entities`` (without its rows)."""
+    from cea_ros.recording import write_json_atomic
+
+    first = summaries[0]
+    means = [s["mean_return"] for s in summaries if s.get("mean_return") is not None]
+    out = {
+        **{k: v for k, v in first.items() if k != "mean_return"},
+        "mean_return": sum(means) / len(means) if means else None,
+        "network": [ns for ns, _ in entities],
+        "entities": {
+            ns: {k: v for k, v in s.items() if k != "episodes_rows"} | {"run_dir": str(folder)}
+            for (ns, folder), s in zip(entities, summaries, strict=True)
+        },
+        "run_dir": str(run_dir),
+    }
+    write_json_atomic(run_dir / "summary.json", {k: v for k, v in out.items() if k != "episodes_rows"})
+    return out
 
 
 def progress_tail(trainer: Any, agent: Any) -> str:

@@ -92,17 +92,43 @@ class StackConfig:
             raise ValueError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
         if self.keep_last < 1:
             raise ValueError(f"--keep-last must be >= 1, got {self.keep_last}")
+        if self.is_network and (self.processes or self.live_checkpoint):
+            raise ValueError(
+                "a network (--signals all) runs its agents and trainers in one process from the simulator: "
+                "leave --processes and --live out"
+            )
         if self.executor not in EXECUTORS:
             raise ValueError(f"executor {self.executor!r} is not valid; choose one of: {', '.join(EXECUTORS)}")
 
     @property
     def namespace(self) -> str:
-        """Effective namespace."""
-        return self.ns or DEFAULT_NS.get(self.env, self.env)
+        """Effective namespace (of a network: the one its entities' are under, '' = the root)."""
+        return self.ns if self.is_network else self.ns or DEFAULT_NS.get(self.env, self.env)
+
+    @property
+    def is_network(self) -> bool:
+        """Every signal of a SUMO net (``--signals all``): one entity per signal."""
+        return self.env == "sumo" and self.backend.get("signals") == "all"
 
     def resolved_run_dir(self) -> Path:
         """The run directory (a timestamped default when none was given)."""
         return Path(self.run_dir) if self.run_dir else Path("runs") / f"{self.env}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def stack_entities(cfg: StackConfig, run_dir: Path) -> list[tuple[str, Path]]:
+    """Each entity's namespace and run folder: the run's own for one entity; for a network, one
+    per signal of the net (``RUN_DIR/<entity>``), named as the network bridge names them."""
+    if not cfg.is_network:
+        return [(cfg.namespace, run_dir)]
+    from sim_bridge.backends.sumo.network import signal_namespaces
+    from sim_bridge.backends.sumo.scenario import traffic_lights
+    from sim_bridge.network_node import entity_namespace
+
+    net = str(cfg.backend.get("net", ""))
+    if not net:
+        raise ValueError("--signals all controls the signals of a net given by path: pass --net and --route")
+    names = signal_namespaces(traffic_lights(str(Path(net).expanduser().resolve())))
+    return [(entity_namespace(cfg.ns, name), run_dir / name) for name in names.values()]
 
 
 def new_stream() -> str:

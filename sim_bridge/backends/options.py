@@ -90,7 +90,7 @@ class SumoTask:
     """libsumo in the worker process (fast); False: a sumo subprocess over TraCI."""
     signals: str = "one"
     """``one`` (the net's only traffic light) or ``all`` (every traffic light: a network, one
-    namespace per signal); see :data:`SIGNALS`."""
+    namespace per signal)."""
 
     def __post_init__(self) -> None:
         if self.signals not in SIGNALS:

@@ -129,3 +129,29 @@ def test_cologne3_every_signal_under_its_own_agent(ros_context) -> None:
     neighbours = {ns: bridge.specs[ns].extra["neighbours"] for ns in namespaces}
     assert all(n.startswith("/") and n in namespaces for ns in namespaces for n in neighbours[ns])
     assert all(np.isfinite(c.last_return or np.nan) for c in bridge.stepper.counts.values())
+
+
+def test_the_stack_trains_one_learner_per_signal_and_resumes_them(tmp_path: Path) -> None:
+    """run_stack over a network: an agent and a trainer per signal, each recording into its own
+    folder; a resume continues every one of them and the episode ids."""
+    import csv
+
+    from cea_app.stack import StackConfig, run_in_process
+
+    net, route = _resco("cologne3")
+    backend = {"net": net, "route": route, "begin": 25200, "seconds": 60, "signals": "all", "reward": "halting"}
+    run = tmp_path / "net"
+    cfg = StackConfig(env="sumo", algo="random", steps=24, seed=4, run_dir=str(run), backend=backend)
+    summary = run_in_process(cfg, progress=False)
+    assert len(summary["network"]) == 3 and summary["steps"] == 24 and summary["episodes"] == 2
+    folders = {ns: Path(e["run_dir"]) for ns, e in summary["entities"].items()}
+    assert sorted(p.name for p in folders.values()) == sorted(ns.strip("/") for ns in summary["network"])
+    run_in_process(StackConfig(**{**cfg.__dict__, "resume": True, "steps": 12}), progress=False)
+    returns = set()
+    for folder in folders.values():
+        rows = list(csv.DictReader((folder / "metrics.csv").open()))
+        assert [int(r["episode"]) for r in rows] == [0, 1, 2]  # the resumed sitting continued the ids
+        assert all(float(r["trip_delay"]) > 0 for r in rows) and len({r["trip_delay"] for r in rows}) == 3
+        returns.add(tuple(r["return"] for r in rows))
+    assert len(returns) == 3  # each signal's own reward
+    assert len({tuple(r["trip_delay"] for r in csv.DictReader((f / "metrics.csv").open())) for f in folders.values()}) == 1
