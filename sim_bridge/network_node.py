@@ -113,6 +113,12 @@ class NetworkBridgeNode(ManagedNode):
             f"network bridge for env {self.cfg.env!r} ({self.cfg.mode}): {len(self.specs)} entities, "
             f"{', '.join(self.specs)}"
         )
+        left = list(getattr(self.backend, "uncontrolled", []))
+        if left:
+            self.get_logger().warning(
+                f"{len(left)} traffic light(s) run their own program, uncontrolled (fewer than two green "
+                f"phases): {', '.join(left)}"
+            )
 
     def release(self) -> None:
         """Close the simulator (once)."""

@@ -266,6 +266,7 @@ class NetworkStepper:
             "action_wait_ms_p99": round(c.action_wait_ms.quantile(0.99), 4),
             "network_entities": len(self.namespaces),
             "network_fallbacks": sum(x.fallbacks for x in self.counts.values()),
+            "network_uncontrolled": len(getattr(self.backend, "uncontrolled", [])),
         }
         d.update({f"dropped_{k}": v for k, v in c.drops.items()})
         d.update({f"dropped_reset_{k}": v for k, v in c.reset_drops.items() if v})

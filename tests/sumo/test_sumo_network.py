@@ -44,6 +44,8 @@ def test_signal_ids_become_valid_unique_namespaces() -> None:
     assert names["360082"] == "tl_360082" and names["GS:a-b"] == "GS_a_b" and names["A0"] == "A0"
     assert all(len(n) <= 40 and n.replace("_", "a").isalnum() and not n[0].isdigit() for n in names.values())
     assert len(set(names.values())) == 5 and "__" not in "".join(names.values())
+    with pytest.raises(ValueError, match="traffic lights 'a-b' and 'a.b' both make the ROS name 'a_b'"):
+        signal_namespaces(["a-b", "a.b"])
 
 
 def test_each_signal_has_its_own_spec_and_neighbours(cologne3: SumoNetworkBackend) -> None:
@@ -132,5 +134,29 @@ def test_a_single_signal_net_is_a_network_of_one() -> None:
         for _ in range(6):
             res = b.step({ns: np.array([0.0]) for ns in b.specs})
         assert next(iter(res.values())).truncated
+    finally:
+        b.close()
+
+
+def test_a_signal_with_one_green_phase_keeps_its_program_and_the_others_go_on(tmp_path: Path) -> None:
+    import xml.etree.ElementTree as ET
+
+    net, route = _resco("cologne3")
+    tree = ET.parse(net)
+    tl = next(t for t in tree.getroot().iter("tlLogic") if t.get("id") == "360082")
+    phases = list(tl.iter("phase"))
+    for ph in phases[1:]:  # one phase left: green for every link
+        tl.remove(ph)
+    phases[0].set("state", "G" * len(phases[0].get("state", "")))
+    edited = tmp_path / "cologne3-one-green.net.xml"
+    tree.write(edited)
+    b = make_network_backend("sumo", _cologne3(net=str(edited), route=route))
+    try:
+        assert b.uncontrolled == ["360082"] and len(b.specs) == 2
+        assert all(s.extra["uncontrolled_signals"] == ["360082"] for s in b.specs.values())
+        b.reset(2)
+        for _ in range(4):
+            res = b.step({ns: np.array([0.0]) for ns in b.specs})
+        assert len(res) == 2
     finally:
         b.close()

@@ -33,16 +33,21 @@ NEIGHBOUR_REACH_M = 1000.0
 
 def signal_namespaces(ts_ids: list[str]) -> dict[str, str]:
     """Each signal id's namespace: its characters outside ``[A-Za-z0-9_]`` made ``_`` (no repeats),
-    ``tl_`` before a leading digit, a long or clashing one cut to :data:`NAMESPACE_MAX` with a hash
-    of the id at its end."""
+    ``tl_`` before a leading digit, one longer than :data:`NAMESPACE_MAX` cut, with a hash of the
+    id at its end. ValueError naming both when two ids give one name."""
     out: dict[str, str] = {}
     for ts in ts_ids:
         name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_]", "_", ts)).strip("_") or "tl"
         if name[0].isdigit():
             name = "tl_" + name
-        if len(name) > NAMESPACE_MAX or name in out.values():
+        if len(name) > NAMESPACE_MAX:
             digest = hashlib.sha1(ts.encode()).hexdigest()[:8]
             name = f"{name[: NAMESPACE_MAX - 9].rstrip('_')}_{digest}"
+        clash = next((other for other, n in out.items() if n == name), None)
+        if clash is not None:
+            raise ValueError(
+                f"traffic lights {clash!r} and {ts!r} both make the ROS name {name!r}; rename one of them in the net"
+            )
         out[ts] = name
     return out
 
@@ -95,6 +100,8 @@ class SumoNetworkBackend(SumoProcesses):
             reply = self._probe()
             infos: dict[str, dict[str, Any]] = {ts: dict(r["describe"]) for ts, r in reply["signals"].items()}
             self.ts_ids = list(infos)
+            self.uncontrolled = list(reply.get("uncontrolled", []))
+            """Signals of the net left on their own program (fewer than two green phases)."""
             self.names = signal_namespaces(self.ts_ids)
             """Signal id -> its namespace (relative: the bridge puts its own before it)."""
             near = neighbours(config.net, self.ts_ids)
@@ -108,6 +115,7 @@ class SumoNetworkBackend(SumoProcesses):
                     namespace=self.names[ts],
                     neighbours=[self.names[n] for n in near[ts]],
                     network_signals=len(infos),
+                    uncontrolled_signals=self.uncontrolled,
                     metrics_scope="the net's, but mean_stopped, switches_per_hour, longest_green_s: the signal's",
                 )
             self._safety: dict[str, SignalSafety] = {}

@@ -12,7 +12,8 @@ import numpy as np
 
 from sim_bridge.backends import sumo_features as features
 from sim_bridge.backends.sumo.config import HALTING_SPEED, SUMO_RL_REWARDS, SumoConfig
-from sim_bridge.backends.sumo.scenario import trip_delay
+from sim_bridge.backends.sumo.program import is_green
+from sim_bridge.backends.sumo.scenario import read_program, trip_delay
 from sim_bridge.backends.sumo.signal import SignalView
 
 ROLLOUT_COSTS = ("halted", "delay")
@@ -75,6 +76,16 @@ class EpisodeSession:
             sumo_warnings=cfg.sumo_warnings,
             additional_sumo_cmd=" ".join(extra),
         )
+        self.uncontrolled: list[str] = []
+        """A network's signals left on their own program: sumo-rl cannot drive one with fewer than two greens."""
+        if self.network:
+            keep = [ts for ts in self.env.ts_ids if sum(is_green(st) for st, _ in read_program(cfg.net, ts)) >= 2]
+            if not keep:
+                raise ValueError(f"no traffic light of {cfg.net!r} has two green phases; there is nothing to control")
+            self.uncontrolled = [ts for ts in self.env.ts_ids if ts not in keep]
+            self.env.ts_ids = keep  # sumo-rl then builds, steps and observes these only
+            self.env.observations = {ts: None for ts in keep}
+            self.env.rewards = {ts: None for ts in keep}
         ids = list(self.env.ts_ids) if self.network else [self.env.ts_ids[0]]
         self.views = {ts: SignalView(self.env, ts, cfg) for ts in ids}
         self.ts_id = ids[0]
@@ -132,7 +143,7 @@ class EpisodeSession:
             for ts, v in self.views.items()
         }
         if self.network:
-            return {"time": self.env.sim_step, "signals": signals}
+            return {"time": self.env.sim_step, "signals": signals, "uncontrolled": self.uncontrolled}
         return {**signals[self.ts_id], "time": self.env.sim_step}
 
     def _metrics(self) -> dict[str, float]:
