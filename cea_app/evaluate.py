@@ -357,6 +357,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--continuation {args.continuation}: no such checkpoint file")
         if args.lookahead_depth < 1:
             raise ValueError(f"--lookahead-depth must be >= 1, got {args.lookahead_depth}")
+        if options.get("signals") == "all":
+            from cea_app.evaluate_network import evaluate_network
+
+            return evaluate_network(args, options, seeds)
         backend = make_backend("sumo", options)
     except ValueError as exc:
         print(f"cea-evaluate: error: {exc}", file=sys.stderr)

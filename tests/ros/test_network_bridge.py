@@ -154,4 +154,6 @@ def test_the_stack_trains_one_learner_per_signal_and_resumes_them(tmp_path: Path
         assert all(float(r["trip_delay"]) > 0 for r in rows) and len({r["trip_delay"] for r in rows}) == 3
         returns.add(tuple(r["return"] for r in rows))
     assert len(returns) == 3  # each signal's own reward
-    assert len({tuple(r["trip_delay"] for r in csv.DictReader((f / "metrics.csv").open())) for f in folders.values()}) == 1
+    assert (
+        len({tuple(r["trip_delay"] for r in csv.DictReader((f / "metrics.csv").open())) for f in folders.values()}) == 1
+    )
