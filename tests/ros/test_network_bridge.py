@@ -157,3 +157,32 @@ def test_the_stack_trains_one_learner_per_signal_and_resumes_them(tmp_path: Path
     assert (
         len({tuple(r["trip_delay"] for r in csv.DictReader((f / "metrics.csv").open())) for f in folders.values()}) == 1
     )
+
+
+def test_evaluate_runs_a_classical_controller_and_a_network_runs_learners_on_every_signal(
+    tmp_path: Path, capfd
+) -> None:
+    import json
+
+    from cea_app.evaluate import main as evaluate
+    from cea_app.train import main as train
+
+    net, route = _resco("cologne3")
+    flags = ["--signals", "all", "--net", net, "--route", route, "--begin", "25200", "--seconds", "60"]
+    assert evaluate([*flags, "--controller", "max-pressure", "--seeds", "10000", "--json"]) == 0
+    lines = [json.loads(x) for x in capfd.readouterr().out.splitlines()]
+    episode, summary = lines[0], lines[-1]
+    assert summary["summary"] and summary["trip_delay"] > 0 and len(episode["signals"]) == 3
+    assert summary["min_switches_per_hour"] <= summary["switches_per_hour"]
+
+    run = tmp_path / "idqn"
+    argv = ["--preset", "traffic", "--algo", "rdqn", *flags, "--steps", "24", "--checkpoint-every", "12"]
+    assert train([*argv, "--run-dir", str(run), "--no-progress"]) == 0
+    capfd.readouterr()
+    assert evaluate(["--checkpoint", str(run), *flags, "--seeds", "10000"]) == 0
+    out = capfd.readouterr().out
+    assert "step-000000012.ckpt: network delay" in out and "step-000000024.ckpt: network delay" in out
+    curve = (run / "eval_curve.csv").read_text().splitlines()
+    assert curve[0].startswith("checkpoint,step,trip_delay") and len(curve) == 3
+    assert evaluate(["--checkpoint", str(tmp_path), *flags]) == 2
+    assert "has no summary.json" in capfd.readouterr().err
