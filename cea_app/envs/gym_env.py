@@ -180,10 +180,15 @@ class ContractEnv(gym.Env):
             lambda: self._reset_pub.get_subscription_count() > 0,
             f"no bridge reads {self.topics.reset} (is it started with -p episode_start:=request?)",
         )
+        self._expect_reset()
+        self._reset_pub.publish(codecs.encode_reset(ResetRequest(self._after, seed), self._stream))
+
+    def _expect_reset(self) -> None:
+        """Wait for the next episode's first observation (a reset this env, or another entity of
+        the same network bridge, asks for)."""
         self._after, self._at, self._pending = self._newest, None, None
         self._obs.clear()
         self._rewards.clear()
-        self._reset_pub.publish(codecs.encode_reset(ResetRequest(self._after, seed), self._stream))
 
     def _reset_reply(self) -> tuple[np.ndarray, dict] | None:
         """The first observation the reset asked for, once it is in (None before)."""
@@ -248,7 +253,8 @@ class ContractEnv(gym.Env):
     def _info(self, obs: Observation) -> dict[str, Any]:
         info: dict[str, Any] = {}  # the ids are the env's (episode, step): they differ between equal runs
         if self.contract_spec.action_mask:
-            info["action_mask"] = np.asarray(obs.values[list(self.contract_spec.action_mask)] >= 0.5)
+            # int8, 1 = feasible: gymnasium's form (Discrete.sample(mask=...))
+            info["action_mask"] = (obs.values[list(self.contract_spec.action_mask)] >= 0.5).astype(np.int8)
         return info
 
     def _action_values(self, action: Any) -> np.ndarray:

@@ -1,6 +1,7 @@
 """A PettingZoo ParallelEnv over the topic contract: one agent per namespace, each its own bridge.
 
     env = ContractParallelEnv.with_bridges("sumo", ["tl_a", "tl_b"], backend_options={...})
+    env = ContractParallelEnv.with_network({"net": ..., "route": ..., "signals": "all"})  # every signal of a net
     env = ContractParallelEnv(["/tl_a", "/tl_b"])      # bridges already running (episode_start request)
     obs, infos = env.reset(seed=0)
     obs, rewards, terminations, truncations, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
@@ -8,7 +9,9 @@
 Each agent is a :class:`~cea_app.envs.gym_env.ContractEnv`; a step sends every agent's action
 first and then waits for every reply, so bridges in other processes step at the same time. An
 agent whose episode ended leaves ``agents`` until the next ``reset``; ``reset(seed=s)`` resets
-agent i with ``s + i``. Agents' spaces may differ (their own specs).
+agent i with ``s + i``. Agents' spaces may differ (their own specs). Over one network bridge
+(``with_network``: every signal of a SUMO net, stepped together), ``reset(seed=s)`` resets the
+whole net with ``s`` (one request, on the first agent's namespace).
 """
 
 from __future__ import annotations
@@ -28,7 +31,14 @@ class ContractParallelEnv(ParallelEnv):
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "cea_ros_contract"}
 
-    def __init__(self, namespaces: list[str] | None = None, timeout_s: float = 30.0, _envs: list | None = None) -> None:
+    def __init__(
+        self,
+        namespaces: list[str] | None = None,
+        timeout_s: float = 30.0,
+        _envs: list | None = None,
+        _hub: Any = None,
+    ) -> None:
+        self._hub = _hub  # a network bridge's (context, executor, node): one reset for every agent
         envs: list[ContractEnv] = list(_envs) if _envs is not None else []
         try:
             if _envs is None:
@@ -71,6 +81,42 @@ class ContractParallelEnv(ParallelEnv):
             raise
         return cls(timeout_s=timeout_s, _envs=envs)
 
+    @classmethod
+    def with_network(
+        cls, backend_options: dict[str, Any], timeout_s: float = 30.0, **bridge: Any
+    ) -> ContractParallelEnv:
+        """One in-process network bridge over every signal of a SUMO net (``backend_options``: the
+        net, its route and the task, ``signals`` ``all``), an agent per signal. ``bridge``: more of
+        the bridge's parameters (``ns``, ``episode_seeds``, ...); it never falls back or re-sends."""
+        import uuid
+
+        import rclpy
+
+        from node_common.runtime import make_executor
+        from sim_bridge.network_node import NetworkBridgeNode
+
+        stream = f"gym-{uuid.uuid4().hex[:12]}"
+        params = {**bridge, "env": "sumo", "episode_start": "request", "stream": stream, "wait_for_agent_s": 0.0,
+                  "min_reward_readers": 0, "resend_after_s": 1e9, "fallback_after_s": 1e9}  # fmt: skip
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx)
+        node: Any = None
+        envs: list[ContractEnv] = []
+        try:
+            node = NetworkBridgeNode(config=params, backend_options={**backend_options, "signals": "all"}, context=ctx)
+            ex = make_executor("events", ctx)
+            ex.add_node(node)
+            for ns in node.specs:
+                envs.append(ContractEnv(ns, stream=stream, timeout_s=timeout_s))
+        except BaseException:
+            for e in envs:
+                e.close()
+            if node is not None:
+                node.destroy_node()
+            rclpy.shutdown(context=ctx)
+            raise
+        return cls(timeout_s=timeout_s, _envs=envs, _hub=(ctx, ex, node))
+
     def observation_space(self, agent: str) -> Any:
         """The agent's observation space (its spec's)."""
         return self.observation_spaces[agent]
@@ -82,9 +128,15 @@ class ContractParallelEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        """Reset every agent's bridge (agent i with ``seed + i``); the first observations and infos."""
+        """Reset every agent's bridge (agent i with ``seed + i``; a network: the net with ``seed``);
+        the first observations and infos."""
         for i, env in enumerate(self._envs.values()):
-            env._send_reset(None if seed is None else seed + i)
+            if self._hub is None:
+                env._send_reset(None if seed is None else seed + i)
+            elif i == 0:
+                env._send_reset(seed)
+            else:
+                env._expect_reset()
         self._wait({a: e._reset_reply for a, e in self._envs.items()}, "a first observation")
         self.agents = list(self.possible_agents)
         return {a: e._first[0] for a, e in self._envs.items()}, {a: e._first[1] for a, e in self._envs.items()}
@@ -112,6 +164,15 @@ class ContractParallelEnv(ParallelEnv):
         """Close every agent's env (and the bridges started here)."""
         for env in self._envs.values():
             env.close()
+        if self._hub is not None:
+            import rclpy
+
+            ctx, ex, node = self._hub
+            self._hub = None
+            ex.shutdown(timeout_sec=1.0)
+            node.destroy_node()
+            if ctx.ok():
+                rclpy.shutdown(context=ctx)
 
     def _wait(self, replies: dict[str, Any], what: str) -> None:
         deadline = time.monotonic() + self.timeout_s
@@ -121,6 +182,9 @@ class ContractParallelEnv(ParallelEnv):
                 if waiting[a]() is not None:
                     del waiting[a]
                 else:
-                    self._envs[a]._executor.spin_once(timeout_sec=0.0 if len(waiting) > 1 else 0.05)
+                    alone = len(waiting) == 1 and self._hub is None
+                    self._envs[a]._executor.spin_once(timeout_sec=0.05 if alone else 0.0)
+            if self._hub is not None:  # the network bridge steps once every agent's action is in
+                self._hub[1].spin_once(timeout_sec=0.0 if not waiting else 0.002)
             if waiting and time.monotonic() > deadline:
                 raise TimeoutError(f"no {what} from {sorted(waiting)} within {self.timeout_s:g} s")
