@@ -118,6 +118,31 @@ def bare_namespace(ns: str) -> str:
     return ns.rstrip("/").rsplit("/", 1)[-1]
 
 
+def load_shared_policies(files: Mapping[str, Path], specs: Mapping[str, Any]) -> dict[str, Policy]:
+    """Each entity's greedy policy from a shared learner's checkpoints (``files``, by entity name);
+    empty when they are an independent learner's. One learner, restored from the first file."""
+    from cea_ros.core.checkpoint import Envelope
+    from cea_ros.core.factory import build_agent
+    from cea_ros.core.shared import SharedLearner, padded_space
+    from cea_ros.nodes.convert import space_from_spec
+
+    first = next(iter(files.values()))
+    state = Envelope.unpack(first.read_bytes())
+    record = state.agent.get("shared")
+    if not record:
+        return {}
+    order = [bare_namespace(ns) for ns in record["entities"]]
+    if sorted(order) != sorted(specs):
+        raise ValueError(f"{first} shares a learner among {order}; the net's signals are {sorted(specs)}")
+    spaces = {ns: space_from_spec(specs[ns]) for ns in order}
+    config = {k: v for k, v in state.agent["config"].items() if k != "per"}
+    if state.agent.get("augmenter") is not None:  # the STA comes from the checkpoint, not its file
+        config["cea"] = {**state.agent["augmenter"]["config"], "sta_file": ""}
+    learner = SharedLearner(build_agent(state.algo, padded_space(spaces), 0, config), spaces)
+    learner.view(order[0]).load_state_dict({**state.agent, "shared": {**record, "entities": order}})
+    return {ns: greedy(learner.view(ns)) for ns in order}
+
+
 def greedy(agent: Any) -> Policy:
     """The agent's greedy action for an observation."""
     return lambda obs: agent.act(obs, explore=False)
@@ -160,9 +185,9 @@ def evaluate_network(args: Any, options: dict[str, Any], seeds: Sequence[int]) -
             if set(folders) != set(specs):
                 raise ValueError(f"{run} has learners for {sorted(folders)}, the net's signals are {sorted(specs)}")
             for name in common_checkpoints(folders):
-                sets.append(
-                    (name, {ns: load_checkpoint_policy(folders[ns] / "checkpoints" / name, specs[ns]) for ns in specs})
-                )
+                files = {ns: folders[ns] / "checkpoints" / name for ns in specs}
+                shared = load_shared_policies(files, specs)
+                sets.append((name, shared or {ns: load_checkpoint_policy(files[ns], specs[ns]) for ns in specs}))
         for name, policies in sets:
             rows = []
             for seed in seeds:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from cea_app.cli import (
@@ -38,6 +39,7 @@ from cea_app.stack import (
     stack_entities,
     start_episode,
 )
+from cea_app.stack.config import LEARNERS
 from cea_ros.core.algos import ALGOS
 from node_common.runtime import EXECUTORS
 from sim_bridge.backends import ENV_NAMES, check_backend, options_for
@@ -82,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default="", help="checkpoint file for --live (e.g. RUN/checkpoints/best.ckpt)")
     p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="ROS topic remap (repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_field_flags(p.add_argument_group("run"), StackConfig, STACK_FLAGS, {"mode": MODES, "executor": EXECUTORS})
+    choices: dict[str, Sequence[str]] = {"mode": MODES, "executor": EXECUTORS, "learners": LEARNERS}
+    add_field_flags(p.add_argument_group("run"), StackConfig, STACK_FLAGS, choices)
     add_sumo_args(p)
     return p
 

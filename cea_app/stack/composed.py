@@ -35,9 +35,10 @@ def run_in_process(
     """Run the nodes in one process and executor; returns the summary (also in summary.json).
 
     One entity: the bridge, the agent and the trainer. A network (``--signals all``): the network
-    bridge and, per entity (signal), an agent and a trainer of its own (independent learners,
-    agent k seeded seed + k), each recording into ``RUN_DIR/<entity>``; the summary then has each
-    entity's under ``entities``. ``agent_factory(space, seed) -> Agent`` replaces the algorithm
+    bridge and, per entity (signal), an agent node and a trainer of its own, each recording into
+    ``RUN_DIR/<entity>``; the agents are independent learners (agent k seeded seed + k) or, with
+    ``learners`` ``shared``, views of one learner (``cea_ros.core.shared``); the summary then has
+    each entity's under ``entities``. ``agent_factory(space, seed) -> Agent`` replaces the algorithm
     named by ``cfg.algo`` (baselines and tests use it). The summary's ``episodes_rows`` lists
     every finished episode (a network's: the first entity's, whose metrics are the net's).
     """
@@ -45,6 +46,7 @@ def run_in_process(
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
+    from cea_ros.nodes.agent_config import shared_agent_factories
     from cea_ros.nodes.agent_node import AgentNode
     from cea_ros.nodes.trainer_node import TrainerNode
     from sim_bridge.network_node import NetworkBridgeNode
@@ -67,22 +69,31 @@ def run_in_process(
     )  # Jazzy: init() is no context manager
     try:
         stream = new_stream()
-        trainers, agents = [], []
-        for k, (ns, folder) in enumerate(entities):
+        trainers, tokens = [], []
+        for ns, folder in entities:
             folder.mkdir(parents=True, exist_ok=True)
-            token = issue_run_token(folder)
+            tokens.append(issue_run_token(folder))
             named = {"namespace": ns} if network else {}  # one agent and trainer per entity, apart by name
-            t_params = {**trainer_params(cfg, folder, token, stream), "ns": ns}
+            t_params = {**trainer_params(cfg, folder, tokens[-1], stream), "ns": ns}
             trainers.append(TrainerNode(t_params, parameter_overrides=sim_time, **named))
+        trainer = trainers[0]
+        b_params = bridge_params(cfg, trainer.session.next_episode, stream)
+        bridge: Any = None
+        factories = [agent_factory] * len(entities)
+        if network:  # the bridge first: a shared learner is built for its entities' specs
+            bridge = NetworkBridgeNode(config={**b_params, "ns": cfg.ns}, backend_options=cfg.backend)
+            if cfg.learners == "shared" and agent_factory is None:
+                shared = shared_agent_factories(cfg.algo, bridge.specs, cfg.overrides, cfg.seed)
+                factories = [shared[ns] for ns, _ in entities]
+        agents = []
+        for k, ((ns, _), token) in enumerate(zip(entities, tokens, strict=True)):
+            named = {"namespace": ns} if network else {}
             a_params = {**agent_params(cfg, token, stream), "ns": ns, "seed": cfg.seed + k}
-            agents.append(AgentNode(agent_factory, a_params, parameter_overrides=sim_time, **named))
-        trainer, agent = trainers[0], agents[0]
+            agents.append(AgentNode(factories[k], a_params, parameter_overrides=sim_time, **named))
+        agent = agents[0]
         if cfg.live_checkpoint:
             return run_live(cfg, trainer, agent, bar, stop, run_dir)
-        b_params = bridge_params(cfg, trainer.session.next_episode, stream)
-        if network:
-            bridge: Any = NetworkBridgeNode(config={**b_params, "ns": cfg.ns}, backend_options=cfg.backend)
-        else:
+        if bridge is None:
             bridge = BridgeNode(config=b_params, backend_options=cfg.backend)
         ex = make_executor(cfg.executor)
         for n in (*trainers, *agents):

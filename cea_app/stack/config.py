@@ -16,6 +16,9 @@ SWITCH_INTERVAL_S = 0.0005
 gets the interpreter within this long even while the agent thread runs Python (default 5 ms)."""
 
 DEFAULT_STEPS = 2000
+LEARNERS = ("independent", "shared")
+"""A network's learners: ``independent`` (an agent of its own per signal, as IDQN) or ``shared``
+(one network for every signal: its identity an input, padded observations, masked actions)."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,8 @@ class StackConfig:
     """The task preset the run's task and overrides came from ("" for none; recorded only)."""
     episode_seeds: str = "varied"
     """``varied``: episode k is reset with seed + k; ``fixed``: every episode with seed."""
+    learners: str = "independent"
+    """A network's: ``independent`` (an agent per signal) or ``shared`` (one network for every signal)."""
 
     def __post_init__(self) -> None:
         if self.env not in ENV_NAMES:
@@ -92,6 +97,10 @@ class StackConfig:
             raise ValueError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
         if self.keep_last < 1:
             raise ValueError(f"--keep-last must be >= 1, got {self.keep_last}")
+        if self.learners not in LEARNERS:
+            raise ValueError(f"learners {self.learners!r} is not valid; choose one of: {', '.join(LEARNERS)}")
+        if self.learners == "shared" and not self.is_network:
+            raise ValueError("--learners shared shares one learner among a network's signals: add --signals all")
         if self.is_network and (self.processes or self.live_checkpoint):
             raise ValueError(
                 "a network (--signals all) runs its agents and trainers in one process from the simulator: "

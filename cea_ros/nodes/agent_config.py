@@ -158,3 +158,32 @@ def check_restorable(envelope: Envelope, spec: EnvSpec, algo: str) -> None:
         raise CheckpointError(f"the checkpoint does not fit this bridge: {why}")
     if envelope.algo != algo:
         raise CheckpointError(f"the checkpoint is of algo {envelope.algo!r}, this agent runs {algo!r}")
+
+
+def shared_agent_factories(
+    algo: str, specs: dict[str, EnvSpec], overrides: dict[str, Any] | None = None, seed: int = 0
+) -> dict[str, AgentFactory]:
+    """One learner of ``algo`` shared by the entities of ``specs`` (by namespace), as each
+    entity's agent factory (``cea_ros.core.shared``): its C51 support from the first spec's value
+    range. ValueError for the random stand-in, a box task, or a space that is not its entity's."""
+    from cea_ros.core.factory import build_agent
+    from cea_ros.core.shared import SharedLearner, padded_space
+
+    check_algo(algo)
+    if algo == "random" or not specs:
+        raise ValueError("a shared learner is a learning algorithm over one or more entities; got " + algo)
+    first = next(iter(specs.values()))
+    name = resolve_algo(algo, first)
+    spaces = {ns: space_from_spec(s) for ns, s in specs.items()}
+    agent = build_agent(name, padded_space(spaces), seed, {**spec_overrides(name, first), **(overrides or {})})
+    learner = SharedLearner(agent, spaces)
+
+    def factory(ns: str) -> AgentFactory:
+        def make(space: Any, _seed: int) -> Any:
+            if space != spaces[ns]:
+                raise ValueError(f"the spec on {ns} is not the one the shared learner was built for")
+            return learner.view(ns)
+
+        return make
+
+    return {ns: factory(ns) for ns in specs}

@@ -8,6 +8,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import String
@@ -159,8 +160,9 @@ def test_the_stack_trains_one_learner_per_signal_and_resumes_them(tmp_path: Path
     )
 
 
+@pytest.mark.parametrize("learners", ["independent", "shared"])
 def test_evaluate_runs_a_classical_controller_and_a_network_runs_learners_on_every_signal(
-    tmp_path: Path, capfd
+    tmp_path: Path, capfd, learners: str
 ) -> None:
     import json
 
@@ -177,7 +179,14 @@ def test_evaluate_runs_a_classical_controller_and_a_network_runs_learners_on_eve
 
     run = tmp_path / "idqn"
     argv = ["--preset", "traffic", "--algo", "rdqn", *flags, "--steps", "24", "--checkpoint-every", "12"]
-    assert train([*argv, "--run-dir", str(run), "--no-progress"]) == 0
+    assert train([*argv, "--learners", learners, "--run-dir", str(run), "--no-progress"]) == 0
+    from cea_ros.core.checkpoint import Envelope
+
+    ckpt = next(run.glob("*/checkpoints/step-000000024.ckpt"))
+    record = Envelope.unpack(ckpt.read_bytes()).agent.get("shared")
+    assert (record is not None) == (learners == "shared")
+    if record:
+        assert len(record["entities"]) == 3
     capfd.readouterr()
     assert evaluate(["--checkpoint", str(run), *flags, "--seeds", "10000"]) == 0
     out = capfd.readouterr().out
