@@ -67,6 +67,7 @@ STACK_FLAGS: dict[str, str] = {
     "sim_time": "--sim-time",
     "exclusive_roles": "--exclusive-roles",
     "learners": "--learners",
+    "bridges": "--bridges",
 }
 """StackConfig field -> its ``cea-train`` flag; type, default and help come from the dataclass. The
 fields not listed are set from other flags (``--env``, ``--algo``, ``--set``, ``--resume``,

@@ -173,6 +173,15 @@ def load_checkpoint_agent(path: Path, spec: Any) -> Any:
     overrides = {k: v for k, v in agent_state["config"].items() if k != "per"}
     if agent_state.get("augmenter") is not None:  # the STA comes from the checkpoint, not its file
         overrides["cea"] = {**agent_state["augmenter"]["config"], "sta_file": ""}
+    shared = agent_state.get("shared")
+    if shared:  # one learner of --bridges N (the same task on each): this entity's view of it
+        from cea_ros.core.shared import SharedLearner, padded_space
+
+        spaces = {ns: space_from_spec(spec) for ns in shared["entities"]}
+        learner = SharedLearner(build_agent(state.algo, padded_space(spaces), 0, overrides), spaces)
+        view = learner.view(shared["entity"])
+        view.load_state_dict(agent_state)
+        return view
     agent = build_agent(state.algo, space_from_spec(spec), 0, overrides)
     agent.load_state_dict(agent_state)
     return agent

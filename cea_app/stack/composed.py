@@ -17,6 +17,7 @@ from cea_app.stack.config import (
     StackConfig,
     agent_params,
     bridge_params,
+    bridges_params,
     issue_run_token,
     new_stream,
     stack_entities,
@@ -54,7 +55,7 @@ def run_in_process(
 
     run_dir = cfg.resolved_run_dir()
     entities = stack_entities(cfg, run_dir)
-    network = cfg.is_network
+    many = len(entities) > 1 or cfg.is_network  # several entities: named apart, one summary over them
     sim_time = [Parameter("use_sim_time", Parameter.Type.BOOL, cfg.sim_time)]
     bar = Progress(cfg.steps, progress)
     # Our own signal handling: the loop stops between two callbacks (rclpy's handler would shut
@@ -73,85 +74,114 @@ def run_in_process(
         for ns, folder in entities:
             folder.mkdir(parents=True, exist_ok=True)
             tokens.append(issue_run_token(folder))
-            named = {"namespace": ns} if network else {}  # one agent and trainer per entity, apart by name
+            named = {"namespace": ns} if many else {}  # one agent and trainer per entity, apart by name
             t_params = {**trainer_params(cfg, folder, tokens[-1], stream), "ns": ns}
             trainers.append(TrainerNode(t_params, parameter_overrides=sim_time, **named))
         trainer = trainers[0]
         b_params = bridge_params(cfg, trainer.session.next_episode, stream)
-        bridge: Any = None
+        bridges: list[Any] = []
         factories = [agent_factory] * len(entities)
-        if network:  # the bridge first: a shared learner is built for its entities' specs
-            bridge = NetworkBridgeNode(config={**b_params, "ns": cfg.ns}, backend_options=cfg.backend)
-            if cfg.learners == "shared" and agent_factory is None:
-                shared = shared_agent_factories(cfg.algo, bridge.specs, cfg.overrides, cfg.seed)
-                factories = [shared[ns] for ns, _ in entities]
+        specs: dict[str, Any] = {}
+        if cfg.is_network:  # the bridges first: a shared learner is built for their entities' specs
+            bridges = [NetworkBridgeNode(config={**b_params, "ns": cfg.ns}, backend_options=cfg.backend)]
+            specs = bridges[0].specs
+        elif len(entities) > 1 and not cfg.live_checkpoint:  # --bridges N: the same task N times
+            bridges = [
+                BridgeNode(config=params, backend_options=cfg.backend, namespace=ns)
+                for params, (ns, _) in zip(
+                    bridges_params(cfg, b_params, entities, [t.session.next_episode for t in trainers]),
+                    entities,
+                    strict=True,
+                )
+            ]
+            specs = {ns: b.spec for b, (ns, _) in zip(bridges, entities, strict=True)}
+        if cfg.shared and agent_factory is None and specs:
+            shared = shared_agent_factories(cfg.algo, specs, cfg.overrides, cfg.seed)
+            factories = [shared[ns] for ns, _ in entities]
         agents = []
         for k, ((ns, _), token) in enumerate(zip(entities, tokens, strict=True)):
-            named = {"namespace": ns} if network else {}
+            named = {"namespace": ns} if many else {}
             a_params = {**agent_params(cfg, token, stream), "ns": ns, "seed": cfg.seed + k}
             agents.append(AgentNode(factories[k], a_params, parameter_overrides=sim_time, **named))
         agent = agents[0]
         if cfg.live_checkpoint:
             return run_live(cfg, trainer, agent, bar, stop, run_dir)
-        if bridge is None:
-            bridge = BridgeNode(config=b_params, backend_options=cfg.backend)
+        if not bridges:
+            bridges = [BridgeNode(config=b_params, backend_options=cfg.backend)]
         ex = make_executor(cfg.executor)
         for n in (*trainers, *agents):
             ex.add_node(n)
-        # A simulator in another process (SUMO): the bridge spins on a thread of its own, so that
+        # A simulator in another process (SUMO): each bridge spins on a thread of its own, so that
         # while it waits for the simulator (the GIL is released then) the agent learns and the
         # trainer records on this one. An in-process simulator would only contend for the GIL
         # (measured: pendulum 1.39x slower threaded), so it shares this thread's executor.
-        threaded = bool(getattr(bridge.backend, "steps_out_of_process", False))
-        bridge_ex = make_executor(cfg.executor) if threaded else ex
-        bridge_ex.add_node(bridge)
+        threaded = bool(getattr(bridges[0].backend, "steps_out_of_process", False))
+        bridge_exs = [make_executor(cfg.executor) for _ in bridges] if threaded else [ex] * len(bridges)
+        for b, bex in zip(bridges, bridge_exs, strict=True):
+            bex.add_node(b)
         halt = threading.Event()
         bridge_errors: list[BaseException] = []
 
-        def spin_bridge() -> None:
+        def finished() -> bool:
+            return all(b.finished for b in bridges)
+
+        def steps() -> int:
+            return sum(b.stepper.total_steps for b in bridges)
+
+        def spin_bridge(b: Any, bex: Any) -> None:
             try:
-                while not halt.is_set() and not bridge.finished:
-                    bridge_ex.spin_once(timeout_sec=0.05)
+                while not halt.is_set() and not b.finished:
+                    bex.spin_once(timeout_sec=0.05)
             except BaseException as exc:  # re-raised on the main thread
                 bridge_errors.append(exc)
 
         freeze_startup_objects()
         switch = sys.getswitchinterval()
-        bridge_thread = threading.Thread(target=spin_bridge, name="bridge", daemon=True)
+        threads = [
+            threading.Thread(target=spin_bridge, args=(b, bex), name=f"bridge-{k}", daemon=True)
+            for k, (b, bex) in enumerate(zip(bridges, bridge_exs, strict=True))
+        ]
         if threaded:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
-            bridge_thread.start()
+            for th in threads:
+                th.start()
         try:
             while (
-                not bridge.finished
-                and not bridge.role_failure
+                not finished()
+                and not any(b.role_failure for b in bridges)
                 and not any(a.role_failure for a in agents)
                 and not any(t.role_failure for t in trainers)
                 and not stop
-                and (bridge_thread.is_alive() or not threaded)
+                and (all(th.is_alive() or b.finished for th, b in zip(threads, bridges, strict=True)) or not threaded)
             ):
                 ex.spin_once(timeout_sec=0.05)
                 bar.update(
-                    bridge.stepper.total_steps,
-                    bridge.stepper.episodes,
+                    steps(),
+                    sum(b.stepper.episodes for b in bridges),
                     trainer.returns[-1] if trainer.returns else None,
                     progress_tail(trainer, agent),
                 )
             halt.set()
             if threaded:
-                bridge_thread.join()
+                for th in threads:
+                    th.join()
             else:
-                ex.remove_node(bridge)
-            bridge.halt()  # no more steps (the executor may still hold an action for it)
+                for b in bridges:
+                    ex.remove_node(b)
+            for b in bridges:
+                b.halt()  # no more steps (the executor may still hold an action for it)
             if bridge_errors:
                 raise bridge_errors[0]
-            bridge.finish_pending()  # a stop (signal) can come between an observation and its reward
+            for b in bridges:
+                b.finish_pending()  # a stop (signal) can come between an observation and its reward
+            ran = {id(t): owner(bridges, k).stepper.total_steps for k, t in enumerate(trainers)}
             deadline = time.monotonic() + 2.0  # let the trainers read the last rewards
-            while any(t.run_steps < bridge.stepper.total_steps for t in trainers) and time.monotonic() < deadline:
+            while any(t.run_steps < ran[id(t)] for t in trainers) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
-            if not bridge.finished:
-                bridge.stepper.stopped = True
-            bridge.publish_stats()  # "finished" / "stopped": the trainers ask for their final checkpoints
+            for b in bridges:
+                if not b.finished:
+                    b.stepper.stopped = True
+                b.publish_stats()  # "finished" / "stopped": the trainers ask for their final checkpoints
             deadline = time.monotonic() + 60.0
             while not all(t.done for t in trainers) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.02)
@@ -159,30 +189,30 @@ def run_in_process(
             interrupted = stop[0] if stop else ""
             bar.close()
             summaries = []
-            for t, a in zip(trainers, agents, strict=True):
+            for k, (t, a) in enumerate(zip(trainers, agents, strict=True)):
+                b = owner(bridges, k)
                 # The latest counters, in the same shape as the stats topic gives them.
-                t.session.node_stats.update(
-                    {n.get_name(): {k: str(v) for k, v in n.stats().items()} for n in (bridge, a)}
-                )
+                t.session.node_stats.update({n.get_name(): {x: str(v) for x, v in n.stats().items()} for n in (b, a)})
                 summaries.append(
                     t.finalize(
                         {
                             "interrupted": interrupted,
                             "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
-                            "bridge": bridge.stats(),
+                            "bridge": b.stats(),
                             "agent": a.stats(),
                             "episodes_rows": t.rows,
                         }
                     )
                 )
-            summary = network_summary(run_dir, entities, summaries) if network else summaries[0]
+            summary = network_summary(run_dir, entities, summaries, len(bridges) > 1) if many else summaries[0]
             halt.set()
             if threaded:
-                bridge_thread.join()
-                bridge_ex.shutdown()
+                for th, bex in zip(threads, bridge_exs, strict=True):
+                    th.join()
+                    bex.shutdown()
             sys.setswitchinterval(switch)
             ex.shutdown()
-            for node in (bridge, *agents, *trainers):
+            for node in (*bridges, *agents, *trainers):
                 node.destroy_node()
     finally:
         rclpy.try_shutdown()
@@ -191,16 +221,26 @@ def run_in_process(
     return summary
 
 
-def network_summary(run_dir: Path, entities: list[tuple[str, Path]], summaries: list[dict[str, Any]]) -> dict[str, Any]:
-    """A network run's summary (written to ``run_dir/summary.json``): the first entity's counts and
-    rows (its episode metrics are the net's), the mean of the entities' mean returns, each
-    entity's summary under ``entities`` (without its rows)."""
+def owner(bridges: list[Any], k: int) -> Any:
+    """The bridge of entity ``k``: a network's one bridge, or the k-th of ``--bridges N``."""
+    return bridges[k] if len(bridges) > 1 else bridges[0]
+
+
+def network_summary(
+    run_dir: Path, entities: list[tuple[str, Path]], summaries: list[dict[str, Any]], separate: bool = False
+) -> dict[str, Any]:
+    """A run of several entities' summary (written to ``run_dir/summary.json``): the first entity's
+    counts and rows (a network's episode metrics are the net's; with ``separate`` bridges the
+    steps and episodes are their sums), the mean of the entities' mean returns, each entity's
+    summary under ``entities`` (without its rows)."""
     from cea_ros.recording import write_json_atomic
 
     first = summaries[0]
     means = [s["mean_return"] for s in summaries if s.get("mean_return") is not None]
+    totals = {k: sum(int(s.get(k, 0)) for s in summaries) for k in ("steps", "episodes", "run_steps")}
     out = {
         **{k: v for k, v in first.items() if k != "mean_return"},
+        **(totals if separate else {}),
         "mean_return": sum(means) / len(means) if means else None,
         "network": [ns for ns, _ in entities],
         "entities": {

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from msgs_py.topics import normalize_ns
 from node_common.runtime import EXECUTORS
 from sim_bridge.backends import DEFAULT_NS, ENV_NAMES, options_for
 
@@ -16,9 +17,12 @@ SWITCH_INTERVAL_S = 0.0005
 gets the interpreter within this long even while the agent thread runs Python (default 5 ms)."""
 
 DEFAULT_STEPS = 2000
-LEARNERS = ("independent", "shared")
-"""A network's learners: ``independent`` (an agent of its own per signal, as IDQN) or ``shared``
-(one network for every signal: its identity an input, padded observations, masked actions)."""
+LEARNERS = ("auto", "independent", "shared")
+"""The learners of several entities: ``independent`` (an agent of its own per entity, as IDQN) or
+``shared`` (one network for every entity: its identity an input, padded observations, masked
+actions); ``auto``: shared for ``--bridges N``, independent for a network's signals."""
+BRIDGE_SEED_STRIDE = 100_000
+"""``--bridges N``: bridge k seeds its episodes from seed + k x this (no two bridges replay one scenario)."""
 
 
 @dataclass(frozen=True)
@@ -69,8 +73,12 @@ class StackConfig:
     """The task preset the run's task and overrides came from ("" for none; recorded only)."""
     episode_seeds: str = "varied"
     """``varied``: episode k is reset with seed + k; ``fixed``: every episode with seed."""
-    learners: str = "independent"
-    """A network's: ``independent`` (an agent per signal) or ``shared`` (one network for every signal)."""
+    learners: str = "auto"
+    """Several entities': ``independent`` (an agent each), ``shared`` (one network for all) or
+    ``auto`` (shared for ``--bridges N``, independent for a network's signals)."""
+    bridges: int = 1
+    """Bridges of the same task feeding the learners, each its own simulator and namespace
+    (``/<ns>/b<k>``); the decisions are split among them."""
 
     def __post_init__(self) -> None:
         if self.env not in ENV_NAMES:
@@ -99,8 +107,14 @@ class StackConfig:
             raise ValueError(f"--keep-last must be >= 1, got {self.keep_last}")
         if self.learners not in LEARNERS:
             raise ValueError(f"learners {self.learners!r} is not valid; choose one of: {', '.join(LEARNERS)}")
-        if self.learners == "shared" and not self.is_network:
-            raise ValueError("--learners shared shares one learner among a network's signals: add --signals all")
+        if self.bridges < 1:
+            raise ValueError(f"--bridges must be >= 1, got {self.bridges}")
+        if self.bridges > 1 and (self.is_network or self.live_checkpoint or self.processes):
+            raise ValueError(
+                "--bridges N runs N single-entity bridges in one process: not with --signals all, --live or --processes"
+            )
+        if self.learners != "auto" and not (self.is_network or self.bridges > 1):
+            raise ValueError("--learners is for several entities: add --signals all or --bridges N")
         if self.is_network and (self.processes or self.live_checkpoint):
             raise ValueError(
                 "a network (--signals all) runs its agents and trainers in one process from the simulator: "
@@ -115,6 +129,11 @@ class StackConfig:
         return self.ns if self.is_network else self.ns or DEFAULT_NS.get(self.env, self.env)
 
     @property
+    def shared(self) -> bool:
+        """One learner for every entity (``learners``, ``auto`` resolved)."""
+        return self.learners == "shared" or (self.learners == "auto" and self.bridges > 1)
+
+    @property
     def is_network(self) -> bool:
         """Every signal of a SUMO net (``--signals all``): one entity per signal."""
         return self.env == "sumo" and self.backend.get("signals") == "all"
@@ -127,6 +146,8 @@ class StackConfig:
 def stack_entities(cfg: StackConfig, run_dir: Path) -> list[tuple[str, Path]]:
     """Each entity's namespace and run folder: the run's own for one entity; for a network, one
     per signal of the net (``RUN_DIR/<entity>``), named as the network bridge names them."""
+    if cfg.bridges > 1:
+        return [(f"{normalize_ns(cfg.namespace)}/b{k}", run_dir / f"b{k}") for k in range(cfg.bridges)]
     if not cfg.is_network:
         return [(cfg.namespace, run_dir)]
     from sim_bridge.backends.sumo.network import signal_namespaces
@@ -138,6 +159,29 @@ def stack_entities(cfg: StackConfig, run_dir: Path) -> list[tuple[str, Path]]:
         raise ValueError("--signals all controls the signals of a net given by path: pass --net and --route")
     names = signal_namespaces(traffic_lights(str(Path(net).expanduser().resolve())))
     return [(entity_namespace(cfg.ns, name), run_dir / name) for name in names.values()]
+
+
+def bridges_params(
+    cfg: StackConfig, base: dict[str, Any], entities: list[tuple[str, Path]], starts: list[int]
+) -> list[dict[str, Any]]:
+    """``--bridges N``: each bridge's parameters: its namespace, its first episode (``starts``: its
+    trainer's), its seeds (bridge k from seed + k x :data:`BRIDGE_SEED_STRIDE`) and its share of
+    the decisions and episodes."""
+    n = len(entities)
+
+    def share(total: int, k: int) -> int:
+        return total // n + (1 if k < total % n else 0) if total else 0
+
+    return [
+        {
+            **base,
+            "ns": ns,
+            "seed": cfg.seed + k * BRIDGE_SEED_STRIDE,
+            "max_steps": share(cfg.steps, k),
+            "max_episodes": share(cfg.episodes, k),
+        }  # fmt: skip
+        for k, (ns, _) in enumerate(entities)
+    ]
 
 
 def new_stream() -> str:

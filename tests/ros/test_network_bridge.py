@@ -195,3 +195,30 @@ def test_evaluate_runs_a_classical_controller_and_a_network_runs_learners_on_eve
     assert curve[0].startswith("checkpoint,step,trip_delay") and len(curve) == 3
     assert evaluate(["--checkpoint", str(tmp_path), *flags]) == 2
     assert "has no summary.json" in capfd.readouterr().err
+
+
+def test_two_bridges_feed_one_shared_learner_and_its_checkpoint_evaluates(tmp_path: Path, capfd) -> None:
+    """--bridges 2: two SUMO bridges of the project's intersection, one learner; the decisions are
+    split between them, each bridge has its own episodes and seeds; a bridge's checkpoint is the
+    shared learner's and evaluates as any single-signal checkpoint."""
+    import json
+
+    from cea_app.evaluate import main as evaluate
+    from cea_app.train import main as train
+    from cea_ros.core.checkpoint import Envelope
+
+    run = tmp_path / "b2"
+    task = ["--preset", "traffic", "--episode-steps", "24"]
+    assert train([*task, "--algo", "rdqn", "--bridges", "2", "--steps", "96", "--run-dir", str(run), "--no-progress",
+                  "--final-eval", "0"]) == 0  # fmt: skip
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["network"] == ["/center/b0", "/center/b1"] and summary["steps"] == 96
+    assert [e["steps"] for e in summary["entities"].values()] == [48, 48]
+    rows = {b: (run / b / "metrics.csv").read_text().splitlines()[1:] for b in ("b0", "b1")}
+    assert len(rows["b0"]) == len(rows["b1"]) == 2 and rows["b0"] != rows["b1"]  # their own traffic
+    ckpt = sorted((run / "b1" / "checkpoints").glob("step-*.ckpt"))[-1]
+    record = Envelope.unpack(ckpt.read_bytes()).agent["shared"]
+    assert record["entities"] == ["/center/b0", "/center/b1"] and record["entity"] == "/center/b1"
+    capfd.readouterr()
+    assert evaluate(["--preset", "traffic", "--seconds", "120", "--checkpoint", str(ckpt), "--seeds", "10000"]) == 0
+    assert "delay" in capfd.readouterr().out
