@@ -32,6 +32,7 @@ from cea_app.stack import (
     check_checkpoint_file,
     final_evaluation,
     mark_summary,
+    network_checkpoints,
     recording_problem,
     role_conflicts,
     run_in_process,
@@ -128,7 +129,9 @@ def checkpoint_algo(cfg: StackConfig, given: str | None) -> str:
     from cea_ros.recording import read_checkpoint_file, resume_point
 
     if cfg.live_checkpoint:
-        path, theirs = cfg.live_checkpoint, Envelope.unpack(read_checkpoint_file(Path(cfg.live_checkpoint))).algo
+        live = Path(cfg.live_checkpoint)
+        file = next(iter(network_checkpoints(live).values())) if live.is_dir() else live
+        path, theirs = str(file), Envelope.unpack(read_checkpoint_file(file)).algo
     else:
         info, envelope, _, _ = resume_point(Path(cfg.run_dir), Envelope.unpack)
         path, theirs = str(info.path), envelope.algo
@@ -173,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.live != bool(args.checkpoint):
         print("cea-train: error: --live and --checkpoint F go together", file=sys.stderr)
         return 2
-    if args.live and not args.ns:
+    if args.live and not args.ns and not Path(args.checkpoint).is_dir():
         print("cea-train: error: --live needs --ns (the namespace of the controller's topics)", file=sys.stderr)
         return 2
     try:

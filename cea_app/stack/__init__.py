@@ -7,7 +7,14 @@ record check, the final greedy evaluation).
 """
 
 from cea_app.stack.composed import run_in_process
-from cea_app.stack.config import DEFAULT_STEPS, StackConfig, check_checkpoint_file, stack_entities, start_episode
+from cea_app.stack.config import (
+    DEFAULT_STEPS,
+    StackConfig,
+    check_checkpoint_file,
+    network_checkpoints,
+    stack_entities,
+    start_episode,
+)
 from cea_app.stack.outcome import final_evaluation, mark_summary, recording_problem, role_conflicts
 from cea_app.stack.processes import run_processes
 from cea_app.stack.progress import Progress
@@ -21,6 +28,7 @@ __all__ = [
     "check_checkpoint_file",
     "final_evaluation",
     "mark_summary",
+    "network_checkpoints",
     "recording_problem",
     "role_conflicts",
     "run_in_process",

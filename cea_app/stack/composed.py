@@ -4,6 +4,7 @@ thread when its simulator computes out of process)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import signal
 import sys
 import threading
@@ -19,6 +20,7 @@ from cea_app.stack.config import (
     bridge_params,
     bridges_params,
     issue_run_token,
+    network_checkpoints,
     new_stream,
     stack_entities,
     trainer_params,
@@ -71,18 +73,21 @@ def run_in_process(
     try:
         stream = new_stream()
         trainers, tokens = [], []
-        for ns, folder in entities:
+        live_files = list(network_checkpoints(Path(cfg.live_checkpoint)).values()) if cfg.live_network else []
+        for k, (ns, folder) in enumerate(entities):
             folder.mkdir(parents=True, exist_ok=True)
             tokens.append(issue_run_token(folder))
             named = {"namespace": ns} if many else {}  # one agent and trainer per entity, apart by name
             t_params = {**trainer_params(cfg, folder, tokens[-1], stream), "ns": ns}
+            if live_files:  # each signal's own checkpoint
+                t_params["checkpoint_file"] = str(live_files[k])
             trainers.append(TrainerNode(t_params, parameter_overrides=sim_time, **named))
         trainer = trainers[0]
         b_params = bridge_params(cfg, trainer.session.next_episode, stream)
         bridges: list[Any] = []
         factories = [agent_factory] * len(entities)
         specs: dict[str, Any] = {}
-        if cfg.is_network:  # the bridges first: a shared learner is built for their entities' specs
+        if cfg.is_network and not cfg.live_checkpoint:  # the bridges first: a shared learner is built for their specs
             bridges = [NetworkBridgeNode(config={**b_params, "ns": cfg.ns}, backend_options=cfg.backend)]
             specs = bridges[0].specs
         elif len(entities) > 1 and not cfg.live_checkpoint:  # --bridges N: the same task N times
@@ -95,17 +100,23 @@ def run_in_process(
                 )
             ]
             specs = {ns: b.spec for b, (ns, _) in zip(bridges, entities, strict=True)}
-        if cfg.shared and agent_factory is None and specs:
-            shared = shared_agent_factories(cfg.algo, specs, cfg.overrides, cfg.seed)
+        elif live_files and agent_factory is None:  # a shared learner's checkpoints: rebuild it for them
+            specs = checkpoint_specs(entities, live_files)
+        overrides = [checkpoint_overrides(f) for f in live_files] or [cfg.overrides] * len(entities)
+        if specs and agent_factory is None and (cfg.shared or (live_files and is_shared(live_files[0]))):
+            shared = shared_agent_factories(cfg.algo, specs, overrides[0], cfg.seed)
             factories = [shared[ns] for ns, _ in entities]
         agents = []
         for k, ((ns, _), token) in enumerate(zip(entities, tokens, strict=True)):
             named = {"namespace": ns} if many else {}
             a_params = {**agent_params(cfg, token, stream), "ns": ns, "seed": cfg.seed + k}
+            if live_files:  # the agent as its checkpoint was trained
+                a_params["overrides"] = json.dumps(overrides[k])
             agents.append(AgentNode(factories[k], a_params, parameter_overrides=sim_time, **named))
         agent = agents[0]
         if cfg.live_checkpoint:
-            return run_live(cfg, trainer, agent, bar, stop, run_dir)
+            summaries = run_live(cfg, trainers, agents, bar, stop, run_dir)
+            return network_summary(run_dir, entities, summaries) if many else summaries[0]
         if not bridges:
             bridges = [BridgeNode(config=b_params, backend_options=cfg.backend)]
         ex = make_executor(cfg.executor)
@@ -265,35 +276,74 @@ def progress_tail(trainer: Any, agent: Any) -> str:
     return out
 
 
+def checkpoint_specs(entities: list[tuple[str, Path]], files: list[Path]) -> dict[str, Any]:
+    """Each entity's spec as its checkpoint recorded it, by the entity's namespace now; in the
+    order of a shared learner's entities where the checkpoints are one's (its identity inputs)."""
+    from cea_ros.core.checkpoint import Envelope
+    from msgs_py.spec import EnvSpec
+
+    envelopes = [Envelope.unpack(f.read_bytes()) for f in files]
+    specs = {ns: EnvSpec.from_json(e.spec_json) for (ns, _), e in zip(entities, envelopes, strict=True)}
+    record = envelopes[0].agent.get("shared")
+    if not record:
+        return specs
+    now = {ns.rstrip("/").rsplit("/", 1)[-1]: ns for ns in specs}
+    return {now[old.rstrip("/").rsplit("/", 1)[-1]]: specs[now[old.rstrip("/").rsplit("/", 1)[-1]]]
+            for old in record["entities"]}  # fmt: skip
+
+
+def checkpoint_overrides(file: Path) -> dict[str, Any]:
+    """The agent's configuration a checkpoint was trained with, as overrides (its STA from the checkpoint)."""
+    from cea_ros.core.checkpoint import Envelope
+
+    agent = Envelope.unpack(file.read_bytes()).agent
+    out = {k: v for k, v in agent["config"].items() if k != "per"}
+    if agent.get("augmenter") is not None:
+        out["cea"] = {**agent["augmenter"]["config"], "sta_file": ""}
+    return out
+
+
+def is_shared(file: Path) -> bool:
+    """Whether a checkpoint is a shared learner's (``cea_ros.core.shared``)."""
+    from cea_ros.core.checkpoint import Envelope
+
+    return bool(Envelope.unpack(file.read_bytes()).agent.get("shared"))
+
+
 def run_live(
-    cfg: StackConfig, trainer: Any, agent: Any, bar: Progress, stop: list[str], run_dir: Path
-) -> dict[str, Any]:
-    """Agent + trainer only, on topics someone else (a real controller) publishes."""
+    cfg: StackConfig, trainers: list[Any], agents: list[Any], bar: Progress, stop: list[str], run_dir: Path
+) -> list[dict[str, Any]]:
+    """Agents + trainers only, on topics someone else (a real controller) publishes; each pair's summary."""
     ex = make_executor(cfg.executor)
-    for n in (trainer, agent):
+    for n in (*trainers, *agents):
         ex.add_node(n)
+    trainer = trainers[0]
     last_note = time.monotonic()
     try:
         while not stop and (cfg.steps == 0 or trainer.steps < cfg.steps):
             ex.spin_once(timeout_sec=0.05)
             bar.update(trainer.steps, trainer.episodes, trainer.returns[-1] if trainer.returns else None)
-            state = str(agent.stats()["state"])
-            if state != "running" and time.monotonic() - last_note > 5.0:
+            waiting = [f"{a.get_namespace()}: {a.stats()['state']}" for a in agents if a.stats()["state"] != "running"]
+            if waiting and time.monotonic() - last_note > 5.0:
                 last_note = time.monotonic()  # say why nothing happens (a wrong remap, say)
-                print(f"cea-train: agent {state}", file=sys.stderr, flush=True)
+                print(f"cea-train: agent {'; '.join(waiting)}", file=sys.stderr, flush=True)
     finally:
         bar.close()
-        trainer.session.node_stats.update({"agent": {k: str(v) for k, v in agent.stats().items()}})
-        summary = trainer.finalize(
-            {
-                "interrupted": stop[0] if stop else "",
-                "live": True,
-                "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
-                "agent": agent.stats(),
-                "episodes_rows": trainer.rows,
-            }
-        )
+        summaries = []
+        for t, a in zip(trainers, agents, strict=True):
+            t.session.node_stats.update({"agent": {k: str(v) for k, v in a.stats().items()}})
+            summaries.append(
+                t.finalize(
+                    {
+                        "interrupted": stop[0] if stop else "",
+                        "live": True,
+                        "config": {**dataclasses.asdict(cfg), "run_dir": str(run_dir)},
+                        "agent": a.stats(),
+                        "episodes_rows": t.rows,
+                    }
+                )
+            )
         ex.shutdown()
-        for n in (agent, trainer):
+        for n in (*agents, *trainers):
             n.destroy_node()
-    return summary
+    return summaries

@@ -115,11 +115,8 @@ class StackConfig:
             )
         if self.learners != "auto" and not (self.is_network or self.bridges > 1):
             raise ValueError("--learners is for several entities: add --signals all or --bridges N")
-        if self.is_network and (self.processes or self.live_checkpoint):
-            raise ValueError(
-                "a network (--signals all) runs its agents and trainers in one process from the simulator: "
-                "leave --processes and --live out"
-            )
+        if (self.is_network or self.live_network) and self.processes:
+            raise ValueError("a network runs its agents and trainers in one process: leave --processes out")
         if self.executor not in EXECUTORS:
             raise ValueError(f"executor {self.executor!r} is not valid; choose one of: {', '.join(EXECUTORS)}")
 
@@ -127,6 +124,11 @@ class StackConfig:
     def namespace(self) -> str:
         """Effective namespace (of a network: the one its entities' are under, '' = the root)."""
         return self.ns if self.is_network else self.ns or DEFAULT_NS.get(self.env, self.env)
+
+    @property
+    def live_network(self) -> bool:
+        """``--live`` from a network run's folder: every signal of it on live topics."""
+        return bool(self.live_checkpoint) and Path(self.live_checkpoint).is_dir()
 
     @property
     def shared(self) -> bool:
@@ -148,6 +150,12 @@ def stack_entities(cfg: StackConfig, run_dir: Path) -> list[tuple[str, Path]]:
     per signal of the net (``RUN_DIR/<entity>``), named as the network bridge names them."""
     if cfg.bridges > 1:
         return [(f"{normalize_ns(cfg.namespace)}/b{k}", run_dir / f"b{k}") for k in range(cfg.bridges)]
+    if cfg.live_network:  # the trained run's signals, under --ns
+        from sim_bridge.network_node import entity_namespace
+
+        files = network_checkpoints(Path(cfg.live_checkpoint))  # RUN/<entity>/checkpoints/step-*.ckpt
+        return [(entity_namespace(cfg.ns, ns.rstrip("/").rsplit("/", 1)[-1]), run_dir / f.parent.parent.name)
+                for ns, f in files.items()]  # fmt: skip
     if not cfg.is_network:
         return [(cfg.namespace, run_dir)]
     from sim_bridge.backends.sumo.network import signal_namespaces
@@ -281,7 +289,27 @@ def start_episode(cfg: StackConfig, run_dir: Path) -> int:
 
 
 def check_checkpoint_file(path: Path) -> None:
-    """ValueError (one line) unless ``path`` is a readable, intact checkpoint."""
+    """ValueError (one line) unless ``path`` is a readable, intact checkpoint (a network run's
+    folder: every signal's newest)."""
     from cea_ros.recording import read_checkpoint_file
 
-    read_checkpoint_file(path)
+    for f in network_checkpoints(path).values() if path.is_dir() else [path]:
+        read_checkpoint_file(f)
+
+
+def network_checkpoints(run: Path) -> dict[str, Path]:
+    """A network run's newest step checkpoint per entity (by its recorded namespace), from its
+    summary.json; ValueError, one line, for a folder that is no finished network run."""
+    summary = run / "summary.json"
+    if not summary.is_file():
+        raise ValueError(f"{run} has no summary.json: --checkpoint takes a file, or a finished network run's folder")
+    entities = json.loads(summary.read_text()).get("entities")
+    if not entities:
+        raise ValueError(f"{run} is a run of one signal: pass one of its checkpoint files to --checkpoint")
+    out = {}
+    for ns, e in entities.items():
+        files = sorted(Path(e["run_dir"]).glob("checkpoints/step-*.ckpt"))
+        if not files:
+            raise ValueError(f"{e['run_dir']} (entity {ns}) has no step checkpoint")
+        out[ns] = files[-1]
+    return out

@@ -222,3 +222,40 @@ def test_two_bridges_feed_one_shared_learner_and_its_checkpoint_evaluates(tmp_pa
     capfd.readouterr()
     assert evaluate(["--preset", "traffic", "--seconds", "120", "--checkpoint", str(ckpt), "--seeds", "10000"]) == 0
     assert "delay" in capfd.readouterr().out
+
+
+@pytest.mark.parametrize("LEARNERS", ["independent", "shared"])
+def test_a_network_checkpoint_drives_every_signal_live(tmp_path: Path, LEARNERS: str) -> None:
+    """--live --checkpoint RUN of a network run: an inference-only agent per signal, each restored
+    from its own checkpoint (one shared learner rebuilt for them), on a running network bridge's
+    topics (cea-bridge in another process, no stream: someone else's controller)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from cea_app.train import main as train
+
+    net, route = _resco("cologne3")
+    flags = ["--signals", "all", "--net", net, "--route", route, "--begin", "25200", "--seconds", "60"]
+    run = tmp_path / "shared"
+    base = ["--preset", "traffic", "--algo", "rdqn", *flags, "--learners", LEARNERS, "--no-progress"]
+    assert train([*base, "--steps", "24", "--checkpoint-every", "12", "--run-dir", str(run)]) == 0
+    params = {"env": "sumo", "signals": "all", "net": net, "route": route, "begin": 25200, "seconds": 60,
+              "observation": "traffic", "action_mask": True, "reward": "halting", "min_phase": 20,
+              "detection_m": 300.0, "max_steps": 36, "wait_for_agent_s": 20.0, "min_reward_readers": 1}  # fmt: skip
+    ros = [x for k, v in params.items() for x in ("-p", f"{k}:={json.dumps(v) if isinstance(v, str) else v}")]
+    bridge = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge.node", "--ros-args", *ros],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ},
+    )  # fmt: skip
+    try:
+        live = tmp_path / "live"
+        code = train(["--live", "--checkpoint", str(run), "--steps", "24", "--run-dir", str(live), "--no-progress"])
+        assert code == 0
+    finally:
+        bridge.terminate()
+        out = bridge.communicate(timeout=20)[0]
+    summary = json.loads((live / "summary.json").read_text())
+    assert len(summary["network"]) == 3 and summary["live"]
+    assert all(e["steps"] >= 24 for e in summary["entities"].values()), out[-3000:]
