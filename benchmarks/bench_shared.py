@@ -6,8 +6,9 @@ The signals' spaces are those of the RESCO nets with that many signals (cologne1
 ingolstadt7, grid4x4: each signal's observation and phase count under the ``traffic`` preset,
 read from the nets through the network backend), a random observation each decision. One
 network decision is every signal's ``act``, ``observe`` and ``update`` (Rainbow, the ``traffic``
-preset's settings, learning from the first decision: warmup 1). Prints the mean milliseconds per
-decision (after 50 decisions to warm up) and per signal, one JSON line per count.
+preset's settings, learning from the first decision: warmup 1), learning once per decision or once
+per transition (``--updates``). Prints the mean milliseconds per decision (after 50 decisions to
+warm up) and per signal, one JSON line per count and cadence.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def net_spaces(net: str) -> dict[str, Any]:
         backend.close()
 
 
-def per_decision_ms(spaces: dict[str, Any], decisions: int, seed: int) -> float:
+def per_decision_ms(spaces: dict[str, Any], decisions: int, seed: int, updates: str = "decision") -> float:
     """Mean milliseconds of one network decision of the shared learner over ``spaces``."""
     import torch
 
@@ -62,7 +63,7 @@ def per_decision_ms(spaces: dict[str, Any], decisions: int, seed: int) -> float:
 
     torch.set_num_threads(1)
     overrides = {**hyperparameters("rdqn", "traffic", "sumo"), "warmup": 1}
-    learner = SharedLearner(build_agent("rdqn", padded_space(spaces), seed, overrides), spaces)
+    learner = SharedLearner(build_agent("rdqn", padded_space(spaces), seed, overrides), spaces, updates)
     views = {ns: learner.view(ns) for ns in spaces}
     rng = np.random.default_rng(seed)
     obs: dict[str, np.ndarray] = {ns: rng.random(s.obs_size) for ns, s in spaces.items()}
@@ -85,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="bench_shared.py", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--signals", default="1,3,7,16", help=f"signal counts among {sorted(NETS)} (default all)")
     p.add_argument("--decisions", type=int, default=300, help="timed network decisions per count (default 300)")
+    p.add_argument("--updates", default="decision,transition", help="the learner's update cadences (default both)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     try:
@@ -98,9 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     resolve_sumo_home()
     for n in counts:
         spaces = net_spaces(NETS[n])
-        ms = per_decision_ms(spaces, args.decisions, args.seed)
-        print(json.dumps({"signals": len(spaces), "net": NETS[n], "ms_per_decision": round(ms, 3),
-                          "ms_per_signal": round(ms / len(spaces), 3)}), flush=True)  # fmt: skip
+        for updates in args.updates.split(","):
+            ms = per_decision_ms(spaces, args.decisions, args.seed, updates)
+            row = {"signals": len(spaces), "net": NETS[n], "updates": updates, "ms_per_decision": round(ms, 3)}
+            print(json.dumps({**row, "ms_per_signal": round(ms / len(spaces), 3)}), flush=True)
     return 0
 
 

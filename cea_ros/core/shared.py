@@ -7,7 +7,10 @@ feasible now, from its own mask where its space has one). The agent honours that
 ``k`` is only ever given one of its own actions. :meth:`SharedLearner.view` is entity ``k``'s
 :class:`~cea_ros.core.agent.Agent`: it pads what goes in, keeps the entity's own n-step chain
 (each chain follows one entity's trajectory) and hands everything to the one agent. Every
-entity's transition counts for the update schedule, as it would for its own learner.
+entity's transition is stored and counts for the update schedule; with ``updates`` ``decision``
+(the default) only the first entity's view runs the learning due, so a network decision costs one
+round of gradient steps whatever the number of entities (more entities: more data per step);
+``transition``: every view runs it, one round per transition, as each entity's own learner would.
 
 A view's ``state_dict`` is the whole shared agent's, with its own n-step chain and a ``shared``
 record (the entities, in order, and their spaces' sizes); the first view restored in a sitting
@@ -41,10 +44,17 @@ def padded_space(spaces: Mapping[str, SpaceSpec]) -> SpaceSpec:
     )
 
 
+UPDATES = ("decision", "transition")
+"""When a shared learner learns: once per network decision, or once per entity's transition."""
+
+
 class SharedLearner:
     """One agent for every entity of ``spaces`` (see the module docstring)."""
 
-    def __init__(self, agent: Agent, spaces: Mapping[str, SpaceSpec]) -> None:
+    def __init__(self, agent: Agent, spaces: Mapping[str, SpaceSpec], updates: str = "decision") -> None:
+        if updates not in UPDATES:
+            raise ValueError(f"updates must be one of {', '.join(UPDATES)}, got {updates!r}")
+        self.updates = updates
         self.spaces = dict(spaces)
         self.names = list(spaces)
         self.space = padded_space(spaces)
@@ -75,7 +85,11 @@ class SharedLearner:
 
     def record(self) -> dict[str, Any]:
         """What a checkpoint says of the sharing (to rebuild the learner from the entities' specs)."""
-        return {"entities": self.names, "obs_sizes": [self.spaces[n].obs_size for n in self.names]}
+        return {
+            "entities": self.names,
+            "obs_sizes": [self.spaces[n].obs_size for n in self.names],
+            "updates": self.updates,
+        }
 
 
 class SharedView:
@@ -103,7 +117,10 @@ class SharedView:
             self.learner.agent.observe(padded)
 
     def update(self) -> dict[str, float]:
-        """The learning due now (the schedule counts every entity's transitions)."""
+        """The learning due now (the schedule counts every entity's transitions); with ``updates``
+        ``decision`` only the first entity's view runs it."""
+        if self.learner.updates == "decision" and self.name != self.learner.names[0]:
+            return {}
         return self.learner.agent.update()
 
     def state_dict(self) -> dict[str, Any]:

@@ -14,10 +14,10 @@ A = SpaceSpec(obs_size=5, action_kind="discrete", action_n=3, action_mask=(2, 3,
 B = SpaceSpec(obs_size=7, action_kind="discrete", action_n=4)
 
 
-def _learner(n_step: int = 3) -> SharedLearner:
+def _learner(n_step: int = 3, updates: str = "decision") -> SharedLearner:
     spaces = {"a": A, "b": B}
     agent = build_agent("rdqn", padded_space(spaces), 0, {"n_step": n_step, "warmup": 4, "batch_size": 4})
-    return SharedLearner(agent, spaces)
+    return SharedLearner(agent, spaces, updates)
 
 
 def test_the_padded_observation_holds_the_entity_its_identity_and_its_feasible_actions() -> None:
@@ -74,3 +74,17 @@ def test_a_views_checkpoint_restores_the_shared_agent_once_and_each_chain() -> N
         other.view("b").load_state_dict({k: v for k, v in state.items() if k != "shared"})
     with pytest.raises(ValueError, match="discrete"):
         padded_space({"x": SpaceSpec(obs_size=2, action_kind="box", action_low=(0.0,), action_high=(1.0,))})
+
+
+@pytest.mark.parametrize("updates, rounds", [("decision", 6), ("transition", 13)])
+def test_a_decision_learns_once_or_once_per_entity(updates: str, rounds: int) -> None:
+    shared = _learner(n_step=1, updates=updates)
+    views = [shared.view("a"), shared.view("b")]
+    oa, ob = np.ones(5), np.zeros(7)
+    for _ in range(8):  # 16 transitions; rounds are due from the 4th (warmup 4) on
+        for v, o in zip(views, (oa, ob), strict=True):
+            v.observe(Transition(o, np.array([0.0]), 0.5, o, False, False))
+            v.update()
+    assert shared.agent.schedule.rounds == rounds
+    with pytest.raises(ValueError, match="updates must be one of decision, transition"):
+        SharedLearner(shared.agent, shared.spaces, "sometimes")
