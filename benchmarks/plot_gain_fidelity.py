@@ -51,11 +51,12 @@ def main(argv: list[str] | None = None) -> int:
     for label, ratio, gain in points:
         ax.scatter([ratio], [gain], s=40)
         ax.annotate(label, (ratio, gain), textcoords="offset points", xytext=(6, 4), fontsize=8)
-    ax.set_xlabel("STA next-state error / the taken action's own effect (1 = no better than the real row)")
+    ax.set_xlim(0.0, max(r for _, r, _ in points) * 1.45)
+    ax.set_xlabel("STA next-state error / the taken action's own effect\n(1: no better than the real row)")
     ax.set_ylabel("CEA's gain over its backbone (%)")
     ax.set_title("CEA's gain against the fidelity of its counterfactual rows")
     fig.tight_layout()
-    fig.savefig(args.out, dpi=120)
+    fig.savefig(args.out, dpi=120, bbox_inches="tight")
     print(f"wrote {args.out}")
     return 0
 

@@ -90,18 +90,6 @@ def summarise_network(name: str, rows: Sequence[Mapping[str, Any]]) -> dict[str,
     return out
 
 
-def network_run_entities(run: Path) -> dict[str, Path]:
-    """A network run's entity folders by namespace (from its summary.json); ValueError when
-    ``run`` is no finished network run."""
-    summary = run / "summary.json"
-    if not summary.is_file():
-        raise ValueError(f"{run} has no summary.json: pass a finished network run's folder")
-    entities = json.loads(summary.read_text()).get("entities")
-    if not entities:
-        raise ValueError(f"{run} is a run of one signal, not of a network: leave --signals all out")
-    return {ns: Path(e["run_dir"]) for ns, e in entities.items()}
-
-
 def common_checkpoints(folders: Mapping[str, Path]) -> list[str]:
     """The step checkpoint names every entity has, in step order (ValueError when there is none)."""
     names: set[str] | None = None
@@ -154,6 +142,7 @@ def evaluate_network(args: Any, options: dict[str, Any], seeds: Sequence[int]) -
     import sys
 
     from cea_app.evaluate import load_checkpoint_policy, load_policy
+    from cea_app.stack.config import network_entities
     from cea_ros.core.controllers import build_controller
     from cea_ros.episode_recorder import held_one_green
     from cea_ros.nodes.convert import space_from_spec
@@ -181,7 +170,7 @@ def evaluate_network(args: Any, options: dict[str, Any], seeds: Sequence[int]) -
             sets = [(args.policy, {ns: load_policy(args.policy, s, args.policy_arg) for ns, s in specs.items()})]
         else:
             run = Path(args.checkpoint)
-            folders = {bare_namespace(ns): f for ns, f in network_run_entities(run).items()}
+            folders = {bare_namespace(ns): f for ns, f in network_entities(run).items()}
             if set(folders) != set(specs):
                 raise ValueError(f"{run} has learners for {sorted(folders)}, the net's signals are {sorted(specs)}")
             for name in common_checkpoints(folders):

@@ -24,15 +24,12 @@ from msgs_py.codecs import Observation, Reward
 from msgs_py.errors import ContractError
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
-from node_common.lifecycle import ManagedNode
-from node_common.logs import KeyedLog
-from node_common.params import declare_config
 from node_common.roles import RoleWatch
-from sim_bridge.backends import NetworkBackend, make_network_backend, options_class
-from sim_bridge.config import BridgeConfig
+from sim_bridge.backends import NetworkBackend, make_network_backend
+from sim_bridge.bridge_base import BridgeBase
 from sim_bridge.network_stepper import NetworkStepper
 
-__all__ = ["NetworkBridgeNode", "entity_namespace"]
+__all__ = ["NetworkBridgeNode", "entity_namespace", "wants_network"]
 
 
 def entity_namespace(base: str, name: str) -> str:
@@ -41,7 +38,7 @@ def entity_namespace(base: str, name: str) -> str:
     return f"/{base}/{name}" if base else f"/{name}"
 
 
-class NetworkBridgeNode(ManagedNode):
+class NetworkBridgeNode(BridgeBase):
     """Owns a network simulator through its :class:`NetworkStepper` (``self.stepper``); a lifecycle
     node as :class:`sim_bridge.node.BridgeNode` is."""
 
@@ -55,17 +52,13 @@ class NetworkBridgeNode(ManagedNode):
         backend_options: dict[str, Any] | None = None,
         **node_kwargs: Any,
     ) -> None:
-        super().__init__("bridge", **node_kwargs)
-        self.cfg = declare_config(self, BridgeConfig, config)
-        self._options = declare_config(self, options_class(self.cfg.env), backend_options)
-        self._given_backend = backend
+        super().__init__(backend, config, backend_options, **node_kwargs)
         self.specs: dict[str, EnvSpec] = {}
         """Each entity's spec as published, by its full namespace."""
         self.topics: dict[str, Topics] = {}
         self._full: dict[str, str] = {}  # the backend's entity name -> its full namespace
         self._obs_msg: dict[str, Float64MultiArray] = {}
         self._rew_msg: dict[str, Float64MultiArray] = {}
-        self._log = KeyedLog(self.get_logger())
         if self.cfg.autostart:
             self.start()
 
@@ -120,22 +113,6 @@ class NetworkBridgeNode(ManagedNode):
                 f"phases): {', '.join(left)}"
             )
 
-    def release(self) -> None:
-        """Close the simulator (once)."""
-        backend = self.__dict__.pop("backend", None)
-        if backend is not None:
-            backend.close()
-
-    @property
-    def finished(self) -> bool:
-        """The run reached its limits (or the simulator could not be reset); False before configure."""
-        return self.configured and self.stepper.finished
-
-    @property
-    def role_failure(self) -> str:
-        """With ``exclusive_roles``: the second publisher that stopped the bridge ("" if none)."""
-        return self.roles.conflict if self.configured and self.roles.fatal else ""
-
     def _agents_present(self) -> bool:
         for full, t in self.topics.items():
             p = self._pubs[full]
@@ -175,18 +152,7 @@ class NetworkBridgeNode(ManagedNode):
         if full in self._obs_msg:
             self._pubs[full]["obs"].publish(self._obs_msg[full])
 
-    def done(self) -> None:
-        """The run is finished: the stats go out now."""
-        self.publish_stats()
-
-    def log(self, level: str, msg: str, throttle: str = "") -> None:
-        """Log through the node's logger; a ``throttle`` key logs at most once a second."""
-        self._log(level, msg, throttle)
-
     # ------------------------------------------------------------ callbacks
-
-    def _publish_clock(self) -> None:
-        self._clock_pub.publish(codecs.encode_clock(self.stepper.clock_s if hasattr(self, "stepper") else 0.0))
 
     def _on_action(self, ns: str, msg: Float64MultiArray) -> None:
         s = self.stepper
@@ -222,10 +188,6 @@ class NetworkBridgeNode(ManagedNode):
             return
         s.on_reset(ns, req)
 
-    def _on_tick(self) -> None:
-        if self.active:
-            self.stepper.tick()
-
     def stats(self) -> dict[str, float | int | str]:
         """The network's counters, and the fallbacks per entity (the summary's view)."""
         first = self.stepper.namespaces[0]
@@ -256,16 +218,22 @@ class NetworkBridgeNode(ManagedNode):
                 values["state"] = "inactive (lifecycle: activate to step)"
             self._pubs[full]["stats"].publish(codecs.encode_stats("bridge", values, stamp))
 
-    def halt(self) -> None:
-        """Take no more steps (before a shutdown)."""
-        self.stepper.halt()
-
     def finish_pending(self) -> None:
         """Nothing is pending: a network step publishes its rewards at once."""
 
-    def destroy_node(self) -> None:
-        """Close the simulator, then the node."""
-        try:
-            self.release()
-        finally:
-            super().destroy_node()
+
+def wants_network(**node_kwargs: Any) -> bool:
+    """Whether this process's parameters for the bridge (``--ros-args -p``, a parameters file) ask
+    for a network (``signals:=all``): read by a throw-away node of the bridge's name."""
+    from rclpy.node import Node
+
+    probe = Node(
+        "bridge",
+        allow_undeclared_parameters=True,
+        automatically_declare_parameters_from_overrides=True,
+        **node_kwargs,
+    )
+    try:
+        return bool(probe.has_parameter("signals") and probe.get_parameter("signals").value == "all")
+    finally:
+        probe.destroy_node()

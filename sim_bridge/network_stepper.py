@@ -28,6 +28,7 @@ from msgs_py.spec import EnvSpec
 from node_common.window import RecentWindow
 from sim_bridge.backends.base import BackendError, NetworkBackend, StepResult
 from sim_bridge.config import BridgeConfig
+from sim_bridge.stepper import EpisodeFlow
 
 
 class NetworkPort(Protocol):
@@ -73,7 +74,7 @@ class EntityCounts:
     action_wait_ms: RecentWindow = field(default_factory=lambda: RecentWindow(1000))
 
 
-class NetworkStepper:
+class NetworkStepper(EpisodeFlow):
     """Owns the episode flow of a network simulator (see the module docstring). Counters are public."""
 
     def __init__(
@@ -85,33 +86,23 @@ class NetworkStepper:
         now: Callable[[], float] = time.monotonic,
         absent: str = "no agents",
     ) -> None:
-        if cfg.mode == "live" and not cfg.realtime and cfg.live_deadline_s <= 0:
-            raise ValueError("live_deadline_s must be > 0")
+        super().__init__(cfg, port.log, agents_present, now, absent)
         self.backend = backend
-        self.cfg = cfg
         self.specs: dict[str, EnvSpec] = dict(backend.specs)
         self.namespaces = list(self.specs)
         self._port = port
-        self._agents_present = agents_present
-        self._now = now
-        self._absent = absent
         self.counts = {ns: EntityCounts() for ns in self.namespaces}
         self.total_steps = 0
         self.episodes = 0
-        self.sim_faults = 0
         self.resets = 0
         self.abandoned = 0
-        self.finished = self.started = self.stopped = self.halted = False
         self.clock_s = 0.0
-        self._episode = cfg.start_episode - 1
         self._expected: StepId | None = None
         self._previous: StepId | None = None
         self._actions: dict[str, Action] = {}
         self._last_obs = {ns: np.zeros(s.obs_size) for ns, s in self.specs.items()}
         self._returns = {ns: 0.0 for ns in self.namespaces}
         self._asked_at = self._sent_at = 0.0
-        self._created_at = self._ticked_at = now()
-        self._t_first = self._t_last = 0.0
 
     @property
     def tick_s(self) -> float:
@@ -199,11 +190,6 @@ class NetworkStepper:
         self.counts[ns].reset_drops[kind] += 1
         self._port.log("warning", f"{ns}: dropped reset ({kind}): {reason}", throttle=f"drop-reset:{ns}")
 
-    def tick_if_late(self) -> None:
-        """Run the watchdog if its timer is late (after a dropped action of a flood; see Stepper)."""
-        if not (self.cfg.mode == "live" and self.cfg.realtime) and self._now() - self._ticked_at >= 2 * self.tick_s:
-            self.tick()
-
     def tick(self) -> None:
         """The watchdog: start when the agents are there, re-send, fall back, decide on deadlines."""
         self._ticked_at = now = self._now()
@@ -234,14 +220,6 @@ class NetworkStepper:
                 self.counts[ns].timeouts += 1
                 self.counts[ns].resends += 1
                 self._port.resend(ns)
-
-    def halt(self) -> None:
-        """Take no more steps (before a shutdown)."""
-        self.halted = True
-
-    def episode_seed(self, episode: int) -> int:
-        """The reset seed of episode id ``episode``: seed + id, or seed when fixed."""
-        return self.cfg.seed if self.cfg.episode_seeds == "fixed" else self.cfg.seed + episode
 
     def stats(self, ns: str) -> dict[str, float | int | str]:
         """Entity ``ns``'s stats topic: the network's counters and its own."""
@@ -276,30 +254,9 @@ class NetworkStepper:
 
     # ------------------------------------------------------------ episode flow
 
-    def _maybe_start(self) -> None:
-        if self.cfg.episode_start == "request":
-            return
-        waited = self._now() - self._created_at
-        present = self._agents_present()
-        if not present and waited < self.cfg.wait_for_agent_s:
-            return
-        if not present:
-            self._port.log("warning", f"{self._absent} after {waited:.1f} s; starting anyway")
-        self.started = True
-        self._t_first = self._now()
-        self._begin_episode()
-
     def _begin_episode(self, seed: int | None = None) -> None:
-        for attempt in range(3):
-            try:
-                first = self.backend.reset(self.episode_seed(self._episode + 1) if seed is None else seed)
-                break
-            except BackendError as exc:
-                self.sim_faults += 1
-                self._port.log("error", f"simulator reset failed (attempt {attempt + 1}/3): {exc}")
-        else:
-            self._port.log("error", "simulator could not be reset three times; the bridge stops")
-            self.finished = True
+        first = self._reset(self.backend.reset, seed)
+        if first is None:
             return
         self._episode += 1
         self._last_obs = {ns: np.asarray(first[ns], dtype=np.float64) for ns in self.namespaces}

@@ -19,19 +19,17 @@ from msgs_py.codecs import Observation, Reward
 from msgs_py.errors import ContractError
 from msgs_py.spec import EnvSpec
 from msgs_py.topics import CLOCK_QOS, CLOCK_TOPIC, HOT_QOS, REWARD_QOS, SPEC_QOS, STATS_QOS, Topics
-from node_common.lifecycle import ManagedNode
-from node_common.logs import KeyedLog
-from node_common.params import declare_config
 from node_common.roles import RoleWatch
 from node_common.runtime import run_node_main
-from sim_bridge.backends import SimBackend, make_backend, options_class
+from sim_bridge.backends import SimBackend, make_backend
+from sim_bridge.bridge_base import BridgeBase
 from sim_bridge.config import MODES, BridgeConfig
 from sim_bridge.stepper import Stepper
 
 __all__ = ["MODES", "BridgeConfig", "BridgeNode", "main"]
 
 
-class BridgeNode(ManagedNode):
+class BridgeNode(BridgeBase):
     """Owns the simulator through its :class:`Stepper` (``self.stepper``: the counters). A
     lifecycle node: the simulator and the topics are made on configure, stepping starts on activate
     (both at construction with ``autostart``)."""
@@ -47,14 +45,10 @@ class BridgeNode(ManagedNode):
         backend_options: dict[str, Any] | None = None,
         **node_kwargs: Any,
     ) -> None:
-        super().__init__("bridge", **node_kwargs)
-        self.cfg = declare_config(self, BridgeConfig, config)
-        self._options = declare_config(self, options_class(self.cfg.env), backend_options)
-        self._given_backend = backend
+        super().__init__(backend, config, backend_options, **node_kwargs)
         self.topics = Topics.of(self.cfg.namespace)
         self._obs_msg: Float64MultiArray | None = None  # the asked observation, for re-sends
         self._rew_msg: Float64MultiArray | None = None
-        self._log = KeyedLog(self.get_logger())
         if self.cfg.autostart:
             self.start()
 
@@ -90,22 +84,6 @@ class BridgeNode(ManagedNode):
             f"{self.spec.action_n or list(zip(self.spec.action_low, self.spec.action_high))}"
         )
 
-    def release(self) -> None:
-        """Close the simulator (once)."""
-        backend = self.__dict__.pop("backend", None)
-        if backend is not None:
-            backend.close()
-
-    @property
-    def finished(self) -> bool:
-        """The run reached its limits (or the simulator could not be reset); False before configure."""
-        return self.configured and self.stepper.finished
-
-    @property
-    def role_failure(self) -> str:
-        """With ``exclusive_roles``: the second publisher that stopped the bridge ("" if none)."""
-        return self.roles.conflict if self.configured and self.roles.fatal else ""
-
     def _agent_present(self) -> bool:
         return (
             self._obs_pub.get_subscription_count() > 0
@@ -137,18 +115,7 @@ class BridgeNode(ManagedNode):
         if self._obs_msg is not None:
             self._obs_pub.publish(self._obs_msg)
 
-    def done(self) -> None:
-        """The run is finished: the stats go out now."""
-        self.publish_stats()
-
-    def log(self, level: str, msg: str, throttle: str = "") -> None:
-        """Log through the node's logger; a ``throttle`` key logs at most once a second."""
-        self._log(level, msg, throttle)
-
     # ------------------------------------------------------------ callbacks
-
-    def _publish_clock(self) -> None:
-        self._clock_pub.publish(codecs.encode_clock(self.stepper.clock_s))
 
     def _on_action(self, msg: Float64MultiArray) -> None:
         s = self.stepper
@@ -182,10 +149,6 @@ class BridgeNode(ManagedNode):
             return
         s.on_reset(req)
 
-    def _on_tick(self) -> None:
-        if self.active:
-            self.stepper.tick()
-
     def stats(self) -> dict[str, float | int | str]:
         """Current counters (the content of the stats topic)."""
         out = {**self.stepper.stats(), **self.roles.stats(), "stream": self.spec.stream}
@@ -200,41 +163,12 @@ class BridgeNode(ManagedNode):
             self.stepper.stopped = True
         self._stats_pub.publish(codecs.encode_stats("bridge", self.stats(), self.get_clock().now().to_msg()))
 
-    def halt(self) -> None:
-        """Take no more steps (before a shutdown), so the counts the trainer's final checkpoint is
-        taken at stay the last ones."""
-        self.stepper.halt()
-
     def finish_pending(self) -> None:
         """Publish the reward of the last step if it is still pending (before a shutdown)."""
         try:
             self.stepper.finish_pending()
         except Exception as exc:  # the context may be going down: the reward is lost, say so
             self.get_logger().warning(f"could not publish the last reward: {exc}")
-
-    def destroy_node(self) -> None:
-        """Close the simulator, then the node."""
-        try:
-            self.release()
-        finally:
-            super().destroy_node()
-
-
-def wants_network(**node_kwargs: Any) -> bool:
-    """Whether this process's parameters for the bridge (``--ros-args -p``, a parameters file) ask
-    for a network (``signals:=all``): read by a throw-away node of the bridge's name."""
-    from rclpy.node import Node
-
-    probe = Node(
-        "bridge",
-        allow_undeclared_parameters=True,
-        automatically_declare_parameters_from_overrides=True,
-        **node_kwargs,
-    )
-    try:
-        return bool(probe.has_parameter("signals") and probe.get_parameter("signals").value == "all")
-    finally:
-        probe.destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:
@@ -251,11 +185,9 @@ def main(args: list[str] | None = None) -> int:
             spin_until(lambda: False, 0.5)
 
     def build() -> Any:
-        if wants_network():
-            from sim_bridge.network_node import NetworkBridgeNode
+        from sim_bridge.network_node import NetworkBridgeNode, wants_network
 
-            return NetworkBridgeNode()
-        return BridgeNode()
+        return NetworkBridgeNode() if wants_network() else BridgeNode()
 
     return run_node_main(
         "cea-bridge",

@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import replace
-from typing import Protocol, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 
@@ -57,7 +57,90 @@ class Port(Protocol):
         ...
 
 
-class Stepper:
+class EpisodeFlow:
+    """What the single-entity :class:`Stepper` and the network stepper share: when the run starts,
+    how episodes are seeded, how the simulator is reset (three tries), the late-watchdog rule."""
+
+    def __init__(
+        self,
+        cfg: BridgeConfig,
+        log: Callable[..., None],
+        present: Callable[[], bool],
+        now: Callable[[], float],
+        absent: str,
+    ) -> None:
+        self.cfg = cfg
+        self._log = log
+        self._present = present
+        self._now = now
+        self._absent = absent  # what the start-anyway warning says is missing
+        self.sim_faults = 0
+        self.finished = False
+        self.started = False
+        self.stopped = False  # shut down before its limits (the stats say so)
+        self.halted = False  # halt(): no more steps, whatever arrives
+        self._episode = cfg.start_episode - 1
+        self._created_at = now()
+        self._ticked_at = self._created_at  # the watchdog's last run
+        self._t_first = 0.0  # first episode started
+        self._t_last = 0.0  # last step applied
+
+    @property
+    def tick_s(self) -> float:
+        """Period at which :meth:`tick` should be called."""
+        raise NotImplementedError
+
+    def tick(self) -> None:
+        """The watchdog."""
+        raise NotImplementedError
+
+    def _begin_episode(self, seed: int | None = None) -> None:
+        raise NotImplementedError
+
+    def tick_if_late(self) -> None:
+        """Run the watchdog if its timer is late (the node calls this after a dropped action of a
+        flood, which can hold an executor's timer events back for good: measured with rclpy's
+        EventsExecutor, whose queue is first in, first out). Not in live realtime mode, where a
+        tick is a decision."""
+        if not (self.cfg.mode == "live" and self.cfg.realtime) and self._now() - self._ticked_at >= 2 * self.tick_s:
+            self.tick()
+
+    def halt(self) -> None:
+        """Take no more steps (before a shutdown): actions and ticks still queued are ignored."""
+        self.halted = True
+
+    def episode_seed(self, episode: int) -> int:
+        """The reset seed of episode id ``episode`` (from 1): seed + id, or seed when fixed."""
+        return self.cfg.seed if self.cfg.episode_seeds == "fixed" else self.cfg.seed + episode
+
+    def _maybe_start(self) -> None:
+        if self.cfg.episode_start == "request":
+            return  # the first reset request starts the run
+        waited = self._now() - self._created_at
+        present = self._present()
+        if not present and waited < self.cfg.wait_for_agent_s:
+            return
+        if not present:
+            self._log("warning", f"{self._absent} after {waited:.1f} s; starting anyway")
+        self.started = True
+        self._t_first = self._now()
+        self._begin_episode()
+
+    def _reset(self, reset: Callable[[int], Any], seed: int | None) -> Any:
+        """``reset(seed)`` for the next episode (None: its seed by :meth:`episode_seed`), tried three
+        times (each fault counted and logged); None, and the run finished, when all three failed."""
+        for attempt in range(3):
+            try:
+                return reset(self.episode_seed(self._episode + 1) if seed is None else seed)
+            except BackendError as exc:
+                self.sim_faults += 1
+                self._log("error", f"simulator reset failed (attempt {attempt + 1}/3): {exc}")
+        self._log("error", "simulator could not be reset three times; the bridge stops")
+        self.finished = True
+        return None
+
+
+class Stepper(EpisodeFlow):
     """Owns the episode flow of one simulator; nothing else steps it. Counters are public."""
 
     def __init__(
@@ -69,13 +152,10 @@ class Stepper:
         now: Callable[[], float] = time.monotonic,
         absent: str = "no agent",
     ) -> None:
+        super().__init__(cfg, port.log, agent_present, now, absent)
         self.backend = backend
-        self.cfg = cfg
         self.spec = backend.spec
         self._port = port
-        self._agent_present = agent_present
-        self._now = now
-        self._absent = absent  # what the start-anyway warning says is missing
 
         self.total_steps = 0
         self.episodes = 0
@@ -84,20 +164,14 @@ class Stepper:
         self.fallbacks = 0
         self.clipped = 0
         self.infeasible = 0  # actions the spec's action_mask marked infeasible (the simulator holds)
-        self.sim_faults = 0
         self.resets = 0  # reset requests taken (episode_start request)
         self.abandoned = 0  # episodes a reset request ended before their end
         self.drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
         self.reset_drops: dict[str, int] = {k: 0 for k in REJECT_KINDS}
-        self.finished = False
-        self.started = False
-        self.stopped = False  # shut down before its limits (the stats say so)
-        self.halted = False  # halt(): no more steps, whatever arrives
         self.last_return: float | None = None
         self.clock_s = 0.0  # simulated seconds over the whole run (the /clock topic)
 
         self._return = 0.0
-        self._episode = cfg.start_episode - 1
         self._expected: StepId | None = None  # the step whose action we wait for
         self._previous: StepId | None = None  # the last step applied
         self._split = cfg.overlap_metrics and cfg.mode == "lockstep" and isinstance(backend, SplitStepBackend)
@@ -109,10 +183,6 @@ class Stepper:
         self._sent_at = 0.0
         self._action_wait_ms = RecentWindow(1000)  # lockstep: observation asked -> its action taken
         self._pending_live: Action | None = None
-        self._created_at = now()
-        self._ticked_at = self._created_at  # the watchdog's last run
-        self._t_first = 0.0  # first episode started
-        self._t_last = 0.0  # last step applied
 
     @property
     def tick_s(self) -> float:
@@ -190,14 +260,6 @@ class Stepper:
         self.drops[kind] += 1
         self._port.log("warning", f"dropped action ({kind}): {reason}", throttle="drop")
 
-    def tick_if_late(self) -> None:
-        """Run the watchdog if its timer is late (the node calls this after a dropped action of a
-        flood, which can hold an executor's timer events back for good: measured with rclpy's
-        EventsExecutor, whose queue is first in, first out). Not in live realtime mode, where a
-        tick is a decision."""
-        if not (self.cfg.mode == "live" and self.cfg.realtime) and self._now() - self._ticked_at >= 2 * self.tick_s:
-            self.tick()
-
     def tick(self) -> None:
         """The watchdog: start when the agent is there, re-send, fall back, decide on deadlines."""
         self._ticked_at = self._now()
@@ -229,14 +291,6 @@ class Stepper:
             self.resends += 1
             self._sent_at = now
             self._port.resend()
-
-    def halt(self) -> None:
-        """Take no more steps (before a shutdown): actions and ticks still queued are ignored."""
-        self.halted = True
-
-    def episode_seed(self, episode: int) -> int:
-        """The reset seed of episode id ``episode`` (from 1): seed + id, or seed when fixed."""
-        return self.cfg.seed if self.cfg.episode_seeds == "fixed" else self.cfg.seed + episode
 
     def finish_pending(self) -> None:
         """Publish the reward of the last step if it is still pending (before a shutdown)."""
@@ -277,30 +331,9 @@ class Stepper:
 
     # ------------------------------------------------------------ episode flow
 
-    def _maybe_start(self) -> None:
-        if self.cfg.episode_start == "request":
-            return  # the first reset request starts the run
-        waited = self._now() - self._created_at
-        present = self._agent_present()
-        if not present and waited < self.cfg.wait_for_agent_s:
-            return
-        if not present:
-            self._port.log("warning", f"{self._absent} after {waited:.1f} s; starting anyway")
-        self.started = True
-        self._t_first = self._now()
-        self._begin_episode()
-
     def _begin_episode(self, seed: int | None = None) -> None:
-        for attempt in range(3):
-            try:
-                first = self.backend.reset(self.episode_seed(self._episode + 1) if seed is None else seed)
-                break
-            except BackendError as exc:
-                self.sim_faults += 1
-                self._port.log("error", f"simulator reset failed (attempt {attempt + 1}/3): {exc}")
-        else:
-            self._port.log("error", "simulator could not be reset three times; the bridge stops")
-            self.finished = True
+        first = self._reset(self.backend.reset, seed)
+        if first is None:
             return
         self._episode += 1
         self._last_obs = np.asarray(first, dtype=np.float64)

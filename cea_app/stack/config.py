@@ -297,19 +297,25 @@ def check_checkpoint_file(path: Path) -> None:
         read_checkpoint_file(f)
 
 
-def network_checkpoints(run: Path) -> dict[str, Path]:
-    """A network run's newest step checkpoint per entity (by its recorded namespace), from its
-    summary.json; ValueError, one line, for a folder that is no finished network run."""
+def network_entities(run: Path) -> dict[str, Path]:
+    """A run of several entities' folders by namespace (from its summary.json); ValueError, one
+    line, for a folder that is no finished run of several entities."""
     summary = run / "summary.json"
     if not summary.is_file():
-        raise ValueError(f"{run} has no summary.json: --checkpoint takes a file, or a finished network run's folder")
+        raise ValueError(f"{run} has no summary.json: pass a finished network run's folder")
     entities = json.loads(summary.read_text()).get("entities")
     if not entities:
-        raise ValueError(f"{run} is a run of one signal: pass one of its checkpoint files to --checkpoint")
+        raise ValueError(f"{run} is a run of one signal, not of a network: pass one of its checkpoint files")
+    return {ns: Path(e["run_dir"]) for ns, e in entities.items()}
+
+
+def network_checkpoints(run: Path) -> dict[str, Path]:
+    """A network run's newest step checkpoint per entity (by its recorded namespace); ValueError,
+    one line, for a folder that is no finished network run or an entity without one."""
     out = {}
-    for ns, e in entities.items():
-        files = sorted(Path(e["run_dir"]).glob("checkpoints/step-*.ckpt"))
+    for ns, folder in network_entities(run).items():
+        files = sorted(folder.glob("checkpoints/step-*.ckpt"))
         if not files:
-            raise ValueError(f"{e['run_dir']} (entity {ns}) has no step checkpoint")
+            raise ValueError(f"{folder} (entity {ns}) has no step checkpoint")
         out[ns] = files[-1]
     return out
