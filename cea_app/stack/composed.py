@@ -40,9 +40,11 @@ def run_in_process(
     One entity: the bridge, the agent and the trainer. A network (``--signals all``): the network
     bridge and, per entity (signal), an agent node and a trainer of its own, each recording into
     ``RUN_DIR/<entity>``; the agents are independent learners (agent k seeded seed + k) or, with
-    ``learners`` ``shared``, views of one learner (``cea_ros.core.shared``); the summary then has
-    each entity's under ``entities``. ``agent_factory(space, seed) -> Agent`` replaces the algorithm
-    named by ``cfg.algo`` (baselines and tests use it). The summary's ``episodes_rows`` lists
+    ``learners`` ``shared``, views of one learner (``cea_ros.core.shared``). ``--bridges N``: N
+    bridges of the same task, each with an agent (a view of one shared learner) and a trainer
+    (``RUN_DIR/b<k>``). With several entities the summary has each one's under ``entities``.
+    ``agent_factory(space, seed) -> Agent`` replaces the algorithm named by ``cfg.algo``
+    (baselines and tests use it). The summary's ``episodes_rows`` lists
     every finished episode (a network's: the first entity's, whose metrics are the net's).
     """
     import rclpy
