@@ -97,30 +97,15 @@ class NetworkStepper(EpisodeFlow):
         self.resets = 0
         self.abandoned = 0
         self.clock_s = 0.0
-        self._expected: StepId | None = None
-        self._previous: StepId | None = None
         self._actions: dict[str, Action] = {}
         self._last_obs = {ns: np.zeros(s.obs_size) for ns, s in self.specs.items()}
         self._returns = {ns: 0.0 for ns in self.namespaces}
         self._asked_at = self._sent_at = 0.0
 
     @property
-    def tick_s(self) -> float:
-        """Period at which :meth:`tick` should be called."""
-        period = min(s.decision_period_s for s in self.specs.values())
-        if self.cfg.mode == "live" and self.cfg.realtime:
-            return period
-        return min(self.cfg.resend_after_s, self.cfg.live_deadline_s, 0.05) / 2
-
-    @property
-    def expected(self) -> StepId | None:
-        """The step whose actions are awaited now (None: none is)."""
-        return None if self.finished else self._expected
-
-    @property
-    def previous(self) -> StepId | None:
-        """The last step applied."""
-        return self._previous
+    def decision_period_s(self) -> float:
+        """Simulated seconds per decision (the shortest of the entities')."""
+        return min(s.decision_period_s for s in self.specs.values())
 
     def waiting_for(self) -> list[str]:
         """The entities whose action for :attr:`expected` has not arrived."""
@@ -158,13 +143,9 @@ class NetworkStepper(EpisodeFlow):
         (counted for ``ns``) as the single-entity bridge drops one (``Stepper.on_reset``)."""
         if self.halted or self.finished:
             return
-        if self.cfg.episode_start != "request":
-            self.drop_reset(ns, "ahead", "this bridge begins its episodes by itself (episode_start auto)")
-            return
-        newest = self._episode if self.started else None
-        if req.after_episode is not None and req.after_episode != newest:
-            kind = "stale" if newest is not None and req.after_episode < newest else "ahead"
-            self.drop_reset(ns, kind, f"a reset after episode {req.after_episode}; the newest begun is {newest}")
+        refusal = self._reset_refusal(req)
+        if refusal is not None:
+            self.drop_reset(ns, *refusal)
             return
         if not self.started:
             self.started = True
@@ -296,7 +277,7 @@ class NetworkStepper(EpisodeFlow):
         self.total_steps += 1
         self._t_last = self._now()
         self._previous = sid
-        self.clock_s += min(s.decision_period_s for s in self.specs.values())
+        self.clock_s += self.decision_period_s
         t = self.backend.sim_time()
         done = False
         for ns in self.namespaces:

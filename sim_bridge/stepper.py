@@ -84,11 +84,42 @@ class EpisodeFlow:
         self._ticked_at = self._created_at  # the watchdog's last run
         self._t_first = 0.0  # first episode started
         self._t_last = 0.0  # last step applied
+        self._expected: StepId | None = None  # the step whose action(s) we wait for
+        self._previous: StepId | None = None  # the last step applied
+
+    @property
+    def decision_period_s(self) -> float:
+        """Simulated seconds per decision."""
+        raise NotImplementedError
 
     @property
     def tick_s(self) -> float:
         """Period at which :meth:`tick` should be called."""
-        raise NotImplementedError
+        if self.cfg.mode == "live" and self.cfg.realtime:
+            return self.decision_period_s
+        return min(self.cfg.resend_after_s, self.cfg.live_deadline_s, 0.05) / 2
+
+    @property
+    def expected(self) -> StepId | None:
+        """The step whose action is awaited now (None: none is)."""
+        return None if self.finished else self._expected
+
+    @property
+    def previous(self) -> StepId | None:
+        """The last step applied."""
+        return self._previous
+
+    def _reset_refusal(self, req: ResetRequest) -> tuple[str, str] | None:
+        """Why a reset request is dropped (kind, reason), or None when it is taken: ``ahead`` where
+        this bridge begins its episodes by itself or the request is newer than the newest episode
+        begun, ``stale`` where another request overtook it."""
+        if self.cfg.episode_start != "request":
+            return "ahead", "this bridge begins its episodes by itself (episode_start auto)"
+        newest = self._episode if self.started else None
+        if req.after_episode is not None and req.after_episode != newest:
+            kind = "stale" if newest is not None and req.after_episode < newest else "ahead"
+            return kind, f"a reset after episode {req.after_episode}; the newest begun is {newest}"
+        return None
 
     def tick(self) -> None:
         """The watchdog."""
@@ -172,8 +203,6 @@ class Stepper(EpisodeFlow):
         self.clock_s = 0.0  # simulated seconds over the whole run (the /clock topic)
 
         self._return = 0.0
-        self._expected: StepId | None = None  # the step whose action we wait for
-        self._previous: StepId | None = None  # the last step applied
         self._split = cfg.overlap_metrics and cfg.mode == "lockstep" and isinstance(backend, SplitStepBackend)
         self._unfinished: Reward | None = None  # split step: its reward is published by _finish_step
         self._unfinished_at = 0.0
@@ -185,21 +214,9 @@ class Stepper(EpisodeFlow):
         self._pending_live: Action | None = None
 
     @property
-    def tick_s(self) -> float:
-        """Period at which :meth:`tick` should be called."""
-        if self.cfg.mode == "live" and self.cfg.realtime:
-            return self.spec.decision_period_s
-        return min(self.cfg.resend_after_s, self.cfg.live_deadline_s, 0.05) / 2
-
-    @property
-    def expected(self) -> StepId | None:
-        """The step whose action is awaited now (None: none is)."""
-        return None if self.finished else self._expected
-
-    @property
-    def previous(self) -> StepId | None:
-        """The last step applied."""
-        return self._previous
+    def decision_period_s(self) -> float:
+        """Simulated seconds per decision (the spec's)."""
+        return self.spec.decision_period_s
 
     # ------------------------------------------------------------ inputs
 
@@ -230,13 +247,9 @@ class Stepper(EpisodeFlow):
         by itself."""
         if self.halted or self.finished:
             return
-        if self.cfg.episode_start != "request":
-            self.drop_reset("ahead", "this bridge begins its episodes by itself (episode_start auto)")
-            return
-        newest = self._episode if self.started else None
-        if req.after_episode is not None and req.after_episode != newest:
-            kind = "stale" if newest is not None and req.after_episode < newest else "ahead"
-            self.drop_reset(kind, f"a reset after episode {req.after_episode}; the newest begun is {newest}")
+        refusal = self._reset_refusal(req)
+        if refusal is not None:
+            self.drop_reset(*refusal)
             return
         if not self.started:
             self.started = True
